@@ -1,0 +1,1 @@
+"""The Parquet store: layout, table schemas, atomic writes, provenance metadata."""

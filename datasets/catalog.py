@@ -1,0 +1,89 @@
+"""Describe and verify what a store holds (for ``uavfusion datasets``)."""
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+from uavfusion.datasets.schema import expected_columns
+from uavfusion.datasets.store import file_size, read_metadata
+
+
+def _t_range(path):
+    t = pq.read_table(path, columns=["t"]).column("t").to_numpy()
+    return (float(t[0]), float(t[-1]), len(t)) if len(t) else (0.0, 0.0, 0)
+
+
+def describe(store, traj_id, detail=False):
+    """A dict describing one trajectory: kind, duration, samples, rate, size, seeds."""
+    truth = store.truth_path(traj_id)
+    kind = "simulated"
+    if not truth.is_file():
+        truth = store.reference_path(traj_id)
+        kind = "log"
+    t0, t1, n = _t_range(truth) if truth.is_file() else (0.0, 0.0, 0)
+    meta = read_metadata(truth) if truth.is_file() else {}
+    size = sum(file_size(store.root / sub / f"trajectory={traj_id}") for sub in (
+        "truth", "forces", "reference", "measurements", "estimates", "recordings"))
+    seeds = store.seeds(traj_id)
+    info = {"trajectory": traj_id, "kind": kind, "duration_s": t1 - t0, "samples": n,
+            "rate_hz": (n - 1) / (t1 - t0) if t1 > t0 else 0.0, "size_bytes": size,
+            "seeds": seeds, "segments": meta.get("segments", [])}
+    if detail:
+        info["metadata"] = {k: v for k, v in meta.items() if k in ("earth", "source", "vehicle",
+                                                                    "firmware", "board")}
+        gens = []
+        for seed in seeds:
+            sensors = {}
+            for name in store.sensors(traj_id, seed):
+                p = store.measurement_path(traj_id, seed, name)
+                sensors[name] = {"rows": pq.read_metadata(p).num_rows,
+                                 "size_bytes": p.stat().st_size}
+            gens.append({"seed": seed, "sensors": sensors})
+        info["generations"] = gens
+    return info
+
+
+def describe_all(store):
+    return [describe(store, t) for t in store.trajectories()]
+
+
+def verify(store, traj_ids):
+    """Re-read every Parquet file of the trajectories; return (problems, files checked)."""
+    problems, checked = [], 0
+    for traj_id in traj_ids:
+        files = [store.truth_path(traj_id), store.forces_path(traj_id),
+                 store.reference_path(traj_id)]
+        files = [f for f in files if f.is_file()]
+        if not files:
+            problems.append(f"{traj_id}: no truth or reference table")
+        for sub in ("measurements", "estimates"):
+            d = store.root / sub / f"trajectory={traj_id}"
+            files += sorted(d.rglob("*.parquet")) if d.is_dir() else []
+        for f in files:
+            checked += 1
+            problems += [f"{f}: {p}" for p in _check_file(Path(f), traj_id)]
+    return problems, checked
+
+
+def _check_file(path, traj_id):
+    out = []
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:  # any failure to read is a problem to report, not to raise
+        return [f"unreadable ({type(exc).__name__}: {exc})"]
+    meta = read_metadata(path)
+    if meta.get("trajectory") != traj_id:
+        out.append(f"metadata trajectory is {meta.get('trajectory')!r}, expected {traj_id!r}")
+    kind = meta.get("kind")
+    if kind is None:
+        out.append("no `uavfusion.kind` metadata")
+    expected = expected_columns(kind, meta.get("sensor"))
+    missing = [c for c in expected if c not in table.column_names]
+    if missing:
+        out.append(f"missing columns {missing}")
+    if "t" in table.column_names and table.num_rows > 1:
+        t = table.column("t").to_numpy()
+        if not (t[1:] >= t[:-1]).all():
+            out.append("time `t` is not monotonic")
+    if kind == "measurements" and "seed" not in meta:
+        out.append("no `uavfusion.seed` metadata")
+    return out

@@ -1,0 +1,189 @@
+"""The dataset store: a directory of hive-partitioned Parquet files and TOML specs.
+
+Layout (see DESIGN.md)::
+
+    trajectories/<traj_id>.toml
+    truth/trajectory=<traj_id>/truth.parquet
+    forces/trajectory=<traj_id>/forces.parquet
+    measurements/trajectory=<traj_id>/seed=<seed>/<sensor>.parquet
+    estimates/trajectory=<traj_id>/seed=<seed>/filter=<filter_id>/estimates.parquet
+
+Every Parquet file carries its provenance as key-value metadata (``uavfusion.*`` keys).
+Writes go to a temporary file in the same directory and are renamed into place, so a
+reader never sees half a file and an interrupted write leaves nothing behind.
+"""
+
+import json
+import os
+import shutil
+import tempfile
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from uavfusion.frames import UavfusionError
+
+DEFAULT_STORE = "uavfusion-store"
+
+
+def package_version():
+    try:
+        return version("uavfusion")
+    except PackageNotFoundError:  # running from a source tree
+        return "0+unknown"
+
+
+def default_root(store=None):
+    """The store root: ``store`` if given, else ``$UAVFUSION_STORE``, else ``./uavfusion-store``."""
+    return Path(store or os.environ.get("UAVFUSION_STORE") or DEFAULT_STORE)
+
+
+def table_from_columns(columns, metadata=None, float32=()):
+    """A pyarrow Table from ``{name: 1-D array}``; names in ``float32`` are stored as float32."""
+    arrays, names = [], []
+    for name, values in columns.items():
+        a = np.asarray(values)
+        if name in float32:
+            a = a.astype(np.float32)
+        arrays.append(pa.array(a))
+        names.append(name)
+    meta = {f"uavfusion.{k}": (v if isinstance(v, str) else json.dumps(v))
+            for k, v in (metadata or {}).items()}
+    meta["uavfusion.version"] = package_version()
+    return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
+
+
+def write_atomic(path, write):
+    """Call ``write(tmp_path)`` then rename onto ``path`` (same directory, so atomic)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_table(path, table):
+    """Write a pyarrow Table to Parquet atomically (zstd)."""
+    write_atomic(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+
+
+def write_text(path, text):
+    def w(tmp):
+        Path(tmp).write_text(text)
+    write_atomic(path, w)
+
+
+def read_metadata(path):
+    """The ``uavfusion.*`` key-value metadata of a Parquet file (JSON values decoded)."""
+    meta = pq.read_schema(path).metadata or {}
+    out = {}
+    for k, v in meta.items():
+        k = k.decode()
+        if k.startswith("uavfusion."):
+            v = v.decode()
+            try:
+                out[k[10:]] = json.loads(v)
+            except ValueError:
+                out[k[10:]] = v
+    return out
+
+
+def read_columns(path, columns=None):
+    """Read a Parquet file into ``{name: numpy array}`` (float32 widened to float64)."""
+    try:
+        table = pq.read_table(path, columns=columns)
+    except FileNotFoundError:
+        raise UavfusionError(f"{path}: no such file in the store") from None
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise UavfusionError(f"{path}: cannot read Parquet ({exc})") from None
+    out = {}
+    for name in table.column_names:
+        a = table.column(name).to_numpy()
+        out[name] = a.astype(np.float64) if a.dtype == np.float32 else a
+    return out
+
+
+class Store:
+    """Paths and read/write helpers over one store root directory."""
+
+    def __init__(self, root=None):
+        self.root = default_root(root)
+
+    # -- paths ------------------------------------------------------------------------
+    def spec_path(self, traj_id):
+        return self.root / "trajectories" / f"{traj_id}.toml"
+
+    def truth_path(self, traj_id):
+        return self.root / "truth" / f"trajectory={traj_id}" / "truth.parquet"
+
+    def reference_path(self, traj_id):
+        return self.root / "reference" / f"trajectory={traj_id}" / "reference.parquet"
+
+    def forces_path(self, traj_id):
+        return self.root / "forces" / f"trajectory={traj_id}" / "forces.parquet"
+
+    def seed_dir(self, traj_id, seed):
+        return self.root / "measurements" / f"trajectory={traj_id}" / f"seed={seed}"
+
+    def measurement_path(self, traj_id, seed, sensor):
+        return self.seed_dir(traj_id, seed) / f"{sensor}.parquet"
+
+    def estimates_path(self, traj_id, seed, filter_id):
+        return (self.root / "estimates" / f"trajectory={traj_id}" / f"seed={seed}"
+                / f"filter={filter_id}" / "estimates.parquet")
+
+    # -- queries ----------------------------------------------------------------------
+    def trajectories(self):
+        d = self.root / "trajectories"
+        return sorted(p.stem for p in d.glob("*.toml")) if d.is_dir() else []
+
+    def has_trajectory(self, traj_id):
+        return self.spec_path(traj_id).is_file() and (
+            self.truth_path(traj_id).is_file() or self.reference_path(traj_id).is_file())
+
+    def resolve(self, name):
+        """A trajectory id from an exact id or a unique prefix / spec name."""
+        ids = self.trajectories()
+        if name in ids:
+            return name
+        matches = [i for i in ids if i.startswith(name)]
+        if len(matches) == 1:
+            return matches[0]
+        if not matches:
+            raise UavfusionError(f"no trajectory `{name}` in the store {self.root} "
+                                 f"(have: {', '.join(ids) or 'none'})")
+        raise UavfusionError(f"`{name}` is ambiguous in {self.root}: {', '.join(matches)}")
+
+    def seeds(self, traj_id):
+        d = self.root / "measurements" / f"trajectory={traj_id}"
+        if not d.is_dir():
+            return []
+        return sorted(int(p.name[5:]) for p in d.glob("seed=*") if p.is_dir())
+
+    def sensors(self, traj_id, seed):
+        d = self.seed_dir(traj_id, seed)
+        return sorted(p.stem for p in d.glob("*.parquet")) if d.is_dir() else []
+
+    def remove_trajectory(self, traj_id):
+        for sub in ("truth", "forces", "reference", "measurements", "estimates", "recordings"):
+            shutil.rmtree(self.root / sub / f"trajectory={traj_id}", ignore_errors=True)
+        self.spec_path(traj_id).unlink(missing_ok=True)
+
+    def remove_seed(self, traj_id, seed):
+        for sub in ("measurements", "estimates", "recordings"):
+            shutil.rmtree(self.root / sub / f"trajectory={traj_id}" / f"seed={seed}",
+                          ignore_errors=True)
+
+
+def file_size(path):
+    p = Path(path)
+    if p.is_file():
+        return p.stat().st_size
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) if p.is_dir() else 0

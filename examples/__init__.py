@@ -1,0 +1,1 @@
+"""Experiment and trajectory files that ship with uavfusion (TOML), readable as package data."""

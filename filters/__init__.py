@@ -1,0 +1,1 @@
+"""Estimators (KF, EKF, UKF, PF) and their process/measurement models, registered by name."""

@@ -1,0 +1,154 @@
+"""Strapdown INS mechanization in local-level NED (compiled with numba).
+
+One step from IMU samples ``k`` to ``k+1`` (sampled rates, not increments):
+
+* attitude: ``q <- exp(-omega_in_n dt) (x) q (x) exp(omega_ib_b dt)`` with the mean body
+  rate of the two samples and the navigation-frame rate ``omega_ie_n + omega_en_n``;
+* velocity: ``v <- v + (C_nb_mid f_mid + g_n - (2 omega_ie + omega_en) x v) dt`` with the
+  mean specific force rotated by the mid-interval attitude;
+* position: trapezoidal in lat/lon/h (or NED on a flat Earth).
+
+The state vector is ``[p0, p1, p2, v_n, v_e, v_d, q_x, q_y, q_z, q_w]`` with ``p`` =
+``(lat, lon, h)`` on ``wgs84`` or NED metres on ``flat``.
+"""
+
+import numpy as np
+from numba import njit
+from uavfusion.frames import earth as E
+
+_A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
+_GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
+
+
+@njit(cache=True)
+def gravity(lat, h):
+    s2 = np.sin(lat) ** 2
+    g0 = _GEQ * (1.0 + _K * s2) / np.sqrt(1.0 - _E2 * s2)
+    return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 / _A**2 * h * h)
+
+
+@njit(cache=True)
+def quat_to_dcm(q, C):
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    C[0, 0] = 1 - 2 * (y * y + z * z)
+    C[0, 1] = 2 * (x * y - z * w)
+    C[0, 2] = 2 * (x * z + y * w)
+    C[1, 0] = 2 * (x * y + z * w)
+    C[1, 1] = 1 - 2 * (x * x + z * z)
+    C[1, 2] = 2 * (y * z - x * w)
+    C[2, 0] = 2 * (x * z - y * w)
+    C[2, 1] = 2 * (y * z + x * w)
+    C[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@njit(cache=True)
+def quat_mul_rotvec(q, rx, ry, rz, out):
+    """out = q (x) exp(r) for a rotation vector r (rad), scalar-last."""
+    a = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if a < 1e-12:
+        s, c = 0.5, 1.0
+    else:
+        s, c = np.sin(0.5 * a) / a, np.cos(0.5 * a)
+    px, py, pz, pw = s * rx, s * ry, s * rz, c
+    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
+    out[0] = qw * px + qx * pw + qy * pz - qz * py
+    out[1] = qw * py - qx * pz + qy * pw + qz * px
+    out[2] = qw * pz + qx * py - qy * px + qz * pw
+    out[3] = qw * pw - qx * px - qy * py - qz * pz
+    n = np.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
+    for i in range(4):
+        out[i] /= n
+
+
+@njit(cache=True)
+def rotvec_mul_quat(rx, ry, rz, q, out):
+    """out = exp(r) (x) q for a rotation vector r (rad), scalar-last."""
+    a = np.sqrt(rx * rx + ry * ry + rz * rz)
+    if a < 1e-12:
+        s, c = 0.5, 1.0
+    else:
+        s, c = np.sin(0.5 * a) / a, np.cos(0.5 * a)
+    px, py, pz, pw = s * rx, s * ry, s * rz, c
+    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
+    out[0] = pw * qx + px * qw + py * qz - pz * qy
+    out[1] = pw * qy - px * qz + py * qw + pz * qx
+    out[2] = pw * qz + px * qy - py * qx + pz * qw
+    out[3] = pw * qw - px * qx - py * qy - pz * qz
+
+
+@njit(cache=True)
+def nav_rates(lat, h, vn, ve, flat, w_ie, w_en):
+    """Earth rate and transport rate in NED (zero on a flat Earth); returns (R_N+h, R_E+h)."""
+    if flat:
+        for i in range(3):
+            w_ie[i] = 0.0
+            w_en[i] = 0.0
+        return 1.0, 1.0
+    sl, cl = np.sin(lat), np.cos(lat)
+    w = np.sqrt(1.0 - _E2 * sl * sl)
+    rn = _A * (1.0 - _E2) / w**3 + h
+    re = _A / w + h
+    w_ie[0], w_ie[1], w_ie[2] = _OM * cl, 0.0, -_OM * sl
+    w_en[0], w_en[1], w_en[2] = ve / re, -vn / rn, -ve * sl / cl / re
+    return rn, re
+
+
+@njit(cache=True)
+def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out):
+    """Advance the INS state ``x`` (10,) over ``dt`` from IMU samples 0 -> 1 into ``out``."""
+    w_ie, w_en = np.empty(3), np.empty(3)
+    C = np.empty((3, 3))
+    lat, h = x[0], x[2]
+    vn, ve, vd = x[3], x[4], x[5]
+    rn, re = nav_rates(lat, h, vn, ve, flat, w_ie, w_en)
+    # q' = exp(-w_in_n dt) (x) q (x) exp(w_ib_b dt): the left (navigation frame) and right
+    # (body) rotations commute, so the split is exact for constant rates
+    ax, ay, az = -(w_ie[0] + w_en[0]) * dt, -(w_ie[1] + w_en[1]) * dt, -(w_ie[2] + w_en[2]) * dt
+    rx = 0.5 * (w0[0] + w1[0]) * dt
+    ry = 0.5 * (w0[1] + w1[1]) * dt
+    rz = 0.5 * (w0[2] + w1[2]) * dt
+    qt, qm = np.empty(4), np.empty(4)
+    quat_mul_rotvec(x[6:10], 0.5 * rx, 0.5 * ry, 0.5 * rz, qt)
+    rotvec_mul_quat(0.5 * ax, 0.5 * ay, 0.5 * az, qt, qm)
+    quat_mul_rotvec(x[6:10], rx, ry, rz, qt)
+    rotvec_mul_quat(ax, ay, az, qt, out[6:10])
+    quat_to_dcm(qm, C)
+    fx, fy, fz = 0.5 * (f0[0] + f1[0]), 0.5 * (f0[1] + f1[1]), 0.5 * (f0[2] + f1[2])
+    fn = C[0, 0] * fx + C[0, 1] * fy + C[0, 2] * fz
+    fe = C[1, 0] * fx + C[1, 1] * fy + C[1, 2] * fz
+    fd = C[2, 0] * fx + C[2, 1] * fy + C[2, 2] * fz
+    g = g_flat if flat else gravity(lat, h)
+    an, ae, ad = 2 * w_ie[0] + w_en[0], 2 * w_ie[1] + w_en[1], 2 * w_ie[2] + w_en[2]
+    # velocity at the mid interval for the Coriolis term (one predictor step)
+    dvn = fn - (ae * vd - ad * ve)
+    dve = fe - (ad * vn - an * vd)
+    dvd = fd - (an * ve - ae * vn) + g
+    mn, me, md = vn + 0.5 * dt * dvn, ve + 0.5 * dt * dve, vd + 0.5 * dt * dvd
+    out[3] = vn + dt * (fn - (ae * md - ad * me))
+    out[4] = ve + dt * (fe - (ad * mn - an * md))
+    out[5] = vd + dt * (fd - (an * me - ae * mn) + g)
+    if flat:
+        out[0] = x[0] + 0.5 * dt * (vn + out[3])
+        out[1] = x[1] + 0.5 * dt * (ve + out[4])
+        out[2] = x[2] + 0.5 * dt * (vd + out[5])
+    else:
+        out[2] = h - 0.5 * dt * (vd + out[5])
+        hm = 0.5 * (h + out[2])
+        out[0] = lat + 0.5 * dt * (vn + out[3]) / (rn - h + hm)
+        latm = 0.5 * (lat + out[0])
+        out[1] = x[1] + 0.5 * dt * (ve + out[4]) / ((re - h + hm) * np.cos(latm))
+
+
+@njit(cache=True)
+def strapdown(x0, t, f_b, w_b, flat, g_flat):
+    """Free-inertial integration of IMU samples ``f_b, w_b`` (n, 3) at times ``t`` (n,).
+
+    Returns the INS states ``(n, 10)`` (see module docstring), the first row ``x0``.
+    """
+    n = t.shape[0]
+    out = np.empty((n, 10))
+    out[0] = x0
+    for k in range(n - 1):
+        ins_step(out[k], f_b[k], f_b[k + 1], w_b[k], w_b[k + 1], t[k + 1] - t[k], flat,
+                 g_flat, out[k + 1])
+    return out

@@ -1,0 +1,97 @@
+"""Attitude conversions through :class:`scipy.spatial.transform.Rotation` (batched).
+
+Euler angles are ZYX (yaw, pitch, roll) and returned as ``(n, 3)`` arrays ordered
+``[roll, pitch, yaw]``; quaternions are scalar-last ``[x, y, z, w]`` ``(n, 4)``; DCMs are
+``C_nb`` ``(n, 3, 3)``.
+"""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def euler_to_quat(roll, pitch, yaw):
+    """ZYX Euler angles (rad) to ``q_nb`` ``(n, 4)`` scalar-last."""
+    return Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1)).as_quat()
+
+
+def quat_to_euler(q_nb):
+    """``q_nb`` ``(n, 4)`` to ``[roll, pitch, yaw]`` ``(n, 3)`` (rad), yaw in (-pi, pi]."""
+    ypr = Rotation.from_quat(q_nb).as_euler("ZYX")
+    return ypr[..., ::-1]
+
+
+def euler_to_dcm(roll, pitch, yaw):
+    """ZYX Euler angles (rad) to ``C_nb`` ``(n, 3, 3)``."""
+    return Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1)).as_matrix()
+
+
+def quat_to_dcm(q_nb):
+    """``q_nb`` ``(n, 4)`` to ``C_nb`` ``(n, 3, 3)``."""
+    return Rotation.from_quat(q_nb).as_matrix()
+
+
+def dcm_to_quat(C_nb):
+    """``C_nb`` ``(n, 3, 3)`` to ``q_nb`` ``(n, 4)`` scalar-last, ``w >= 0``."""
+    q = Rotation.from_matrix(C_nb).as_quat()
+    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
+
+
+def attitude_error(q_est, q_true):
+    """Small-angle attitude error ``(n, 3)`` (rad): rotation vector of ``C_true^T C_est``."""
+    return (Rotation.from_quat(q_true).inv() * Rotation.from_quat(q_est)).as_rotvec()
+
+
+def wrap_pi(angle):
+    """Wrap angles (rad) into [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+# -- closed-form batched versions for hot paths ---------------------------------------------
+# scipy 1.17's Rotation.from_euler and Rotation.__mul__ take ~1.2 us and ~0.6 us a rotation
+# (1.5 s and 0.7 s for the 1.3 M half-step samples of a 1000 Hz, 10-minute flight); these
+# closed forms take ~30 ns.  tests/frames/test_attitude.py checks them against Rotation.
+
+
+def quat_from_euler_zyx(roll, pitch, yaw):
+    """``q_nb`` ``(n, 4)`` ``[x, y, z, w]`` of ``Rz(yaw) Ry(pitch) Rx(roll)`` (closed form)."""
+    cr, sr = np.cos(0.5 * np.asarray(roll)), np.sin(0.5 * np.asarray(roll))
+    cp, sp = np.cos(0.5 * np.asarray(pitch)), np.sin(0.5 * np.asarray(pitch))
+    cy, sy = np.cos(0.5 * np.asarray(yaw)), np.sin(0.5 * np.asarray(yaw))
+    return np.stack([
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    ], axis=-1)
+
+
+def quat_multiply(p, q):
+    """Hamilton product ``p (x) q`` of scalar-last quaternions ``(n, 4)``."""
+    px, py, pz, pw = np.moveaxis(np.asarray(p), -1, 0)
+    qx, qy, qz, qw = np.moveaxis(np.asarray(q), -1, 0)
+    return np.stack([
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+        pw * qw - px * qx - py * qy - pz * qz,
+    ], axis=-1)
+
+
+def quat_to_dcm_fast(q):
+    """``C_nb`` ``(n, 3, 3)`` of unit quaternions ``(n, 4)`` (closed form)."""
+    x, y, z, w = np.moveaxis(np.asarray(q), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=-2)
+
+
+def rotate(C, v):
+    """``C @ v`` for stacks ``(n, 3, 3)`` and ``(n, 3)``."""
+    return np.einsum("nij,nj->ni", C, v)
+
+
+def rotate_T(C, v):
+    """``C.T @ v`` for stacks ``(n, 3, 3)`` and ``(n, 3)``."""
+    return np.einsum("nji,nj->ni", C, v)

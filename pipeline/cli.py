@@ -1,0 +1,234 @@
+"""The ``uavfusion`` command line.
+
+Every command that reports takes ``--json``.  Errors a user can cause print one line,
+``uavfusion: error: ...``, and exit with status 2; nothing is written to the store then.
+Heavy modules are imported inside the commands, so ``uavfusion --help`` is quick.
+"""
+
+import argparse
+import json
+import sys
+
+from uavfusion.frames import UavfusionError
+
+
+def _store(args):
+    from uavfusion.datasets.store import Store
+
+    return Store(args.store)
+
+
+def _print_json(obj):
+    print(json.dumps(obj, indent=2, default=float))
+
+
+# -- simulate -----------------------------------------------------------------------------
+def cmd_simulate(args):
+    import time
+
+    from uavfusion.pipeline.simulate import load_spec, simulate_to_store
+
+    spec = load_spec(args.spec)
+    store = _store(args)
+    t0 = time.perf_counter()
+    traj_id, written = simulate_to_store(spec, store, force=args.force)
+    if args.json:
+        _print_json({"trajectory": traj_id, "written": written,
+                     "seconds": time.perf_counter() - t0, "store": str(store.root)})
+    else:
+        note = "" if written else " (already in the store; --force rewrites)"
+        print(f"{traj_id}{note}")
+
+
+# -- datasets -----------------------------------------------------------------------------
+def cmd_datasets_list(args):
+    from uavfusion.datasets.catalog import describe_all
+
+    rows = describe_all(_store(args))
+    if args.json:
+        _print_json(rows)
+        return
+    if not rows:
+        print(f"the store {_store(args).root} is empty")
+        return
+    print(f"{'trajectory':36} {'kind':10} {'duration_s':>10} {'samples':>9} {'rate_hz':>8} "
+          f"{'seeds':>6} {'size_MB':>8}")
+    for r in rows:
+        print(f"{r['trajectory']:36} {r['kind']:10} {r['duration_s']:10.1f} {r['samples']:9d} "
+              f"{r['rate_hz']:8.1f} {len(r['seeds']):6d} {r['size_bytes'] / 1e6:8.2f}")
+
+
+def cmd_datasets_show(args):
+    from uavfusion.datasets.catalog import describe
+
+    store = _store(args)
+    info = describe(store, store.resolve(args.id), detail=True)
+    if getattr(args, "rrd", None) is not None:
+        from uavfusion.pipeline.recording import record_dataset
+
+        path = record_dataset(store, info["trajectory"], seed=args.seed, path=args.rrd or None)
+        info["rrd"] = str(path)
+    if args.json:
+        _print_json(info)
+        return
+    for key in ("trajectory", "kind", "duration_s", "samples", "rate_hz", "size_bytes"):
+        print(f"{key:12} {info[key]}")
+    if info.get("segments"):
+        print(f"{'segments':12} {', '.join(info['segments'])}")
+    if info.get("metadata"):
+        for k, v in info["metadata"].items():
+            print(f"{'':12} {k}: {v}")
+    for s in info["generations"]:
+        sensors = ", ".join(f"{n} ({m['rows']} rows, {m['size_bytes'] / 1e3:.0f} kB)"
+                            for n, m in s["sensors"].items())
+        print(f"seed {s['seed']:<7} {sensors}")
+    if "rrd" in info:
+        print(f"recording   {info['rrd']}")
+
+
+def cmd_datasets_verify(args):
+    from uavfusion.datasets.catalog import verify
+
+    store = _store(args)
+    ids = [store.resolve(args.id)] if args.id else store.trajectories()
+    problems, checked = verify(store, ids)
+    if args.json:
+        _print_json({"checked_files": checked, "problems": problems})
+    else:
+        for p in problems:
+            print(p)
+        print(f"{checked} files checked, {len(problems)} problems")
+    if problems:
+        sys.exit(1)
+
+
+def cmd_datasets_rm(args):
+    store = _store(args)
+    traj_id = store.resolve(args.id)
+    if args.seed is not None:
+        if args.seed not in store.seeds(traj_id):
+            raise UavfusionError(f"trajectory {traj_id} has no seed {args.seed}")
+        store.remove_seed(traj_id, args.seed)
+        print(f"removed seed {args.seed} of {traj_id}")
+    else:
+        store.remove_trajectory(traj_id)
+        print(f"removed {traj_id}")
+
+
+# -- generate -----------------------------------------------------------------------------
+def parse_seeds(text):
+    """``"0-99"``, ``"3"`` or ``"1,5,9-12"`` to a sorted list of non-negative seeds."""
+    seeds = set()
+    try:
+        for part in str(text).split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                a, b = int(a), int(b)
+                if b < a:
+                    raise ValueError
+                seeds.update(range(a, b + 1))
+            else:
+                seeds.add(int(part))
+    except ValueError:
+        raise UavfusionError(f"--seeds `{text}`: expected N, A-B or a comma list such as "
+                             "0-9,20") from None
+    if any(s < 0 or s >= 2**32 for s in seeds):
+        raise UavfusionError(f"--seeds `{text}`: seeds must be in 0..4294967295")
+    return sorted(seeds)
+
+
+def cmd_generate(args):
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.sensors.config import load_sensor_file
+
+    store = _store(args)
+    traj_id = store.resolve(args.trajectory)
+    cfg = load_sensor_file(args.sensors) if args.sensors else load_sensor_file(None)
+    seeds = parse_seeds(args.seeds)
+    done = generate_seeds(store, traj_id, seeds, cfg, workers=args.workers,
+                          progress=not args.json)
+    if args.json:
+        _print_json({"trajectory": traj_id, "generated": done["generated"],
+                     "skipped": done["skipped"]})
+    else:
+        print(f"{traj_id}: {len(done['generated'])} seeds generated, "
+              f"{len(done['skipped'])} already present")
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="uavfusion",
+        description="UAV sensor-fusion experiments: simulate truth flights, generate sensor "
+                    "data, fuse with KF/EKF/UKF/PF, evaluate Monte Carlo runs.")
+    p.add_argument("--store", help="store directory (default $UAVFUSION_STORE or "
+                   "./uavfusion-store)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, func, help_):
+        sp = sub.add_parser(name, help=help_, description=help_)
+        sp.set_defaults(func=func)
+        sp.add_argument("--store", default=argparse.SUPPRESS, help="store directory")
+        return sp
+
+    sp = add("simulate", cmd_simulate, "simulate a trajectory spec (TOML) into a truth flight "
+             "in the store and print its trajectory id")
+    sp.add_argument("spec", help="trajectory spec file (TOML)")
+    sp.add_argument("--force", action="store_true", help="rewrite even if already stored")
+    sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sp = add("generate", cmd_generate, "generate dense sensor measurements for seeds of a "
+             "stored trajectory")
+    sp.add_argument("trajectory", help="trajectory id (or unique prefix)")
+    sp.add_argument("--seeds", default="0", help="seeds: N, A-B or a comma list (default 0)")
+    sp.add_argument("--sensors", help="sensors file (TOML); default: the consumer presets")
+    sp.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    ds = sub.add_parser("datasets", help="list, show, verify or remove what the store holds",
+                        description="list, show, verify or remove what the store holds")
+    ds.add_argument("--store", default=argparse.SUPPRESS, help="store directory")
+    dsub = ds.add_subparsers(dest="datasets_command", required=True, metavar="ACTION")
+
+    def dadd(name, func, help_):
+        sp = dsub.add_parser(name, help=help_, description=help_)
+        sp.set_defaults(func=func)
+        sp.add_argument("--store", default=argparse.SUPPRESS, help="store directory")
+        sp.add_argument("--json", action="store_true", help="machine-readable output")
+        return sp
+
+    dadd("list", cmd_datasets_list, "list the trajectories in the store")
+    sp = dadd("show", cmd_datasets_show, "describe one trajectory and its generations")
+    sp.add_argument("id", help="trajectory id (or unique prefix)")
+    sp.add_argument("--rrd", nargs="?", const="", default=None, metavar="PATH",
+                    help="also write truth and measurements to a Rerun recording")
+    sp.add_argument("--seed", type=int, default=None, help="seed to record (default first)")
+    sp = dadd("verify", cmd_datasets_verify, "re-read every file and check schema and metadata")
+    sp.add_argument("id", nargs="?", help="trajectory id (default: all)")
+    sp = dadd("rm", cmd_datasets_rm, "remove a trajectory (or one seed) from the store")
+    sp.add_argument("id", help="trajectory id (or unique prefix)")
+    sp.add_argument("--seed", type=int, help="remove only this seed")
+
+    for extra in _EXTRA_COMMANDS:
+        extra(add)
+    return p
+
+
+_EXTRA_COMMANDS = []  # later stages register (add) -> None functions here
+
+
+def main(argv=None):
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except UavfusionError as exc:
+        print(f"uavfusion: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("uavfusion: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,353 @@
+"""From a trajectory spec to the kinematic profile and the six body force/moment series.
+
+The spec's segments compile to *phases*.  In a phase, the airspeed ``V``, the flight-path
+angle ``gamma``, the path bank ``phi`` and an optional rotation about one body axis ramp
+from their start to their end values along a nonic smoothstep (zero rate, acceleration
+and two more derivatives at both ends), so every segment joins the next with continuous position,
+velocity, attitude, body rate and angular acceleration.
+
+The path ("wind") frame ``w`` has ``C_nw = Rz(psi) Ry(gamma) Rx(phi)`` with body x along the
+velocity; the heading obeys the coordinated-turn law ``psi_dot = g tan(phi) / V``.  The body
+frame is the path frame turned by the accumulated single-axis rotations: ``C_nb = C_nw C_wb``.
+
+:func:`profile` evaluates the flight on any time grid (vectorized): position, velocity,
+acceleration, attitude, body rates and their derivatives, the specific force and, by inverse
+dynamics for the vehicle's mass and inertia, the forces ``F_b`` (N) and moments ``M_b`` (N m)
+that :mod:`uavfusion.pipeline.flight` integrates forward.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import cumulative_simpson
+from scipy.optimize import brentq
+from scipy.spatial.transform import Rotation
+from uavfusion.frames import UavfusionError
+from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import quat_from_euler_zyx, quat_multiply, quat_to_dcm_fast, rotate_T
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(96)
+AXES = {"roll": 0, "pitch": 1, "yaw": 2}
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One smooth piece of the flight (times in s, speeds m/s, angles rad)."""
+
+    t0: float
+    T: float
+    V0: float
+    V1: float
+    gam0: float
+    gam1: float
+    phi0: float
+    phi1: float
+    axis: int  # body axis of the extra rotation, -1 for none
+    dalpha: float
+    q_wb0: tuple  # body offset rotation at the phase start, [x, y, z, w]
+    segment: int
+
+
+def smoothstep(u):
+    """Nonic smoothstep (zero derivatives up to the 4th at both ends) and its first two
+    derivatives with respect to ``u`` in [0, 1].
+
+    Four vanishing derivatives keep the moments (which follow the angular acceleration)
+    twice continuously differentiable across phase boundaries, so the forward RK4
+    integration keeps its fourth order there (a quintic ramp cost ~1 m over 10 minutes).
+    """
+    u = np.clip(u, 0.0, 1.0)
+    v = 1.0 - u
+    s = u**5 * (126.0 + u * (-420.0 + u * (540.0 + u * (-315.0 + 70.0 * u))))
+    s1 = 630.0 * u**4 * v**4
+    s2 = 2520.0 * u**3 * v**3 * (1.0 - 2.0 * u)
+    return s, s1, s2
+
+
+PEAK = 630.0 / 256.0  # peak of s1: a ramp of size X over T has peak rate 2.46 X / T
+
+
+def _quad(fn, T):
+    """Integral over [0, T] of fn(tau) by 96-point Gauss-Legendre."""
+    tau = 0.5 * T * (_GL_X + 1.0)
+    return 0.5 * T * np.dot(_GL_W, fn(tau))
+
+
+class _Compiler:
+    """Turns segments into phases, tracking speed, path angle, altitude and time."""
+
+    def __init__(self, spec):
+        st = spec.start
+        self.g = float(E.gravity(np.radians(st.lat_deg), st.alt_m))
+        self.V, self.gam, self.h, self.t = st.speed_mps, 0.0, st.alt_m, 0.0
+        self.q_wb = Rotation.identity()
+        self.phases = []
+        self.spec = spec
+
+    def add(self, T, *, V1=None, gam1=None, phi0=0.0, phi1=0.0, axis=-1, dalpha=0.0, seg):
+        V1 = self.V if V1 is None else V1
+        gam1 = self.gam if gam1 is None else gam1
+        p = Phase(self.t, T, self.V, V1, self.gam, gam1, phi0, phi1, axis, dalpha,
+                  tuple(self.q_wb.as_quat()), seg)
+        self.h += self.dh(p)
+        self.phases.append(p)
+        self.t += T
+        self.V, self.gam = V1, gam1
+        if axis >= 0:
+            rv = np.zeros(3)
+            rv[axis] = dalpha
+            self.q_wb = self.q_wb * Rotation.from_rotvec(rv)
+
+    @staticmethod
+    def dh(p):
+        def f(tau):
+            s, _, _ = smoothstep(tau / p.T)
+            return (p.V0 + (p.V1 - p.V0) * s) * np.sin(p.gam0 + (p.gam1 - p.gam0) * s)
+        return _quad(f, p.T)
+
+    def dpsi_ramp(self, phi, T):
+        """Heading change while banking from 0 to ``phi`` over T at the current speed."""
+        return _quad(lambda tau: self.g * np.tan(phi * smoothstep(tau / T)[0]) / self.V, T)
+
+    def fail(self, i, key, msg):
+        kind = self.spec.segments[i].type
+        raise UavfusionError(f"`{key}` in segment {i} ({kind}): {msg}")
+
+    # -- segments -----------------------------------------------------------------------
+    def straight(self, i, s):
+        self.add(s.duration_s, seg=i)
+
+    def accelerate(self, i, s):
+        dv = s.to_speed_mps - self.V
+        T = s.duration_s if s.duration_s is not None else abs(dv) / s.accel_mps2
+        if T <= 0:
+            self.fail(i, "to_speed_mps", f"equals the current speed {self.V:.2f} m/s")
+        self.add(T, V1=s.to_speed_mps, seg=i)
+
+    def turn(self, i, s, dpsi=None, bank_deg=None, roll_rate_dps=None):
+        dpsi = np.radians(s.heading_change_deg) if dpsi is None else dpsi
+        bank = np.radians(s.bank_deg if bank_deg is None else bank_deg)
+        rate = np.radians(s.roll_rate_dps if roll_rate_dps is None else roll_rate_dps)
+        sign = np.sign(dpsi)
+
+        def ramp_T(phi):
+            return max(PEAK * phi / rate, 0.5)
+
+        def excess(phi):
+            return 2.0 * self.dpsi_ramp(phi, ramp_T(phi)) - abs(dpsi)
+
+        if excess(bank) > 0:  # a small turn: bank less, no steady part
+            bank = brentq(excess, 1e-6, bank, xtol=1e-13)
+            hold = 0.0
+        else:
+            hold = -excess(bank) / (self.g * np.tan(bank) / self.V)
+        Tr = ramp_T(bank)
+        self.add(Tr, phi0=0.0, phi1=sign * bank, seg=i)
+        if hold > 1e-9:
+            self.add(hold, phi0=sign * bank, phi1=sign * bank, seg=i)
+        self.add(Tr, phi0=sign * bank, phi1=0.0, seg=i)
+
+    def climb(self, i, s):
+        dh = s.to_alt_m - self.h
+        if dh * s.rate_mps <= 0:
+            self.fail(i, "rate_mps", f"{s.rate_mps} m/s does not lead from {self.h:.1f} m to "
+                      f"`to_alt_m` {s.to_alt_m} m (negative descends)")
+        if abs(s.rate_mps) >= self.V:
+            self.fail(i, "rate_mps", f"must be below the speed {self.V:.1f} m/s")
+        self._path_change(i, dh, np.arcsin(s.rate_mps / self.V), np.radians(s.pitch_rate_dps))
+
+    def _path_change(self, i, dh, gam, pitch_rate):
+        def pieces(g):
+            T = max(PEAK * abs(g) / pitch_rate, 0.5)
+            up = Phase(0, T, self.V, self.V, 0.0, g, 0, 0, -1, 0, (0, 0, 0, 1), i)
+            return T, self.dh(up)
+
+        T, h1 = pieces(gam)
+        if abs(2 * h1) > abs(dh):
+            gam = brentq(lambda g: 2 * pieces(g)[1] - dh, 1e-9 * np.sign(dh), gam, xtol=1e-14)
+            T, h1 = pieces(gam)
+            hold = 0.0
+        else:
+            hold = (dh - 2 * h1) / (self.V * np.sin(gam))
+        self.add(T, gam1=gam, seg=i)
+        if hold > 1e-9:
+            self.add(hold, seg=i)
+        self.add(T, gam1=0.0, seg=i)
+
+    def rotate(self, i, s):
+        self.add(s.duration_s, axis=AXES[s.axis], dalpha=np.radians(s.angle_deg), seg=i)
+
+    def racetrack(self, i, s):
+        sign = 1.0 if s.direction == "right" else -1.0
+        for _ in range(s.laps):
+            for _ in range(2):
+                self.add(s.leg_s, seg=i)
+                self.turn(i, s, dpsi=sign * np.pi, bank_deg=s.bank_deg,
+                          roll_rate_dps=s.roll_rate_dps)
+
+    def landing(self, i, s):
+        if abs(self.gam) > 1e-12:
+            self.fail(i, "type", "a landing must start from level flight")
+        runway = self.spec.start.alt_m if s.runway_alt_m is None else s.runway_alt_m
+        gs = -np.radians(s.glide_slope_deg)
+        v_app = self.V if s.approach_speed_mps is None else s.approach_speed_mps
+        v_td = s.touchdown_speed_mps
+        if v_td > v_app:
+            self.fail(i, "touchdown_speed_mps", f"must not exceed the approach speed {v_app}")
+        gam_td = -np.arctan(s.touchdown_sink_mps / v_td)
+        if gam_td <= gs:
+            self.fail(i, "touchdown_sink_mps", "gives a steeper path than the glide slope")
+        T_p = max(PEAK * abs(gs) / np.radians(s.pitch_rate_dps), 0.5)
+        pitch_down = Phase(0, T_p, self.V, self.V, 0.0, gs, 0, 0, -1, 0, (0, 0, 0, 1), i)
+
+        def flare_loss(T):
+            return -self.dh(Phase(0, T, v_app, v_td, gs, gam_td, 0, 0, -1, 0, (0, 0, 0, 1), i))
+
+        try:
+            T_f = brentq(lambda T: flare_loss(T) - s.flare_alt_m, 1e-3, 1e4, xtol=1e-12)
+        except ValueError:
+            self.fail(i, "flare_alt_m", "no flare duration gives this height loss")
+        glide_h = self.h - runway - s.flare_alt_m + self.dh(pitch_down)
+        if glide_h <= 0:
+            self.fail(i, "runway_alt_m", f"the aircraft at {self.h:.1f} m is too low to fly "
+                      f"the glide slope to a runway at {runway:.1f} m")
+        T_g = glide_h / (np.sin(-gs) * 0.5 * (self.V + v_app))
+        self.add(T_p, gam1=gs, seg=i)
+        self.add(T_g, V1=v_app, seg=i)
+        self.add(T_f, V1=v_td, gam1=gam_td, seg=i)
+
+
+def compile_phases(spec):
+    """The spec's segments as a list of :class:`Phase` and the reference gravity (m/s^2)."""
+    c = _Compiler(spec)
+    for i, seg in enumerate(spec.segments):
+        getattr(c, seg.type)(i, seg)
+    return c.phases, c.g
+
+
+def duration(spec):
+    """Flight duration (s)."""
+    phases, _ = compile_phases(spec)
+    return phases[-1].t0 + phases[-1].T
+
+
+def _cross(a, b):
+    return np.cross(a, b)
+
+
+def profile(spec, t, phases=None, g_ref=None):
+    """Evaluate the kinematic profile and the inverse dynamics on the time grid ``t``.
+
+    Parameters
+    ----------
+    spec : TrajectorySpec
+    t : ndarray (n,)
+        Uniform, increasing times (s) starting at 0 (the quadratures of heading and position
+        run along this grid, with Simpson's rule).
+
+    Returns
+    -------
+    dict of ndarray
+        ``t``; ``lat, lon, h`` (rad, rad, m); ``pos_n`` (n, 3) NED in the origin tangent
+        plane; ``v_n, a_n`` (n, 3); ``q_nb`` (n, 4); ``omega_ib_b, domega_ib_b`` (n, 3);
+        ``f_b`` (n, 3) specific force; ``F_b, M_b`` (n, 3); ``segment`` (n,) int.
+    """
+    if phases is None:
+        phases, g_ref = compile_phases(spec)
+    st = spec.start
+    lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), st.alt_m
+    t = np.asarray(t, float)
+    t0 = np.array([p.t0 for p in phases])
+    k = np.clip(np.searchsorted(t0, t, side="right") - 1, 0, len(phases) - 1)
+
+    def col(name):
+        return np.array([getattr(p, name) for p in phases])[k]
+
+    T = col("T")
+    s, s1, s2 = smoothstep((t - col("t0")) / T)
+
+    def ramp(a, b):
+        x0, d = col(a), col(b) - col(a)
+        return x0 + d * s, d * s1 / T, d * s2 / T**2
+
+    V, Vd, _ = ramp("V0", "V1")
+    gam, gd, gdd = ramp("gam0", "gam1")
+    phi, pd, pdd = ramp("phi0", "phi1")
+    alpha, ad, add = col("dalpha") * s, col("dalpha") * s1 / T, col("dalpha") * s2 / T**2
+    axis = col("axis")
+
+    g = g_ref
+    psid = g * np.tan(phi) / V
+    psidd = g * (pd / np.cos(phi) ** 2 * V - np.tan(phi) * Vd) / V**2
+    dt = t[1] - t[0] if len(t) > 1 else 1.0
+    psi = np.radians(st.heading_deg) + cumulative_simpson(psid, dx=dt, initial=0.0)
+
+    cg, sg, cp, sp, cs, ss = np.cos(gam), np.sin(gam), np.cos(phi), np.sin(phi), np.cos(psi), \
+        np.sin(psi)
+    v_n = V[:, None] * np.stack([cg * cs, cg * ss, -sg], -1)
+    a_n = Vd[:, None] * np.stack([cg * cs, cg * ss, -sg], -1) + V[:, None] * np.stack(
+        [-sg * gd * cs - cg * ss * psid, -sg * gd * ss + cg * cs * psid, -cg * gd], -1)
+
+    # path-frame rates from Euler rates (ZYX) and their derivatives
+    w_nw = np.stack([pd - psid * sg, gd * cp + psid * cg * sp, -gd * sp + psid * cg * cp], -1)
+    dw_nw = np.stack([
+        pdd - psidd * sg - psid * cg * gd,
+        gdd * cp - gd * sp * pd + psidd * cg * sp - psid * sg * gd * sp + psid * cg * cp * pd,
+        -gdd * sp - gd * cp * pd + psidd * cg * cp - psid * sg * gd * cp - psid * cg * sp * pd,
+    ], -1)
+
+    e_axis = np.zeros((len(t), 3))
+    has = axis >= 0
+    e_axis[has, axis[has]] = 1.0
+    q_nw = quat_from_euler_zyx(phi, gam, psi)
+    if has.any() or np.any(col_q(phases, k)[:, 3] != 1.0):
+        r_wb = Rotation.from_quat(col_q(phases, k)) * Rotation.from_rotvec(e_axis * alpha[:, None])
+        C_wb = r_wb.as_matrix()
+        q_nb = quat_multiply(q_nw, r_wb.as_quat())
+    else:  # no body-axis rotations anywhere: b = w
+        C_wb = None
+        q_nb = q_nw
+    C_nb = quat_to_dcm_fast(q_nb)
+    w_wb = e_axis * ad[:, None]
+    w_nw_b = w_nw if C_wb is None else rotate_T(C_wb, w_nw)
+    dw_nw_b = dw_nw if C_wb is None else rotate_T(C_wb, dw_nw)
+    omega_nb_b = w_nw_b + w_wb
+    domega_nb_b = dw_nw_b - _cross(w_wb, w_nw_b) + e_axis * add[:, None]
+
+    def cumint(y):
+        return cumulative_simpson(y, dx=dt, axis=0, initial=0.0)
+
+    if spec.earth == "flat":
+        pos_n = cumint(v_n)
+        lat, lon, h = E.ned_to_geodetic(pos_n, lat0, lon0, h0)
+        f_n = a_n - np.array([0.0, 0.0, g])
+        omega_ib_b, domega_ib_b = omega_nb_b, domega_nb_b
+    else:
+        h = h0 - cumint(v_n[:, 2])
+        lat = np.full_like(t, lat0)
+        for _ in range(3):  # lat enters its own rate only through the radii: converges fast
+            r_n, r_e = E.radii(lat)
+            lat = lat0 + cumint(v_n[:, 0] / (r_n + h))
+        r_n, r_e = E.radii(lat)
+        lon = lon0 + cumint(v_n[:, 1] / ((r_e + h) * np.cos(lat)))
+        pos_n = E.geodetic_to_ned(lat, lon, h, lat0, lon0, h0)
+        w_ie = E.omega_ie_n(lat)
+        w_en = E.omega_en_n(lat, h, v_n)
+        f_n = a_n + _cross(2.0 * w_ie + w_en, v_n) - E.gravity_n(lat, h)
+        w_in = w_ie + w_en
+        w_in_b = rotate_T(C_nb, w_in)
+        omega_ib_b = omega_nb_b + w_in_b
+        dw_in = np.gradient(w_in, t, axis=0)
+        domega_ib_b = domega_nb_b - _cross(omega_nb_b, w_in_b) + rotate_T(C_nb, dw_in)
+
+    f_b = rotate_T(C_nb, f_n)
+    inertia = np.asarray(spec.vehicle.inertia_kgm2, float)
+    F_b = spec.vehicle.mass_kg * f_b
+    M_b = inertia * domega_ib_b + _cross(omega_ib_b, inertia * omega_ib_b)
+    return dict(t=t, lat=lat, lon=lon, h=h, pos_n=pos_n, v_n=v_n, a_n=a_n,
+                q_nb=q_nb, omega_ib_b=omega_ib_b, domega_ib_b=domega_ib_b,
+                f_b=f_b, F_b=F_b, M_b=M_b, segment=col("segment"), g_ref=g)
+
+
+def col_q(phases, k):
+    return np.array([p.q_wb0 for p in phases])[k]

@@ -1,0 +1,44 @@
+import numpy as np
+from scipy.spatial.transform import Rotation
+from uavfusion.frames import attitude as A
+
+
+def _angles(n=500, seed=3):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-np.pi, np.pi, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-np.pi, np.pi, n)
+
+
+def test_euler_quat_round_trip():
+    roll, pitch, yaw = _angles()
+    rpy = A.quat_to_euler(A.euler_to_quat(roll, pitch, yaw))
+    np.testing.assert_allclose(rpy, np.stack([roll, pitch, yaw], 1), atol=1e-9)
+
+
+def test_zyx_convention_is_yaw_then_pitch_then_roll():
+    C = A.euler_to_dcm(np.array([0.0]), np.array([0.0]), np.array([np.pi / 2]))[0]
+    # yaw 90 deg: the body x axis points east
+    np.testing.assert_allclose(C @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    C = A.euler_to_dcm(np.array([0.0]), np.array([0.3]), np.array([0.0]))[0]
+    # nose up: the body x axis has a negative down component
+    assert (C @ [1, 0, 0])[2] < 0
+
+
+def test_closed_forms_match_scipy():
+    roll, pitch, yaw = _angles(seed=4)
+    q = A.quat_from_euler_zyx(roll, pitch, yaw)
+    ref = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], 1))
+    assert np.all(np.abs(np.abs(np.sum(q * ref.as_quat(), 1)) - 1) < 1e-12)
+    np.testing.assert_allclose(A.quat_to_dcm_fast(q), ref.as_matrix(), atol=1e-12)
+    p = Rotation.random(500, random_state=5)
+    pq = A.quat_multiply(p.as_quat(), q)
+    np.testing.assert_allclose(Rotation.from_quat(pq).as_matrix(), (p * ref).as_matrix(),
+                               atol=1e-12)
+    v = np.random.default_rng(6).normal(size=(500, 3))
+    np.testing.assert_allclose(A.rotate_T(ref.as_matrix(), v), ref.inv().apply(v), atol=1e-12)
+
+
+def test_attitude_error_small_angle():
+    q = A.euler_to_quat(np.array([0.1]), np.array([0.2]), np.array([0.3]))
+    dq = Rotation.from_rotvec([[1e-3, -2e-3, 5e-4]])
+    q_est = (Rotation.from_quat(q) * dq).as_quat()
+    np.testing.assert_allclose(A.attitude_error(q_est, q), dq.as_rotvec(), atol=1e-12)
