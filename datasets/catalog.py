@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pyarrow.parquet as pq
+
 from uavfusion.datasets.schema import expected_columns
 from uavfusion.datasets.store import file_size, read_metadata
 

@@ -14,6 +14,7 @@ The state vector is ``[p0, p1, p2, v_n, v_e, v_d, q_x, q_y, q_z, q_w]`` with ``p
 
 import numpy as np
 from numba import njit
+
 from uavfusion.frames import earth as E
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE

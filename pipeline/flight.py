@@ -17,6 +17,7 @@ grid twice as fine as the output), compiled with numba because it is inherently 
 
 import numpy as np
 from numba import njit
+
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler
 from uavfusion.pipeline.trajectory import compile_phases, profile

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.integrate import cumulative_simpson
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
+
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_from_euler_zyx, quat_multiply, quat_to_dcm_fast, rotate_T

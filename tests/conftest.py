@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from uavfusion.pipeline.flight import simulate
 from uavfusion.pipeline.spec import load_spec
 

@@ -1,5 +1,6 @@
 import numpy as np
 from scipy.spatial.transform import Rotation
+
 from uavfusion.frames import attitude as A
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+
 from uavfusion.frames import earth as E
 
 

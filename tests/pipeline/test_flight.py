@@ -3,6 +3,7 @@
 import numpy as np
 from conftest import simulated, stack
 from scipy.spatial.transform import Rotation
+
 from uavfusion.filters.ins import strapdown
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import attitude_error

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from conftest import EXAMPLES, simulated
+
 from uavfusion.datasets.store import read_columns, read_metadata
 from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.simulate import simulate_to_store

@@ -1,0 +1,144 @@
+"""Measurement generations: every sensor applied to every truth sample, per seed.
+
+Randomness: each (trajectory, seed, sensor) gets its own Generator from
+``SeedSequence(entropy=seed, spawn_key=(h(trajectory id), h(sensor name)))`` with ``h`` a
+stable 32-bit hash, so a sensor's noise does not change when another sensor is added or
+changed, and parallel workers give bit-identical data to a serial run.
+"""
+
+import hashlib
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+import numpy as np
+
+from uavfusion.datasets.store import Store, read_metadata, table_from_columns, write_table
+from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.simulate import load_truth
+
+#: columns stored as float32 (their noise is far above float32's resolution); the rest,
+#: time and geodetic coordinates, stay float64
+FLOAT32 = {
+    "imu": {f"{q}_{a}" for q in ("acc", "gyr", "acc_bias", "gyr_bias") for a in "xyz"},
+    "gps": {"pos_n", "pos_e", "pos_d", "alt", "vel_n", "vel_e", "vel_d", "eph", "epv",
+            "err_n", "err_e", "err_d"},
+    "baro": {"pressure", "bias"},
+    "mag": {f"{q}_{a}" for q in ("mag", "mag_bias") for a in "xyz"},
+}
+
+
+def stable_hash32(text):
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+
+
+def rng_for(traj_id, seed, *stream):
+    """The Generator of one stream: ``rng_for(traj, seed, "imu")``, ``(..., "imu", "loss")``."""
+    key = (stable_hash32(traj_id), *(stable_hash32(s) for s in stream))
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=key))
+
+
+def generate_seed(truth, traj_id, seed, config, sensors=None):
+    """Dense tables ``{sensor: columns}`` of one seed (pure: nothing is written)."""
+    out = {}
+    for spec in config.sensors:
+        if sensors is None or spec.name in sensors:
+            out[spec.name] = spec.simulate(truth, rng_for(traj_id, seed, spec.name))
+    return out
+
+
+def _todo(store, traj_id, seed, config, force):
+    """Sensors of this seed to (re)generate; raises if one is there from another config."""
+    todo = []
+    for spec in config.sensors:
+        path = store.measurement_path(traj_id, seed, spec.name)
+        if path.is_file() and not force:
+            have = read_metadata(path).get("config_hash")
+            if have == spec.config_hash:
+                continue
+            raise UavfusionError(
+                f"seed {seed} of {traj_id} already holds `{spec.name}` generated from another "
+                f"sensor config ({have} vs {spec.config_hash}); remove it with `uavfusion "
+                f"datasets rm {traj_id} --seed {seed}` or pass --force")
+        todo.append(spec.name)
+    return todo
+
+
+def write_seed(store, traj_id, seed, config, truth, sensors):
+    tables = generate_seed(truth, traj_id, seed, config, sensors)
+    for name, cols in tables.items():
+        spec = config[name]
+        meta = {"kind": "measurements", "trajectory": traj_id, "seed": seed, "sensor": name,
+                "config_hash": spec.config_hash, "config": spec.model_toml(),
+                "preset": spec.preset or ""}
+        write_table(store.measurement_path(traj_id, seed, name),
+                    table_from_columns(cols, meta, float32=FLOAT32.get(name, ())))
+
+
+_W = {}
+
+
+def _init_worker(root, traj_id):
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    _W["store"] = Store(root)
+    _W["truth"] = load_truth(_W["store"], traj_id)
+
+
+def _work(traj_id, seed, config, sensors):
+    write_seed(_W["store"], traj_id, seed, config, _W["truth"], sensors)
+    return seed
+
+
+def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, progress=False):
+    """Generate and store the given seeds; returns ``{"generated": [...], "skipped": [...]}``.
+
+    Everything is validated before the first file is written (rates against the truth
+    rate, conflicting earlier generations).
+    """
+    if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
+        raise UavfusionError(f"no truth for trajectory {traj_id} in {store.root}")
+    truth = load_truth(store, traj_id)
+    dense = 1.0 / float(np.median(np.diff(truth["t"])))
+    for spec in config.sensors:
+        r = spec.selection.rate_hz
+        if r is not None and r > dense * (1 + 1e-9):
+            raise UavfusionError(f"`rate_hz` {r} of [{spec.name}] is above the truth rate "
+                                 f"{dense:g} Hz of {traj_id}")
+    plan = {s: _todo(store, traj_id, s, config, force) for s in seeds}
+    jobs = [s for s in seeds if plan[s]]
+    skipped = [s for s in seeds if not plan[s]]
+    bar = _progress(progress, len(jobs), traj_id)
+    if workers <= 1 or len(jobs) <= 1:
+        for s in jobs:
+            write_seed(store, traj_id, s, config, truth, plan[s])
+            bar.advance()
+    else:
+        with ProcessPoolExecutor(workers, initializer=_init_worker,
+                                 initargs=(str(store.root), traj_id)) as ex:
+            futs = [ex.submit(_work, traj_id, s, config, plan[s]) for s in jobs]
+            for f in as_completed(futs):
+                f.result()
+                bar.advance()
+    bar.close()
+    return {"generated": jobs, "skipped": skipped}
+
+
+class _progress:
+    """A rich progress bar over seeds (or nothing)."""
+
+    def __init__(self, on, total, label):
+        self.p = None
+        if on and total:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            self.p = Progress("[progress.description]{task.description}", BarColumn(),
+                              MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
+            self.p.start()
+            self.task = self.p.add_task(f"generating {label}", total=total)
+
+    def advance(self):
+        if self.p:
+            self.p.advance(self.task)
+
+    def close(self):
+        if self.p:
+            self.p.stop()

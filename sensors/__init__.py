@@ -1,0 +1,11 @@
+"""Sensor error models: each sensor is a pure function ``(truth, params, rng) -> table``.
+
+``truth`` is a dict of truth-table columns (numpy arrays), ``params`` a frozen params
+dataclass in SI units, ``rng`` a :class:`numpy.random.Generator` owned by the caller; the
+result is a dict of columns, one row per truth sample ("dense"), with the true error terms
+beside the measurements where the model has them.
+
+The error terms are composed from the pieces in :mod:`.noise`.  Noise densities are
+one-sided root PSDs (a density ``N`` sampled every ``dt`` gives a standard deviation
+``N / sqrt(dt)``; the Allan deviation of such a white noise at tau = 1 s equals ``N``).
+"""

@@ -1,0 +1,61 @@
+"""GPS receiver error model (position and velocity fixes, loosely coupled).
+
+Position error per NED axis = first-order Gauss-Markov (sigma ``pos_sigma_h_m`` north/east,
+``pos_sigma_v_m`` down, correlation ``pos_tau_s``) + white (``pos_white_h_m``,
+``pos_white_v_m``); velocity error white ``vel_sigma_mps``.  The fix reports the truth of
+``latency_s`` earlier.  ``eph`` / ``epv`` are the receiver's claimed 1-sigma horizontal
+(per axis) and vertical accuracies: the root-sum-square of its two error terms.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uavfusion.frames import earth as E
+from uavfusion.frames.config import non_negative, positive
+from uavfusion.sensors import noise
+
+
+@dataclass(frozen=True, kw_only=True)
+class GpsParams:
+    pos_sigma_h_m: float = 1.5  #: m, Gauss-Markov sigma, north and east
+    pos_sigma_v_m: float = 2.5  #: m, down
+    pos_tau_s: float = 60.0  #: s
+    pos_white_h_m: float = 1.5  #: m, white per fix
+    pos_white_v_m: float = 3.0  #: m
+    vel_sigma_mps: float = 0.1  #: m/s, white per axis
+    latency_s: float = 0.0  #: s
+
+    def __post_init__(self):
+        for name in self.__dataclass_fields__:
+            (positive if name == "pos_tau_s" else non_negative)(getattr(self, name), name)
+
+
+def simulate(truth, params, rng):
+    """Dense GPS fixes (n,) with ``lat, lon`` (deg), ``alt`` (m), ``pos_*``, ``vel_*``,
+    ``eph, epv`` (m), and the true position error ``err_n, err_e, err_d`` (m)."""
+    t = np.asarray(truth["t"], float)
+    dt = float(np.median(np.diff(t)))
+    n = len(t)
+    r_gm, r_white, r_vel = rng.spawn(3)
+    sig_gm = np.array([params.pos_sigma_h_m] * 2 + [params.pos_sigma_v_m])
+    sig_w = np.array([params.pos_white_h_m] * 2 + [params.pos_white_v_m])
+    err = noise.gauss_markov(r_gm, n, 3, 1.0, params.pos_tau_s, dt) * sig_gm
+    err += noise.white_sigma(r_white, n, 3, 1.0) * sig_w
+    cols = ["pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "lat", "lon", "alt"]
+    tr = noise.delayed(t, np.column_stack([truth[c] for c in cols]), params.latency_s)
+    pos = tr[:, 0:3] + err
+    vel = tr[:, 3:6] + noise.white_sigma(r_vel, n, 3, params.vel_sigma_mps)
+    lat = np.radians(tr[:, 6])
+    r_n, r_e = E.radii(lat)
+    h = tr[:, 8]
+    out = {"t": t,
+           "lat": np.degrees(lat + err[:, 0] / (r_n + h)),
+           "lon": tr[:, 7] + np.degrees(err[:, 1] / ((r_e + h) * np.cos(lat))),
+           "alt": h - err[:, 2]}
+    out.update({c: pos[:, i] for i, c in enumerate(cols[:3])})
+    out.update({c: vel[:, i] for i, c in enumerate(cols[3:6])})
+    out["eph"] = np.full(n, float(np.hypot(params.pos_sigma_h_m, params.pos_white_h_m)))
+    out["epv"] = np.full(n, float(np.hypot(params.pos_sigma_v_m, params.pos_white_v_m)))
+    out.update({f"err_{a}": err[:, i] for i, a in enumerate("ned")})
+    return out
