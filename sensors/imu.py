@@ -64,9 +64,11 @@ PRESETS = {
     # InvenSense MPU-6000 class; ARW and bias instability from Allan analyses of the part
     # (0.30 deg/sqrt(h), 4.6 deg/h @ tau 500 s; accel 0.24 mg/sqrt(Hz), 36 ug @ 800 s).
     # Datasheet: sensitivity tolerance +-3 %, cross-axis +-2 %, +-2000 deg/s and +-16 g at
-    # 16 bits as PX4 configures it.
+    # 16 bits as PX4 configures it.  Turn-on gyro bias 0.1 deg/s: what is left after the
+    # stationary gyro calibration PX4 and ArduPilot run at boot (the raw zero-rate offset
+    # is +-20 deg/s); accel 10 mg after the autopilot's accelerometer calibration.
     "consumer": dict(
-        gyro_noise_density=0.30 * DEG / 60.0, gyro_bias_sigma=0.5 * DEG,
+        gyro_noise_density=0.30 * DEG / 60.0, gyro_bias_sigma=0.1 * DEG,
         gyro_bias_instability=4.6 * DEG / 3600.0, gyro_bias_tau_s=500.0,
         gyro_scale_factor_sigma=0.01, gyro_misalignment_sigma=0.005,
         gyro_resolution=_lsb(2000 * DEG), gyro_range=2000 * DEG,

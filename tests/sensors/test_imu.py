@@ -72,6 +72,7 @@ def test_turn_on_bias_differs_across_seeds_with_configured_sigma():
                        for a in "xyz"] for s in range(300)])
     assert len(np.unique(first[:, 0])) == 300  # not the same in every run
     # the consumer preset's Gauss-Markov term adds 2.2e-5 rad/s, negligible against 8.7e-3
+    # (the 0.5 deg/s asked for here overrides the preset's 0.1 deg/s)
     assert np.std(first) == pytest.approx(sigma, rel=0.10)
     assert abs(np.mean(first)) < 3 * sigma / np.sqrt(first.size)
 

@@ -1,0 +1,129 @@
+"""The filter registry, the common filter config and the output every filter returns.
+
+A filter type registers itself with :func:`register`; it is then built from a ``[filter]``
+TOML table by :func:`filter_from_table` and checked by the shared contract battery in
+``tests/filters/test_contract.py`` (add a filter, it gets tested).
+
+Every filter consumes the same :class:`Streams` (IMU and aiding measurements, in the time
+order the fusion pipeline gives them) and fills the same :class:`Output`: one row per filter
+step, with the navigation state, the covariance of its position / velocity / attitude
+errors, bias estimates with their sigmas, and per update the innovation and NIS.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uavfusion.frames import UavfusionError
+from uavfusion.frames.config import (
+    build,
+    content_hash,
+    dump_toml,
+    positive,
+    require,
+    suggest,
+    to_dict,
+)
+
+REGISTRY = {}
+AIDING = ("gps", "baro", "mag")
+
+
+def register(type_name, config_cls):
+    """Class decorator: register a filter class under ``type_name`` with its config class."""
+    def deco(cls):
+        REGISTRY[type_name] = (config_cls, cls)
+        cls.type_name = type_name
+        return cls
+    return deco
+
+
+@dataclass(frozen=True, kw_only=True)
+class FilterConfig:
+    """Keys every filter has.  Scales multiply the assumed model (1 = the generation's)."""
+
+    type: str
+    name: str = ""
+    sensors: tuple = ("imu", "gps", "baro")
+    gate_prob: float = 0.9999  #: chi-square gate: reject an update whose NIS is beyond it
+    process_noise_scale: float = 1.0
+    measurement_noise_scale: float = 1.0
+    init_pos_sigma_m: float = 0.0  #: 0: from the GPS model
+    init_vel_sigma_mps: float = 0.0  #: 0: from the GPS model
+
+    def __post_init__(self):
+        for s in self.sensors:
+            require(s in ("imu", *AIDING), "sensors", f"unknown sensor `{s}`"
+                    f"{suggest(str(s), ('imu', *AIDING))}")
+        require(0.5 < self.gate_prob <= 1.0, "gate_prob", "must be in (0.5, 1]")
+        positive(self.process_noise_scale, "process_noise_scale")
+        positive(self.measurement_noise_scale, "measurement_noise_scale")
+
+    def to_toml(self):
+        return dump_toml(to_dict(self))
+
+    @property
+    def filter_id(self):
+        return f"{self.name or self.type}-{content_hash(self.to_toml())}"
+
+
+def filter_from_table(table, source="<filter>", where="[filter]"):
+    """Validate a ``[filter]`` table into ``(config, filter class)``."""
+    if not isinstance(table, dict) or "type" not in table:
+        raise UavfusionError(f"missing required key `type` in {where} of {source} (one of "
+                             f"{', '.join(sorted(REGISTRY))})")
+    kind = table["type"]
+    if kind not in REGISTRY:
+        raise UavfusionError(f"unknown filter type `{kind}` in {where} of {source}"
+                             f"{suggest(str(kind), REGISTRY)} "
+                             f"(one of {', '.join(sorted(REGISTRY))})")
+    cfg_cls, cls = REGISTRY[kind]
+    table = {**table}
+    if "sensors" in table and isinstance(table["sensors"], list):
+        table["sensors"] = tuple(table["sensors"])
+    cfg = build(cfg_cls, table, where=where, source=source)
+    return cfg, cls
+
+
+@dataclass
+class Streams:
+    """What a filter sees, each stream sorted by time.
+
+    ``imu``: ``t`` (n,), ``acc`` (n, 3), ``gyr`` (n, 3).  ``gps``: ``t``, ``pos`` (m, 3) NED
+    of the origin tangent plane, ``llh`` (m, 3) lat/lon (rad) and height, ``vel`` (m, 3).
+    ``baro``: ``t``, ``alt`` (m,).  ``mag``: ``t``, ``mag`` (m, 3) tesla.  Absent sensors are
+    ``None``.  ``origin``: (lat, lon, h) of the NED origin; ``flat``: flat-Earth navigation.
+    """
+
+    imu: dict | None
+    gps: dict | None
+    baro: dict | None
+    mag: dict | None
+    origin: tuple
+    flat: bool
+    g_flat: float = 9.80665
+    mag_field_n: np.ndarray | None = None
+    step_times: np.ndarray | None = None  #: filter step times when there is no IMU
+
+
+@dataclass
+class Output:
+    """One row per filter step.  Missing quantities are NaN."""
+
+    t: np.ndarray
+    pos_n: np.ndarray  #: (n, 3) NED in the origin tangent plane
+    vel_n: np.ndarray  #: (n, 3)
+    q_nb: np.ndarray  #: (n, 4) [x, y, z, w]; NaN for filters without attitude
+    P: np.ndarray  #: (n, 9, 9) covariance of [dp, dv, dtheta_n]; NaN blocks where absent
+    biases: dict = field(default_factory=dict)  #: name -> (values (n,), sigmas (n,))
+    nis: dict = field(default_factory=dict)  #: sensor -> (n,) NaN where no update
+    rejected: dict = field(default_factory=dict)  #: sensor -> (n,) bool
+    innovations: dict = field(default_factory=dict)  #: column name -> (n,)
+    extras: dict = field(default_factory=dict)  #: e.g. PF particles for recordings
+    diverged: str = ""  #: one line naming time and cause, or ""
+
+
+def chi2_gate(gate_prob, dof):
+    from scipy.stats import chi2
+
+    return float("inf") if gate_prob >= 1.0 else float(chi2.ppf(gate_prob, dof))

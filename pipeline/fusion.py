@@ -1,0 +1,340 @@
+"""Fusion runs: feed a generation's selected measurements to a filter, store every step.
+
+The pipeline owns the truth, never the filter: a filter sees only :class:`Streams`.  After
+the run, the estimates are compared with the truth (or an imported log's reference) to add
+the errors' NEES to the table.  Every filter step is one row of
+``estimates/trajectory=<id>/seed=<n>/filter=<filter_id>/estimates.parquet``.
+"""
+
+import time
+import tomllib
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
+from uavfusion.filters import base
+from uavfusion.filters.model import assumed_from_params
+from uavfusion.frames import UavfusionError
+from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import quat_to_euler
+from uavfusion.frames.config import build
+from uavfusion.pipeline.generate import rng_for
+from uavfusion.pipeline.simulate import load_truth
+from uavfusion.sensors.config import MODELS, Selection
+
+#: what a filter sees by default (issue: consumer IMU at 100 Hz, GPS 5 Hz, baro 10 Hz)
+DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5.0),
+                     "baro": Selection(rate_hz=10.0), "mag": Selection(rate_hz=10.0)}
+
+
+def _import_filters():
+    # importing registers them
+    from uavfusion.filters import ekf, kf, pf, ukf  # noqa: F401
+
+
+def filter_registry():
+    _import_filters()
+    return base.REGISTRY
+
+
+def make_filter(table, source="<filter>", where="[filter]"):
+    _import_filters()
+    return base.filter_from_table(table, source, where)
+
+
+@dataclass
+class Trajectory:
+    """What the pipeline knows of a stored trajectory."""
+
+    traj_id: str
+    truth: dict
+    origin: tuple  # lat, lon (rad), h (m)
+    flat: bool
+    is_reference: bool = False
+    meta: dict = field(default_factory=dict)
+
+
+def load_trajectory(store, traj_id):
+    truth = load_truth(store, traj_id)
+    path = store.truth_path(traj_id)
+    is_ref = not path.is_file()
+    meta = read_metadata(store.reference_path(traj_id) if is_ref else path)
+    if "origin" in meta:
+        lat, lon, h = meta["origin"]
+    else:
+        spec = tomllib.loads(meta["spec"])
+        lat, lon, h = (spec["start"][k] for k in ("lat_deg", "lon_deg", "alt_m"))
+    flat = meta.get("earth", "wgs84") == "flat"
+    return Trajectory(traj_id, truth, (np.radians(lat), np.radians(lon), float(h)), flat,
+                      is_ref, meta)
+
+
+def _sensor_params(meta, name):
+    """The true params dataclass a generation was made with (from its metadata)."""
+    cfg = tomllib.loads(meta["config"])
+    return build(MODELS[name][0], cfg["params"], where=f"[{name}]", source="metadata")
+
+
+def load_streams(store, traj, seed, sensors, selection=None):
+    """Selected measurement streams of one seed and the generation's true params."""
+    selection = {**DEFAULT_SELECTION, **(selection or {})}
+    have = store.sensors(traj.traj_id, seed)
+    if not have:
+        raise UavfusionError(f"no measurements for seed {seed} of {traj.traj_id}; run "
+                             f"`uavfusion generate {traj.traj_id} --seeds {seed}`")
+    tables, params, dense_dt = {}, {}, None
+    for name in ("imu", "gps", "baro", "mag"):
+        if name not in have or name not in sensors:
+            tables[name], params[name] = None, None
+            continue
+        path = store.measurement_path(traj.traj_id, seed, name)
+        cols = read_columns(path)
+        meta = read_metadata(path)
+        params[name] = _sensor_params(meta, name) if "config" in meta else None
+        if len(cols["t"]) > 1 and name == "imu":
+            dense_dt = float(np.median(np.diff(cols["t"])))
+        from uavfusion.sensors.select import select
+
+        tables[name] = select(cols, selection[name], rng_for(traj.traj_id, seed, name, "loss"),
+                              name=name)
+    missing = [s for s in sensors if s not in have]
+    if missing:
+        raise UavfusionError(f"seed {seed} of {traj.traj_id} has no {', '.join(missing)} "
+                             f"measurements (has {', '.join(have)})")
+    imu = tables["imu"]
+    gps = tables["gps"]
+    streams = base.Streams(
+        imu=None if imu is None else dict(
+            t=imu["t"], acc=np.column_stack([imu[f"acc_{a}"] for a in "xyz"]),
+            gyr=np.column_stack([imu[f"gyr_{a}"] for a in "xyz"])),
+        gps=None if gps is None else dict(
+            t=gps["t"], pos=np.column_stack([gps["pos_n"], gps["pos_e"], gps["pos_d"]]),
+            llh=np.column_stack([np.radians(gps["lat"]), np.radians(gps["lon"]), gps["alt"]]),
+            vel=np.column_stack([gps["vel_n"], gps["vel_e"], gps["vel_d"]])),
+        baro=None if tables["baro"] is None else dict(t=tables["baro"]["t"],
+                                                      alt=tables["baro"]["alt"]),
+        mag=None if tables["mag"] is None else dict(
+            t=tables["mag"]["t"], mag=np.column_stack([tables["mag"][f"mag_{a}"] for a in "xyz"])),
+        origin=traj.origin, flat=traj.flat,
+        g_flat=float(E.gravity(traj.origin[0], traj.origin[2])),
+        mag_field_n=None if params["mag"] is None else params["mag"].field_n())
+    if imu is None and gps is not None:
+        streams.step_times = gps["t"]
+    dense_dt = dense_dt or (float(np.median(np.diff(traj.truth["t"]))))
+    assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
+                                  dense_dt)
+    return streams, assumed, tables
+
+
+def _truth_at(truth, t):
+    """Truth rows at times t (nearest sample if within 1 ms, else linear interpolation)."""
+    tt = truth["t"]
+    j = np.clip(np.searchsorted(tt, t), 0, len(tt) - 1)
+    j0 = np.clip(j - 1, 0, len(tt) - 1)
+    j = np.where(np.abs(tt[j0] - t) < np.abs(tt[j] - t), j0, j)
+    if np.all(np.abs(tt[j] - t) < 1e-3):
+        return {k: v[j] for k, v in truth.items()}, j
+    out = {k: np.interp(t, tt, v) for k, v in truth.items() if k not in ("q_x", "q_y", "q_z",
+                                                                          "q_w")}
+    from scipy.spatial.transform import Slerp
+
+    r = Slerp(tt, Rotation.from_quat(np.column_stack([truth[c] for c in ("q_x", "q_y", "q_z",
+                                                                          "q_w")])))
+    q = r(np.clip(t, tt[0], tt[-1])).as_quat()
+    out.update({c: q[:, i] for i, c in enumerate(("q_x", "q_y", "q_z", "q_w"))})
+    return out, None
+
+
+def errors_vs_truth(out, truth):
+    """Errors (estimate minus truth) of position, velocity and attitude (n frame) (n, 9)."""
+    tr, _ = _truth_at(truth, out.t)
+    dp = out.pos_n - np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
+    dv = out.vel_n - np.column_stack([tr["vel_n"], tr["vel_e"], tr["vel_d"]])
+    q_t = np.column_stack([tr[c] for c in ("q_x", "q_y", "q_z", "q_w")])
+    if np.all(np.isfinite(out.q_nb)):
+        # C_est = (I + [theta x]) C_true  ->  theta = rotvec(C_est C_true^T)
+        th = (Rotation.from_quat(out.q_nb) * Rotation.from_quat(q_t).inv()).as_rotvec()
+    else:
+        th = np.full_like(dp, np.nan)
+    return np.column_stack([dp, dv, th]), tr
+
+
+def nees(err, P, idx):
+    """NEES of the error components ``idx`` with the matching block of P, per row."""
+    e = err[:, idx]
+    B = P[:, idx][:, :, idx]
+    ok = np.all(np.isfinite(e), 1) & np.all(np.isfinite(B.reshape(len(B), -1)), 1)
+    out = np.full(len(e), np.nan)
+    if ok.any():
+        out[ok] = np.einsum("ni,ni->n", e[ok], np.linalg.solve(B[ok], e[ok][..., None])[..., 0])
+    return out
+
+
+def estimates_table(out, traj, imu_table=None):
+    """Columns of the estimates table for an :class:`Output` (and NEES against the truth)."""
+    cols = {"t": out.t}
+    for i, a in enumerate(("pos_n", "pos_e", "pos_d")):
+        cols[a] = out.pos_n[:, i]
+    for i, a in enumerate(("vel_n", "vel_e", "vel_d")):
+        cols[a] = out.vel_n[:, i]
+    for i, a in enumerate(("q_x", "q_y", "q_z", "q_w")):
+        cols[a] = out.q_nb[:, i]
+    has_att = bool(np.all(np.isfinite(out.q_nb)))
+    rpy = quat_to_euler(out.q_nb) if has_att else np.full((len(out.t), 3), np.nan)
+    for i, a in enumerate(("roll", "pitch", "yaw")):
+        cols[a] = rpy[:, i]
+    lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
+    cols["lat"], cols["lon"], cols["alt"] = np.degrees(lat), np.degrees(lon), h
+    sd = np.sqrt(np.abs(np.diagonal(out.P, axis1=1, axis2=2)))
+    for i, a in enumerate(("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")):
+        cols[f"{a}_std"] = sd[:, i]
+    # Euler sigmas through the Jacobian d(roll, pitch, yaw) / d(theta_n)
+    if has_att:
+        y, p = rpy[:, 2], rpy[:, 1]
+        cy, sy, cp, tp = np.cos(y), np.sin(y), np.cos(p), np.tan(p)
+        J = np.zeros((len(y), 3, 3))
+        J[:, 0, 0], J[:, 0, 1] = cy / cp, sy / cp
+        J[:, 1, 0], J[:, 1, 1] = -sy, cy
+        J[:, 2, 0], J[:, 2, 1], J[:, 2, 2] = cy * tp, sy * tp, 1.0
+        Pe = J @ out.P[:, 6:9, 6:9] @ np.transpose(J, (0, 2, 1))
+        esd = np.sqrt(np.abs(np.diagonal(Pe, axis1=1, axis2=2)))
+    else:
+        esd = np.full((len(out.t), 3), np.nan)
+    for i, a in enumerate(("roll", "pitch", "yaw")):
+        cols[f"{a}_std"] = esd[:, i]
+    for name, (v, s) in out.biases.items():
+        cols[name] = v
+        cols[f"{name}_std"] = s
+    for s, v in out.nis.items():
+        cols[f"{s}_nis"] = v
+        cols[f"{s}_rejected"] = out.rejected[s]
+    cols.update(out.innovations)
+    err, tr = errors_vs_truth(out, traj.truth)
+    dof = 9 if has_att else 6
+    cols["nees"] = nees(err, out.P, list(range(dof)))
+    cols["nees_pos"] = nees(err, out.P, [0, 1, 2])
+    cols["nees_vel"] = nees(err, out.P, [3, 4, 5])
+    cols["nees_att"] = nees(err, out.P, [6, 7, 8]) if has_att else np.full(len(out.t), np.nan)
+    if imu_table is not None and "gyr_bias_x" in imu_table and "gyr_bias_x" in out.biases:
+        it = imu_table["t"]
+        j = np.clip(np.searchsorted(it, out.t), 0, len(it) - 1)
+        for q in ("gyr_bias", "acc_bias"):
+            for a in "xyz":
+                cols[f"true_{q}_{a}"] = np.asarray(imu_table[f"{q}_{a}"])[j]
+    return cols, dof, err, tr
+
+
+@dataclass
+class FusionResult:
+    traj_id: str
+    seed: int
+    filter_id: str
+    columns: dict
+    nees_dof: int
+    seconds: float
+    steps: int
+    diverged: str
+    gps: dict | None
+    path: object = None
+    output: object = None
+    metrics: dict = field(default_factory=dict)
+
+
+def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None, write=True,
+               recorder=None):
+    """Run one filter on one seed and (by default) store its estimates table."""
+    cfg, cls = make_filter(table, source)
+    traj = load_trajectory(store, traj_id)
+    streams, assumed, tables = load_streams(store, traj, seed, cfg.sensors, selection)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
+        flt = cls(cfg, assumed)
+        t0 = time.perf_counter()
+        out = flt.run(streams)
+        seconds = time.perf_counter() - t0
+    cols, dof, err, tr = estimates_table(out, traj, tables["imu"])
+    res = FusionResult(traj_id, seed, cfg.filter_id, cols, dof, seconds, len(out.t),
+                       out.diverged, tables["gps"], output=out)
+    res.metrics = run_metrics(cols, err, tr, tables["gps"], traj.truth, dof)
+    if write:
+        meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
+                "filter": cfg.filter_id, "filter_type": cfg.type, "config": cfg.to_toml(),
+                "diverged": out.diverged or "", "nees_dof": dof,
+                "reference": traj.is_reference,
+                "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
+                                                        **(selection or {})}.items()}}
+        path = store.estimates_path(traj_id, seed, cfg.filter_id)
+        write_table(path, table_from_columns(cols, meta, float32=_float32(cols)))
+        res.path = path
+    if recorder is not None:
+        recorder(res, traj, streams)
+    return res
+
+
+def _float32(cols):
+    keep64 = {"t", "lat", "lon", "pos_n", "pos_e", "pos_d", "q_x", "q_y", "q_z", "q_w"}
+    return {c for c, v in cols.items() if c not in keep64 and np.asarray(v).dtype == np.float64}
+
+
+def _rms(x):
+    x = np.asarray(x, float)
+    x = x[np.all(np.isfinite(x), axis=-1)] if x.ndim > 1 else x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(np.sum(x**2, axis=-1) if x.ndim > 1 else x**2))) if len(
+        x) else float("nan")
+
+
+def run_metrics(cols, err, tr, gps, truth, dof):
+    """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES."""
+    dp, dv, th = err[:, 0:3], err[:, 3:6], err[:, 6:9]
+    m = {"rmse_pos_n": _rms(dp[:, 0]), "rmse_pos_e": _rms(dp[:, 1]),
+         "rmse_pos_d": _rms(dp[:, 2]), "rmse_pos_h": _rms(dp[:, :2]), "rmse_pos_3d": _rms(dp),
+         "rmse_vel_3d": _rms(dv)}
+    if np.all(np.isfinite(th)):
+        rpy_t = np.column_stack([tr["roll"], tr["pitch"], tr["yaw"]])
+        rpy_e = np.column_stack([cols["roll"], cols["pitch"], cols["yaw"]])
+        d = (rpy_e - rpy_t + np.pi) % (2 * np.pi) - np.pi
+        for i, a in enumerate(("roll", "pitch", "yaw")):
+            m[f"rmse_{a}_deg"] = float(np.degrees(_rms(d[:, i])))
+    if gps is not None and len(gps["t"]):
+        g, _ = _truth_at(truth, gps["t"])
+        e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
+        m["rmse_gps_h"] = _rms(e)
+        m["rmse_gps_d"] = _rms(gps["pos_d"] - g["pos_d"])
+    for s in ("gps", "baro", "mag"):
+        if f"{s}_nis" in cols:
+            m[f"mean_nis_{s}"] = float(np.nanmean(cols[f"{s}_nis"]))
+            m[f"rejected_{s}"] = int(np.sum(cols[f"{s}_rejected"]))
+    m["mean_nees"] = float(np.nanmean(cols["nees"]))
+    m["nees_dof"] = dof
+    return m
+
+
+def format_summary(res):
+    """The one-screen summary ``uavfusion fuse`` prints."""
+    m = res.metrics
+    lines = [f"{res.filter_id} on {res.traj_id} seed {res.seed}: {res.steps} steps in "
+             f"{res.seconds:.2f} s ({1e6 * res.seconds / max(res.steps, 1):.1f} us/step)"]
+    if res.diverged:
+        lines.append(f"DIVERGED: {res.diverged}")
+    lines.append(f"  position RMSE  N {m['rmse_pos_n']:.2f}  E {m['rmse_pos_e']:.2f}  "
+                 f"D {m['rmse_pos_d']:.2f}  horizontal {m['rmse_pos_h']:.2f}  "
+                 f"3D {m['rmse_pos_3d']:.2f} m")
+    if "rmse_gps_h" in m:
+        lines.append(f"  raw GPS RMSE   horizontal {m['rmse_gps_h']:.2f}  "
+                     f"down {m['rmse_gps_d']:.2f} m")
+    lines.append(f"  velocity RMSE  {m['rmse_vel_3d']:.3f} m/s (3D)")
+    if "rmse_roll_deg" in m:
+        lines.append(f"  attitude RMSE  roll {m['rmse_roll_deg']:.3f}  pitch "
+                     f"{m['rmse_pitch_deg']:.3f}  yaw {m['rmse_yaw_deg']:.3f} deg")
+    dofs = {"gps": 6, "baro": 1, "mag": 1}
+    nis = "  ".join(f"{s} {m[f'mean_nis_{s}']:.2f} (dof {dofs[s]}, {m[f'rejected_{s}']} "
+                    f"rejected)" for s in dofs if f"mean_nis_{s}" in m)
+    if nis:
+        lines.append(f"  mean NIS       {nis}")
+    lines.append(f"  mean NEES      {m['mean_nees']:.2f} (dof {m['nees_dof']})")
+    if res.path is not None:
+        lines.append(f"  estimates      {res.path}")
+    return "\n".join(lines)
