@@ -27,6 +27,8 @@ import pyarrow.parquet as pq
 from uavfusion.frames import UavfusionError
 
 DEFAULT_STORE = "uavfusion-store"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 def package_version():
@@ -64,6 +66,7 @@ def write_atomic(path, write):
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -77,8 +80,10 @@ def write_table(path, table):
     repeat, so dictionary encoding only costs time (measured on one racetrack seed:
     0.31 s and 18.3 MB with pyarrow's defaults, 0.08 s and 10.7 MB with these).
     """
+    floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     write_atomic(path, lambda tmp: pq.write_table(
-        table, tmp, compression="zstd", use_dictionary=False, use_byte_stream_split=True))
+        table, tmp, compression="zstd", use_dictionary=False,
+        use_byte_stream_split=floats or False))
 
 
 def write_text(path, text):

@@ -2,7 +2,9 @@
 
 A filter type registers itself with :func:`register`; it is then built from a ``[filter]``
 TOML table by :func:`filter_from_table` and checked by the shared contract battery in
-``tests/filters/test_contract.py`` (add a filter, it gets tested).
+``tests/filters/test_contract.py`` (add a filter, it gets tested).  The contract:
+``cls(config, assumed, rng)`` then ``run(streams) -> Output``, with every random draw from
+``rng`` (a Generator the pipeline derives from trajectory, seed and filter id).
 
 Every filter consumes the same :class:`Streams` (IMU and aiding measurements, in the time
 order the fusion pipeline gives them) and fills the same :class:`Output`: one row per filter

@@ -37,7 +37,7 @@ from numba import njit
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.init import initial_state, leveling_jacobian
-from uavfusion.filters.ins import ins_step, nav_rates, quat_to_dcm, rotvec_mul_quat
+from uavfusion.filters.ins import WS, ins_step, nav_rates, quat_to_dcm, rotvec_mul_quat
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import positive
 
@@ -82,6 +82,56 @@ def _correct(x, dx, flat):
     for i in range(3):
         x[XGE + i] -= dx[IGE + i]
     x[XMB] -= dx[IMB]
+
+
+@njit(cache=True)
+def fill_qd(dt, par, scale_q, Qd):
+    """Discrete process noise over dt (diagonal): white IMU noise per sample, bias random
+    walks, and the exact Gauss-Markov GPS error."""
+    ea = np.exp(-dt / par[TAU_G])
+    Qd[:, :] = 0.0
+    for i in range(3):
+        Qd[IV + i, IV + i] = (par[Q_A] * dt) ** 2 * scale_q
+        Qd[IA + i, IA + i] = (par[Q_G] * dt) ** 2 * scale_q
+        Qd[IBA + i, IBA + i] = par[Q_BA] * dt * scale_q
+        Qd[IBG + i, IBG + i] = par[Q_BG] * dt * scale_q
+        g = par[GM_H] if i < 2 else par[GM_V]
+        Qd[IGE + i, IGE + i] = g * g * (1.0 - ea * ea)
+    Qd[IBB, IBB] = par[Q_BB] * dt * scale_q
+
+
+PWS = 34 + WS  #: workspace size of :func:`propagate`
+
+
+@njit(cache=True)
+def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
+    """Propagate the nominal x (39,) in place with raw IMU samples, correcting them with
+    x's own biases and error matrices; returns the corrected (f1, w1) for F.  ``ws``: an
+    optional scratch array of :data:`PWS` floats."""
+    if ws is None:
+        ws = np.empty(PWS)
+    u0, u1, a0, a1 = ws[0:3], ws[3:6], ws[6:9], ws[9:12]
+    f0, f1, w0, w1 = ws[12:15], ws[15:18], ws[18:21], ws[21:24]
+    # w = (I + M)^-1 (w_m - bg) ~ (I - M)(w_m - bg), the same for f
+    for i in range(3):
+        u0[i] = wm0[i] - x[XBG + i]
+        u1[i] = wm1[i] - x[XBG + i]
+        a0[i] = fm0[i] - x[XBA + i]
+        a1[i] = fm1[i] - x[XBA + i]
+    for i in range(3):
+        w0[i], w1[i], f0[i], f1[i] = u0[i], u1[i], a0[i], a1[i]
+        for j in range(3):
+            w0[i] -= x[XM + 3 * i + j] * u0[j]
+            w1[i] -= x[XM + 3 * i + j] * u1[j]
+            f0[i] -= x[XMA + 3 * i + j] * a0[j]
+            f1[i] -= x[XMA + 3 * i + j] * a1[j]
+    xt = ws[24:34]
+    ins_step(x[0:10], f0, f1, w0, w1, dt, flat, g_flat, xt, ws[34:])
+    x[0:10] = xt
+    ea = np.exp(-dt / par[TAU_G])
+    for i in range(3):
+        x[XGE + i] *= ea  # the estimate of a Gauss-Markov error decays too
+    return f1, w1
 
 
 @njit(cache=True)
@@ -133,9 +183,6 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
     ig, ib, im = 0, 0, 0
     w_ie, w_en = np.empty(3), np.empty(3)
     C = np.empty((3, 3))
-    xt = np.empty(10)
-    f0, f1, w0, w1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    u0, u1, a0, a1 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     F = np.zeros((NS, NS))
     Qd = np.zeros((NS, NS))
     I = np.eye(NS)
@@ -157,25 +204,12 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
     Rm = np.array([[par[R_M] ** 2 * scale_r]])
     yg = np.empty(6)
     yb = np.empty(1)
-    a_gm = np.array([par[GM_H], par[GM_H], par[GM_V]])
+    pws = np.empty(PWS)
     for k in range(n):
         if k > 0:
             dt = imu_t[k] - imu_t[k - 1]
-            # w = (I + M)^-1 (w_m - bg) ~ (I - M)(w_m - bg)
-            for i in range(3):
-                u0[i] = imu_w[k - 1, i] - x[XBG + i]
-                u1[i] = imu_w[k, i] - x[XBG + i]
-                a0[i] = imu_f[k - 1, i] - x[XBA + i]
-                a1[i] = imu_f[k, i] - x[XBA + i]
-            for i in range(3):
-                w0[i], w1[i], f0[i], f1[i] = u0[i], u1[i], a0[i], a1[i]
-                for j in range(3):
-                    w0[i] -= x[XM + 3 * i + j] * u0[j]
-                    w1[i] -= x[XM + 3 * i + j] * u1[j]
-                    f0[i] -= x[XMA + 3 * i + j] * a0[j]
-                    f1[i] -= x[XMA + 3 * i + j] * a1[j]
-            ins_step(x[0:10], f0, f1, w0, w1, dt, flat, g_flat, xt)
-            x[0:10] = xt
+            f1, w1 = propagate(x, imu_f[k - 1], imu_f[k], imu_w[k - 1], imu_w[k], dt, flat,
+                               g_flat, par, pws)
             # continuous-time error dynamics at the new state
             rn, re = nav_rates(x[0], x[2], x[3], x[4], flat, w_ie, w_en)
             quat_to_dcm(x[6:10], C)
@@ -220,15 +254,7 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             ea = np.exp(-dt / par[TAU_G])
             for i in range(3):
                 Phi[IGE + i, IGE + i] = ea
-                x[XGE + i] *= ea  # the estimate of a Gauss-Markov error decays too
-            Qd[:, :] = 0.0
-            for i in range(3):
-                Qd[IV + i, IV + i] = (par[Q_A] * dt) ** 2 * scale_q
-                Qd[IA + i, IA + i] = (par[Q_G] * dt) ** 2 * scale_q
-                Qd[IBA + i, IBA + i] = par[Q_BA] * dt * scale_q
-                Qd[IBG + i, IBG + i] = par[Q_BG] * dt * scale_q
-                Qd[IGE + i, IGE + i] = a_gm[i] ** 2 * (1.0 - ea * ea)
-            Qd[IBB, IBB] = par[Q_BB] * dt * scale_q
+            fill_qd(dt, par, scale_q, Qd)
             P[:, :] = Phi @ P @ Phi.T + Qd
         t = imu_t[k]
         for j in range(3):
@@ -397,7 +423,7 @@ def initial_filter_state(streams, assumed, cfg):
 class EKF:
     """Loosely coupled error-state GPS/INS EKF (see the module docstring)."""
 
-    def __init__(self, config, assumed):
+    def __init__(self, config, assumed, rng=None):
         self.config = config
         self.assumed = assumed
 
@@ -447,35 +473,37 @@ class EKF:
             cause = "non-finite state" if status == 1 else "covariance not positive definite"
             diverged = f"filter {cfg.filter_id} diverged at t = {t[k]:.3f} s: {cause}"
             n = k  # keep what was estimated up to then
-        return self._output(streams, t[:n], o_x[:n], o_P[:n], o_d[:n], o_nis[:n], o_rej[:n],
-                            o_inn[:n], diverged)
+        return ins_output(cfg, streams, t[:n], o_x[:n], o_P[:n], o_d[:n], o_nis[:n],
+                          o_rej[:n], o_inn[:n], diverged)
 
-    def _output(self, streams, t, X, P, D, nis, rej, inn, diverged):
-        if streams.flat:
-            pos = X[:, 0:3]
-        else:
-            lat0, lon0, h0 = streams.origin
-            pos = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat0, lon0, h0)
-        sd = np.sqrt(D)
-        biases = {}
-        for name, ix, iP in (("acc_bias", XBA, IBA), ("gyr_bias", XBG, IBG),
-                             ("gps_err", XGE, IGE)):
-            for j, a in enumerate("ned" if name == "gps_err" else "xyz"):
-                biases[f"{name}_{a}"] = (X[:, ix + j], sd[:, iP + j])
-        for j, a in enumerate("xyz"):
-            biases[f"gyr_scale_{a}"] = (X[:, XM + 4 * j], sd[:, ISG + 4 * j])
-            biases[f"acc_scale_{a}"] = (X[:, XMA + 4 * j], sd[:, ISA + 4 * j])
-        biases["baro_bias"] = (X[:, XBB], sd[:, IBB])
-        biases["mag_heading_bias"] = (X[:, XMB], sd[:, IMB])
-        out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
-                     diverged=diverged)
-        for j, s in enumerate(("gps", "baro", "mag")):
-            if s in self.config.sensors and getattr(streams, s) is not None:
-                out.nis[s] = nis[:, j]
-                out.rejected[s] = rej[:, j]
-        names = ["gps_innov_pos_n", "gps_innov_pos_e", "gps_innov_pos_d", "gps_innov_vel_n",
-                 "gps_innov_vel_e", "gps_innov_vel_d", "baro_innov", "mag_innov"]
-        for j, nm in enumerate(names):
-            if nm.split("_")[0] in out.nis:
-                out.innovations[nm] = inn[:, j]
-        return out
+
+def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
+    """An :class:`Output` from nominal states X (n, 39), P blocks and update records."""
+    if streams.flat:
+        pos = X[:, 0:3]
+    else:
+        lat0, lon0, h0 = streams.origin
+        pos = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat0, lon0, h0)
+    sd = np.sqrt(D)
+    biases = {}
+    for name, ix, iP in (("acc_bias", XBA, IBA), ("gyr_bias", XBG, IBG),
+                         ("gps_err", XGE, IGE)):
+        for j, a in enumerate("ned" if name == "gps_err" else "xyz"):
+            biases[f"{name}_{a}"] = (X[:, ix + j], sd[:, iP + j])
+    for j, a in enumerate("xyz"):
+        biases[f"gyr_scale_{a}"] = (X[:, XM + 4 * j], sd[:, ISG + 4 * j])
+        biases[f"acc_scale_{a}"] = (X[:, XMA + 4 * j], sd[:, ISA + 4 * j])
+    biases["baro_bias"] = (X[:, XBB], sd[:, IBB])
+    biases["mag_heading_bias"] = (X[:, XMB], sd[:, IMB])
+    out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
+                 diverged=diverged)
+    for j, s in enumerate(("gps", "baro", "mag")):
+        if s in cfg.sensors and getattr(streams, s) is not None:
+            out.nis[s] = nis[:, j]
+            out.rejected[s] = rej[:, j]
+    names = ["gps_innov_pos_n", "gps_innov_pos_e", "gps_innov_pos_d", "gps_innov_vel_n",
+             "gps_innov_vel_e", "gps_innov_vel_d", "baro_innov", "mag_innov"]
+    for j, nm in enumerate(names):
+        if nm.split("_")[0] in out.nis:
+            out.innovations[nm] = inn[:, j]
+    return out

@@ -94,11 +94,19 @@ def nav_rates(lat, h, vn, ve, flat, w_ie, w_en):
     return rn, re
 
 
+WS = 32  #: size of the scratch workspace of :func:`ins_step`
+
+
 @njit(cache=True)
-def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out):
-    """Advance the INS state ``x`` (10,) over ``dt`` from IMU samples 0 -> 1 into ``out``."""
-    w_ie, w_en = np.empty(3), np.empty(3)
-    C = np.empty((3, 3))
+def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out, ws=None):
+    """Advance the INS state ``x`` (10,) over ``dt`` from IMU samples 0 -> 1 into ``out``.
+
+    ``ws`` is an optional scratch array of :data:`WS` floats (saves the allocations in tight
+    loops such as the UKF's sigma points)."""
+    if ws is None:
+        ws = np.empty(WS)
+    w_ie, w_en = ws[0:3], ws[3:6]
+    C = ws[6:15].reshape((3, 3))
     lat, h = x[0], x[2]
     vn, ve, vd = x[3], x[4], x[5]
     rn, re = nav_rates(lat, h, vn, ve, flat, w_ie, w_en)
@@ -108,7 +116,7 @@ def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out):
     rx = 0.5 * (w0[0] + w1[0]) * dt
     ry = 0.5 * (w0[1] + w1[1]) * dt
     rz = 0.5 * (w0[2] + w1[2]) * dt
-    qt, qm = np.empty(4), np.empty(4)
+    qt, qm = ws[15:19], ws[19:23]
     quat_mul_rotvec(x[6:10], 0.5 * rx, 0.5 * ry, 0.5 * rz, qt)
     rotvec_mul_quat(0.5 * ax, 0.5 * ay, 0.5 * az, qt, qm)
     quat_mul_rotvec(x[6:10], rx, ry, rz, qt)

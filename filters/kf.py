@@ -1,0 +1,149 @@
+"""Linear Kalman filter baseline on GPS + baro, no IMU (filterpy ``KalmanFilter``).
+
+State (10): position (3) and velocity (3) in the origin tangent plane (NED m, m/s), the
+GPS Gauss-Markov position error (3) and the baro bias (1).  Constant-velocity model driven
+by white acceleration of PSD ``accel_psd`` (m^2/s^3).  The filter steps at every GPS fix and
+baro sample; updates use filterpy's Joseph-form ``update`` after a chi-square gate.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
+from uavfusion.filters.kinematic import curvature_drop, cv_matrices, events, tangent_velocity
+from uavfusion.frames import UavfusionError
+from uavfusion.frames.config import positive
+
+
+@dataclass(frozen=True, kw_only=True)
+class KfConfig(FilterConfig):
+    type: str = "kf"
+    sensors: tuple = ("gps", "baro")
+    accel_psd: float = 2.0  #: white-acceleration PSD (m^2/s^3): how hard the vehicle maneuvers
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive(self.accel_psd, "accel_psd")
+
+
+def transition(dt, cfg, assumed):
+    """F and Q of the 10-state model over dt."""
+    F1, Q1 = cv_matrices(dt, cfg.accel_psd * cfg.process_noise_scale)
+    F, Q = np.eye(10), np.zeros((10, 10))
+    for i in range(3):
+        ix = [i, 3 + i]
+        F[np.ix_(ix, ix)] = F1
+        Q[np.ix_(ix, ix)] = Q1
+    a = np.exp(-dt / assumed.gps_tau)
+    gm = np.array([assumed.gps_gm_h, assumed.gps_gm_h, assumed.gps_gm_v])
+    for i in range(3):
+        F[6 + i, 6 + i] = a
+        Q[6 + i, 6 + i] = gm[i] ** 2 * (1 - a * a)
+    Q[9, 9] = assumed.baro_bias_psd * dt * cfg.process_noise_scale
+    return F, Q
+
+
+def initial(streams, assumed, cfg):
+    """x0, P0 from the first GPS fix (errors correlated with the GM state as for the EKF)."""
+    gps = streams.gps
+    x = np.zeros(10)
+    x[0:3], x[3:6] = gps["pos"][0], tangent_velocity(streams)[0]
+    gm = np.array([assumed.gps_gm_h, assumed.gps_gm_h, assumed.gps_gm_v])
+    wh = np.array([assumed.gps_pos_white_h, assumed.gps_pos_white_h, assumed.gps_pos_white_v])
+    sp = np.sqrt(gm**2 + wh**2)
+    if cfg.init_pos_sigma_m:
+        sp = np.full(3, cfg.init_pos_sigma_m)
+    sv = cfg.init_vel_sigma_mps or max(assumed.gps_vel_sigma, 0.05)
+    P = np.zeros((10, 10))
+    for i in range(3):
+        P[i, i] = sp[i] ** 2
+        P[3 + i, 3 + i] = sv**2
+        P[6 + i, 6 + i] = max(gm[i] ** 2, 1e-12)
+        P[i, 6 + i] = P[6 + i, i] = -min(gm[i] ** 2, 0.999 * sp[i] ** 2)
+    P[9, 9] = max(assumed.baro_bias_init, 1e-3) ** 2
+    return x, P, float(gps["t"][0])
+
+
+def measurement_models(assumed, cfg):
+    """H and R of a GPS fix (6) and a baro sample (1)."""
+    Hg = np.zeros((6, 10))
+    for i in range(3):
+        Hg[i, i] = Hg[i, 6 + i] = 1.0
+        Hg[3 + i, 3 + i] = 1.0
+    s = cfg.measurement_noise_scale
+    Rg = np.diag([assumed.gps_pos_white_h**2] * 2 + [assumed.gps_pos_white_v**2]
+                 + [assumed.gps_vel_sigma**2] * 3) * s + np.eye(6) * 1e-9
+    Hb = np.zeros((1, 10))
+    Hb[0, 2], Hb[0, 9] = -1.0, 1.0
+    Rb = np.array([[max(assumed.baro_sigma, 1e-3) ** 2 * s]])
+    return (Hg, Rg), (Hb, Rb)
+
+
+def kinematic_output(cfg, streams, t, X, P, nis, rej):
+    """An :class:`Output` of the 10-state kinematic filters (no attitude)."""
+    n = len(t)
+    P9 = np.full((n, 9, 9), np.nan)
+    P9[:, :6, :6] = P[:, :6, :6]
+    sd = np.sqrt(np.abs(np.diagonal(P, axis1=1, axis2=2)))
+    biases = {f"gps_err_{a}": (X[:, 6 + i], sd[:, 6 + i]) for i, a in enumerate("ned")}
+    biases["baro_bias"] = (X[:, 9], sd[:, 9])
+    out = Output(t=t, pos_n=X[:, 0:3], vel_n=X[:, 3:6], q_nb=np.full((n, 4), np.nan), P=P9,
+                 biases=biases)
+    for j, s in enumerate(("gps", "baro")):
+        if s in cfg.sensors and getattr(streams, s) is not None:
+            out.nis[s], out.rejected[s] = nis[:, j], rej[:, j]
+    return out
+
+
+@register("kf", KfConfig)
+class KF:
+    """Constant-velocity Kalman filter on GPS and baro (see the module docstring)."""
+
+    def __init__(self, config, assumed, rng=None):
+        self.config, self.assumed = config, assumed
+
+    def run(self, streams):
+        cfg, am = self.config, self.assumed
+        if streams.gps is None or "gps" not in cfg.sensors:
+            raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
+        x0, P0, t0 = initial(streams, am, cfg)
+        kf = KalmanFilter(dim_x=10, dim_z=6)
+        kf.x, kf.P = x0.copy(), P0.copy()
+        (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
+        vel_t = tangent_velocity(streams)
+        gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
+        ev = [e for e in events(streams, cfg.sensors) if e[0] >= t0]
+        times = sorted({e[0] for e in ev})
+        n = len(times)
+        X, P = np.empty((n, 10)), np.empty((n, 10, 10))
+        nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
+        k, t_prev, j = -1, t0, 0
+        for t in times:
+            k += 1
+            dt = t - t_prev
+            if dt > 0:
+                F, Q = transition(dt, cfg, am)
+                kf.predict(F=F, Q=Q)
+            t_prev = t
+            while j < len(ev) and ev[j][0] == t:
+                _, which, i = ev[j]
+                j += 1
+                if which == 0:
+                    z = np.concatenate([streams.gps["pos"][i], vel_t[i]])
+                    H, R = Hg, Rg
+                else:
+                    z = np.array([streams.baro["alt"][i] - streams.origin[2]
+                                  - curvature_drop(kf.x[:3])[0]])
+                    H, R = Hb, Rb
+                y = z - H @ kf.x
+                S = H @ kf.P @ H.T + R
+                d2 = float(y @ np.linalg.solve(S, y))
+                nis[k, which] = d2
+                if d2 > gates[which]:
+                    rej[k, which] = True
+                    continue
+                kf.update(z, R=R, H=H)
+            X[k], P[k] = kf.x, kf.P
+        return kinematic_output(cfg, streams, np.array(times), X, P, nis, rej)

@@ -1,0 +1,283 @@
+"""Error-state UKF: the EKF's 38-state GPS/INS model through filterpy's
+``UnscentedKalmanFilter`` with Merwe scaled sigma points.
+
+The UKF's state is the error of a nominal INS state (estimate minus truth).  Each sigma
+point is a hypothesis of that error; the process model turns it into the hypothesised true
+state (nominal ⊖ error, the attitude composed as a quaternion), propagates it through the
+strapdown mechanization with the IMU corrected by the hypothesis' own biases and error
+matrices, and expresses it again as an error against the propagated nominal.  Means are
+taken in that tangent space and folded into the nominal by quaternion composition after
+each update (``state_add`` composes rotations): quaternions are never averaged as vectors.
+
+Speed: filterpy calls ``fx`` once per sigma point (77 here, ~1.3 ms a step for 15 states)
+and loops in Python to build sigma points (124 us a call here) and cross variances
+(650 us an update).  The process step runs as one numba call over all sigma points,
+filterpy's ``predict`` is replaced by the same steps without its re-draw of sigma points
+(done only before an update), and the sigma points, measurement sigma points and cross
+variance are built vectorized with filterpy's own weights and formulas.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+from numba import njit
+from scipy.spatial.transform import Rotation
+
+from uavfusion.filters import ekf as K
+from uavfusion.filters.base import chi2_gate, register
+from uavfusion.frames import UavfusionError
+from uavfusion.frames import earth as E
+from uavfusion.frames.config import positive
+
+_A, _E2 = E.A, E.E2
+
+
+@njit(cache=True)
+def _diff(xe, xt, flat, d):
+    """d = xe ⊖^-1 xt: the error (estimate minus truth) of xt seen from xe."""
+    if flat:
+        for i in range(3):
+            d[i] = xe[i] - xt[i]
+    else:
+        lat, h = xe[0], xe[2]
+        sl = np.sin(lat)
+        w = np.sqrt(1.0 - _E2 * sl * sl)
+        rn = _A * (1.0 - _E2) / w**3 + h
+        re = _A / w + h
+        d[0] = (xe[0] - xt[0]) * rn
+        d[1] = (xe[1] - xt[1]) * re * np.cos(lat)
+        d[2] = -(xe[2] - xt[2])
+    for i in range(3):
+        d[3 + i] = xe[3 + i] - xt[3 + i]
+    # exp(theta) = q_e (x) q_t^-1
+    ex, ey, ez, ew = xe[6], xe[7], xe[8], xe[9]
+    tx, ty, tz, tw = -xt[6], -xt[7], -xt[8], xt[9]
+    qx = ew * tx + ex * tw + ey * tz - ez * ty
+    qy = ew * ty - ex * tz + ey * tw + ez * tx
+    qz = ew * tz + ex * ty - ey * tx + ez * tw
+    qw = ew * tw - ex * tx - ey * ty - ez * tz
+    if qw < 0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    s = np.sqrt(qx * qx + qy * qy + qz * qz)
+    a = 2.0 * np.arctan2(s, qw)
+    f = a / s if s > 1e-12 else 2.0
+    d[6], d[7], d[8] = qx * f, qy * f, qz * f
+    for i in range(24):
+        d[K.IBA + i] = xe[K.XBA + i] - xt[K.XBA + i]
+    d[K.IBB] = xe[K.XBB] - xt[K.XBB]
+    for i in range(3):
+        d[K.IGE + i] = xe[K.XGE + i] - xt[K.XGE + i]
+    d[K.IMB] = xe[K.XMB] - xt[K.XMB]
+
+
+@njit(cache=True)
+def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
+    """Propagate every error hypothesis S (m, 38) and the nominal x (in place); returns the
+    propagated errors against the propagated nominal (m, 38)."""
+    m = S.shape[0]
+    states = np.empty((m, K.NX))
+    ws = np.empty(K.PWS)
+    for i in range(m):
+        states[i] = x
+        K._correct(states[i], S[i], flat)  # the hypothesised truth: x ⊖ error
+        K.propagate(states[i], fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
+    K.propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
+    out = np.empty_like(S)
+    d = np.empty(K.NS)
+    for i in range(m):
+        _diff(x, states[i], flat, d)
+        out[i] = d
+    return out
+
+
+def state_add(x, dx):
+    """x ⊕ dx for error states: the attitude errors compose as rotations,
+    exp(-x') = exp(-dx) exp(-x); the rest adds."""
+    out = x + dx
+    r = Rotation.from_rotvec(-dx[K.IA:K.IA + 3]) * Rotation.from_rotvec(-x[K.IA:K.IA + 3])
+    out[K.IA:K.IA + 3] = -r.as_rotvec()
+    return out
+
+
+class _Points(MerweScaledSigmaPoints):
+    """filterpy's Merwe points and weights; sigma points built without a Python loop."""
+
+    def sigma_points(self, x, P):
+        lam = self.alpha**2 * (self.n + self.kappa) - self.n
+        U = np.linalg.cholesky((lam + self.n) * P).T  # rows as filterpy's scipy cholesky
+        return np.vstack([x, x + U, x - U])
+
+
+def ut(sigmas, Wm, Wc, noise_cov):
+    """filterpy's ``unscented_transform`` for plain residuals, without its ``diag(Wc)``
+    product of size (2n+1)^2."""
+    x = Wm @ sigmas
+    y = sigmas - x
+    return x, (Wc[:, None] * y).T @ y + noise_cov
+
+
+class _UKF(UnscentedKalmanFilter):
+    """filterpy's UKF with its per-sigma-point loops vectorized (same formulas)."""
+
+    def predict_batch(self, propagate, Q):
+        sigmas = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = propagate(sigmas)
+        self.x, self.P = ut(self.sigmas_f, self.Wm, self.Wc, Q)
+
+    def redraw(self):
+        self.sigmas_f = self.points_fn.sigma_points(self.x, self.P)
+
+    def cross_variance(self, x, z, sigmas_f, sigmas_h):
+        return (self.Wc[:, None] * (sigmas_f - x)).T @ (sigmas_h - z)
+
+    def update_with(self, z, R, sigmas_h, zp, S):
+        """filterpy's ``update`` given the measurement sigma points already computed."""
+        self.sigmas_h, self.S = sigmas_h, S
+        self.SI = np.linalg.inv(S)
+        self.K = self.cross_variance(self.x, zp, self.sigmas_f, sigmas_h) @ self.SI
+        self.y = z - zp
+        self.x = self.state_add(self.x, self.K @ self.y)
+        self.P = self.P - self.K @ S @ self.K.T
+
+
+@dataclass(frozen=True, kw_only=True)
+class UkfConfig(K.EkfConfig):
+    type: str = "ukf"
+    alpha: float = 1.0  #: Merwe spread; with kappa = 0 all weights are positive
+    beta: float = 2.0
+    kappa: float = 0.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive(self.alpha, "alpha")
+
+
+@register("ukf", UkfConfig)
+class UKF:
+    """Unscented error-state GPS/INS filter (see the module docstring)."""
+
+    def __init__(self, config, assumed, rng=None):
+        self.config, self.assumed = config, assumed
+
+    def run(self, streams):
+        cfg = self.config
+        imu = streams.imu
+        if imu is None or len(imu["t"]) < 2:
+            raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
+        x, P0, init = K.initial_filter_state(streams, self.assumed, cfg)
+        par = K._params(self.assumed, cfg)
+        pts = _Points(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
+        ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
+        ukf.state_add = state_add
+        ukf.x, ukf.P = np.zeros(K.NS), P0.copy()
+        k0 = int(np.searchsorted(imu["t"], init["t0"]))
+        t = imu["t"][k0:]
+        f_m, w_m = np.ascontiguousarray(imu["acc"][k0:]), np.ascontiguousarray(imu["gyr"][k0:])
+        n = len(t)
+        flat, g = streams.flat, streams.g_flat
+        gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
+                 chi2_gate(cfg.gate_prob, 1))
+        s_r = cfg.measurement_noise_scale
+        Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
+        Rb = np.array([[par[K.R_B] ** 2 * s_r]])
+        Rm = np.array([[par[K.R_M] ** 2 * s_r]])
+        mag_dec = 0.0 if streams.mag_field_n is None else float(
+            np.arctan2(streams.mag_field_n[1], streams.mag_field_n[0]))
+        aid = {s: getattr(streams, s) if s in cfg.sensors else None for s in ("gps", "baro",
+                                                                              "mag")}
+        ptr = {s: (0 if aid[s] is None else int(np.searchsorted(aid[s]["t"], t[0] - 1e-9)))
+               for s in aid}
+        X, Pb = np.full((n, K.NX), np.nan), np.full((n, 9, 9), np.nan)
+        D = np.full((n, K.NS), np.nan)
+        nis, rej = np.full((n, 3), np.nan), np.zeros((n, 3), bool)
+        inn = np.full((n, 8), np.nan)
+        Qd = np.zeros((K.NS, K.NS))
+        q_cache = {}
+        diverged, last = "", n
+        est = np.empty(K.NX)
+        try:
+            for k in range(n):
+                if k > 0:
+                    dt = t[k] - t[k - 1]
+                    key = round(dt, 9)
+                    if key not in q_cache:
+                        K.fill_qd(dt, par, cfg.process_noise_scale, Qd)
+                        q_cache[key] = Qd.copy()
+
+                    def prop(S, k=k, dt=dt):
+                        return propagate_sigmas(S, x, f_m[k - 1], f_m[k], w_m[k - 1], w_m[k],
+                                                dt, flat, g, par)
+
+                    ukf.predict_batch(prop, q_cache[key])
+                for j, s in enumerate(("gps", "baro", "mag")):
+                    a = aid[s]
+                    while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:
+                        i = ptr[s]
+                        ptr[s] += 1
+                        z, hx, R = self._measurement(s, a, i, x, streams, Rg, Rb, Rm, mag_dec)
+                        ukf.redraw()
+                        zs = hx(ukf.sigmas_f)
+                        zp, S = ut(zs, ukf.Wm, ukf.Wc, R)
+                        y = z - zp
+                        d2 = float(y @ np.linalg.solve(S, y))
+                        nis[k, j] = d2
+                        inn[k, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
+                        if d2 > gates[j]:
+                            rej[k, j] = True
+                            continue
+                        ukf.update_with(z, R, zs, zp, S)
+                        ukf.P = 0.5 * (ukf.P + ukf.P.T)
+                        K._correct(x, ukf.x, flat)  # fold the error into the nominal
+                        ukf.x = np.zeros(K.NS)
+                est[:] = x
+                K._correct(est, ukf.x, flat)
+                X[k], Pb[k], D[k] = est, ukf.P[:9, :9], np.diag(ukf.P)
+                if not np.all(np.isfinite(est)) or not np.all(np.diag(ukf.P) > 0):
+                    raise np.linalg.LinAlgError("non-finite state or covariance")
+        except np.linalg.LinAlgError as exc:
+            diverged = f"filter {cfg.filter_id} diverged at t = {t[k]:.3f} s: {exc}"
+            last = k
+        return K.ins_output(cfg, streams, t[:last], X[:last], Pb[:last], D[:last], nis[:last],
+                            rej[:last], inn[:last], diverged)
+
+    @staticmethod
+    def _measurement(s, a, i, x, streams, Rg, Rb, Rm, mag_dec):
+        """Relative measurement z - h(nominal) and the error hypothesis' predicted one."""
+        if s == "gps":
+            if streams.flat:
+                dp = a["pos"][i] - x[0:3]
+            else:
+                lat, h = x[0], x[2]
+                r_n, r_e = E.radii(lat)
+                llh = a["llh"][i]
+                dp = np.array([(llh[0] - lat) * (r_n + h),
+                               (llh[1] - x[1]) * (r_e + h) * np.cos(lat), -(llh[2] - h)])
+            z = np.concatenate([dp - x[K.XGE:K.XGE + 3], a["vel"][i] - x[3:6]])
+
+            def hx(sg):  # (m, 38) -> (m, 6)
+                return np.hstack([-sg[:, K.IP:K.IP + 3] - sg[:, K.IGE:K.IGE + 3],
+                                  -sg[:, K.IV:K.IV + 3]])
+            return z, hx, Rg
+        if s == "baro":
+            hh = x[2] if not streams.flat else streams.origin[2] - x[2] + (
+                x[0] ** 2 + x[1] ** 2) / (2 * E.A)
+            z = np.array([a["alt"][i] - hh - x[K.XBB]])
+
+            def hx(sg):
+                return (sg[:, K.IP + 2] - sg[:, K.IBB])[:, None]
+            return z, hx, Rb
+        q = Rotation.from_quat(x[6:10])
+        yaw, pitch, roll = q.as_euler("ZYX")
+        m = a["mag"][i]
+        cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+        mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]
+        my = cr * m[1] - sr * m[2]
+        psi_m = mag_dec - np.arctan2(my, mx)
+        z = np.array([(psi_m - yaw - x[K.XMB] + np.pi) % (2 * np.pi) - np.pi])
+
+        def hx(sg):
+            qt = Rotation.from_rotvec(-sg[:, K.IA:K.IA + 3]) * q
+            dy = qt.as_euler("ZYX")[:, 0] - yaw
+            return ((dy + np.pi) % (2 * np.pi) - np.pi - sg[:, K.IMB])[:, None]
+        return z, hx, Rm

@@ -156,6 +156,65 @@ def cmd_generate(args):
               f"{len(done['skipped'])} already present")
 
 
+def load_filter_file(path, type_=None):
+    """A filter TOML file: a ``[filter]`` table and an optional ``[sensors]`` table of what
+    the filter sees per sensor (rate_hz, phase_s, dropout, outages)."""
+    from uavfusion.frames.config import build, check_keys, load_toml
+    from uavfusion.sensors.config import SELECT_KEYS, Selection
+
+    data = load_toml(path) if path else {}
+    source = str(path) if path else "--filter"
+    check_keys(data, {"filter", "sensors"}, "the top level", source)
+    table = dict(data.get("filter", {}))
+    if type_:
+        if "type" in table and table["type"] != type_:
+            raise UavfusionError(f"--filter {type_} contradicts type = {table['type']!r} in "
+                                 f"[filter] of {source}")
+        table["type"] = type_
+    selection = {}
+    for name, sel in data.get("sensors", {}).items():
+        if name not in ("imu", "gps", "baro", "mag"):
+            raise UavfusionError(f"unknown sensor `{name}` in [sensors] of {source}")
+        check_keys(sel, SELECT_KEYS, f"[sensors.{name}]", source)
+        selection[name] = build(Selection, sel, where=f"[sensors.{name}]", source=source)
+    return table, selection, source
+
+
+def cmd_fuse(args):
+    from uavfusion.pipeline.fusion import format_summary, make_filter, run_fusion
+
+    store = _store(args)
+    traj_id = store.resolve(args.trajectory)
+    if not args.filter and not args.config:
+        raise UavfusionError("give --filter TYPE (ekf, ukf, pf, kf) or --config FILTER.toml")
+    table, selection, source = load_filter_file(args.config, args.filter)
+    make_filter(table, source)  # validate before loading any data
+    if args.seed not in store.seeds(traj_id):
+        raise UavfusionError(f"trajectory {traj_id} has no seed {args.seed} (have: "
+                             f"{', '.join(map(str, store.seeds(traj_id))) or 'none'}); run "
+                             f"`uavfusion generate {traj_id} --seeds {args.seed}`")
+    recorder = None
+    if args.rrd is not None or args.live is not None:
+        from uavfusion.pipeline.recording import make_recorder
+
+        recorder = make_recorder(store, path=args.rrd or None, live=args.live,
+                                 particles_every=args.particles_every)
+    res = run_fusion(store, traj_id, args.seed, table, source=source, selection=selection,
+                     recorder=recorder)
+    if args.json:
+        _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
+                     "estimates": str(res.path), "diverged": res.diverged,
+                     "rrd": getattr(res, "rrd", None), **res.metrics,
+                     "seconds": res.seconds, "steps": res.steps})
+    else:
+        print(format_summary(res))
+        if getattr(res, "rrd", None):
+            print(f"  recording      {res.rrd}")
+    if res.diverged:
+        print(f"uavfusion: error: {res.diverged}", file=sys.stderr)
+        sys.exit(3)
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         prog="uavfusion",
@@ -183,6 +242,20 @@ def build_parser():
     sp.add_argument("--seeds", default="0", help="seeds: N, A-B or a comma list (default 0)")
     sp.add_argument("--sensors", help="sensors file (TOML); default: the consumer presets")
     sp.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sp = add("fuse", cmd_fuse, "run one filter on one seed of a trajectory and store its "
+             "estimates; prints RMSE against the truth and mean NIS")
+    sp.add_argument("trajectory", help="trajectory id (or unique prefix)")
+    sp.add_argument("--seed", type=int, default=0, help="measurement seed (default 0)")
+    sp.add_argument("--filter", help="filter type: ekf, ukf, pf or kf")
+    sp.add_argument("--config", help="filter file (TOML): [filter] and optional [sensors]")
+    sp.add_argument("--rrd", nargs="?", const="", default=None, metavar="PATH",
+                    help="record every step to a Rerun .rrd (default path in the store)")
+    sp.add_argument("--live", nargs="?", const="127.0.0.1:9876", default=None,
+                    metavar="ADDR", help="stream to a running Rerun viewer (gRPC)")
+    sp.add_argument("--particles-every", type=int, default=1, metavar="K",
+                    help="record the PF cloud every K-th step (default every step)")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     ds = sub.add_parser("datasets", help="list, show, verify or remove what the store holds",

@@ -168,7 +168,11 @@ def nees(err, P, idx):
     ok = np.all(np.isfinite(e), 1) & np.all(np.isfinite(B.reshape(len(B), -1)), 1)
     out = np.full(len(e), np.nan)
     if ok.any():
-        out[ok] = np.einsum("ni,ni->n", e[ok], np.linalg.solve(B[ok], e[ok][..., None])[..., 0])
+        try:
+            sol = np.linalg.solve(B[ok], e[ok][..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a collapsed (singular) covariance somewhere
+            sol = np.einsum("nij,nj->ni", np.linalg.pinv(B[ok]), e[ok])
+        out[ok] = np.einsum("ni,ni->n", e[ok], sol)
     return out
 
 
@@ -251,7 +255,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
-        flt = cls(cfg, assumed)
+        flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", cfg.filter_id))
         t0 = time.perf_counter()
         out = flt.run(streams)
         seconds = time.perf_counter() - t0
