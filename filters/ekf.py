@@ -256,6 +256,12 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
                 Phi[IGE + i, IGE + i] = ea
             fill_qd(dt, par, scale_q, Qd)
             P[:, :] = Phi @ P @ Phi.T + Qd
+            for i in range(NX):
+                if not np.isfinite(x[i]):
+                    return 1, k
+            for i in range(NS):
+                if not np.isfinite(P[i, i]):
+                    return 2, k
         t = imu_t[k]
         for j in range(3):
             o_nis[k, j] = np.nan

@@ -210,6 +210,8 @@ class UKF:
                                                 dt, flat, g, par)
 
                     ukf.predict_batch(prop, q_cache[key])
+                    if not np.all(np.isfinite(x)) or not np.all(np.isfinite(ukf.P)):
+                        raise np.linalg.LinAlgError("non-finite state or covariance")
                 for j, s in enumerate(("gps", "baro", "mag")):
                     a = aid[s]
                     while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:

@@ -1,0 +1,116 @@
+"""Accuracy and consistency on racetrack_landing: consumer IMU 100 Hz, GPS 5 Hz, baro 10 Hz.
+
+Twenty fixed seeds for the EKF, the mistuned EKF and the KF; four for the UKF and the PF,
+whose runs take 10-15 s each (bench/fusion.py runs them over the whole set).
+"""
+
+import numpy as np
+import pytest
+from conftest import simulated
+from scipy.stats import chi2
+
+from uavfusion.datasets.store import Store
+from uavfusion.pipeline.fusion import run_fusion
+from uavfusion.pipeline.generate import generate_seeds
+from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.sensors.config import Selection, default_config
+
+SEEDS = list(range(20))
+FEW = SEEDS[:4]
+SKIP_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def race(tmp_path_factory):
+    store = Store(tmp_path_factory.mktemp("race") / "store")
+    traj_id, _ = simulate_to_store(simulated("racetrack_landing")[0], store)
+    generate_seeds(store, traj_id, SEEDS, default_config(), workers=2)
+    cache = {}
+
+    def run(kind, seeds=SEEDS, **extra):
+        key = (kind, tuple(seeds), repr(sorted(extra.items())))
+        if key not in cache:
+            sel = extra.pop("selection", None)
+            cache[key] = [run_fusion(store, traj_id, s, {"type": kind, **extra}, write=False,
+                                     selection=sel) for s in seeds]
+        return cache[key]
+    return run
+
+
+def _anees(results):
+    k = results[0].columns["t"] >= SKIP_S
+    return float(np.mean([r.columns["nees"][k] for r in results]))
+
+
+def _bounds(n, dof):
+    return chi2.ppf([0.025, 0.975], n * dof) / n
+
+
+def test_ekf_beats_raw_gps_horizontally(race):
+    res = race("ekf")
+    ekf = np.array([r.metrics["rmse_pos_h"] for r in res])
+    gps = np.array([r.metrics["rmse_gps_h"] for r in res])
+    assert np.all(ekf < gps), (ekf, gps)
+    assert ekf.mean() < 0.7 * gps.mean()
+
+
+def test_ekf_gyro_bias_converges_within_3_sigma_after_120s(race):
+    for r in race("ekf"):
+        c = r.columns
+        k = c["t"] > 120.0
+        for a in "xyz":
+            z = np.abs(c[f"gyr_bias_{a}"][k] - c[f"true_gyr_bias_{a}"][k]) / c[
+                f"gyr_bias_{a}_std"][k]
+            assert np.mean(z < 3.0) > 0.95, (r.seed, a, np.mean(z < 3.0))
+        # and the estimate is really informative: sigma far below the turn-on sigma
+        assert np.median(c["gyr_bias_z_std"][k]) < 0.1 * np.radians(0.1)
+
+
+def test_ekf_is_consistent_nees_inside_95_percent_bounds(race):
+    res = race("ekf")
+    lo, hi = _bounds(len(res), 9)
+    assert lo < _anees(res) < hi, (_anees(res), lo, hi)
+
+
+def test_mistuned_ekf_is_flagged_inconsistent(race):
+    res = race("ekf", process_noise_scale=0.01)
+    lo, hi = _bounds(len(res), 9)
+    assert _anees(res) > hi, (_anees(res), hi)
+
+
+def test_ukf_within_10_percent_of_ekf(race):
+    ukf = np.mean([r.metrics["rmse_pos_3d"] for r in race("ukf", FEW)])
+    ekf = np.mean([r.metrics["rmse_pos_3d"] for r in race("ekf")[:len(FEW)]])
+    assert abs(ukf - ekf) <= 0.10 * ekf, (ukf, ekf)
+
+
+def test_pf_within_2x_of_ekf(race):
+    pf = np.mean([r.metrics["rmse_pos_h"] for r in race("pf", FEW)])
+    ekf = np.mean([r.metrics["rmse_pos_h"] for r in race("ekf")[:len(FEW)]])
+    assert pf <= 2.0 * ekf, (pf, ekf)
+
+
+def test_kf_baseline_no_worse_than_raw_gps(race):
+    for r in race("kf"):
+        assert r.metrics["rmse_pos_h"] <= r.metrics["rmse_gps_h"]
+
+
+def test_gps_outage_error_and_covariance_grow_together(race):
+    sel = {"gps": Selection(rate_hz=5.0, outages=((300.0, 330.0),))}
+    res = race("ekf", selection=sel)
+    base = race("ekf")
+    truth = simulated("racetrack_landing")[1]
+    inside, drift = [], []
+    for r, b in zip(res, base, strict=True):
+        c = r.columns
+        i0, i1 = np.searchsorted(c["t"], [300.0, 329.99])
+        sd0 = np.hypot(c["pos_n_std"][i0], c["pos_e_std"][i0])
+        sd1 = np.hypot(c["pos_n_std"][i1], c["pos_e_std"][i1])
+        assert sd1 > 1.5 * sd0  # the covariance grows through the outage
+        assert np.all(np.isnan(c["gps_nis"][i0 + 1:i1]))  # and no fix came in
+        j = np.searchsorted(truth["t"], c["t"][i1])
+        e = r.output.pos_n[i1, :2] - np.array([truth["pos_n"][j], truth["pos_e"][j]])
+        inside += list(np.abs(e) < 3 * np.array([c["pos_n_std"][i1], c["pos_e_std"][i1]]))
+        drift.append(np.hypot(*(r.output.pos_n[i1, :2] - b.output.pos_n[i1, :2])))
+    assert np.mean(drift) > 0.5  # the unaided run drifted away from the aided one
+    assert np.mean(inside) >= 0.95, np.mean(inside)

@@ -1,0 +1,94 @@
+"""``uavfusion fuse`` end to end, the estimates table on disk, divergence, bad configs."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import simulated
+
+from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
+from uavfusion.pipeline.cli import main
+from uavfusion.pipeline.fusion import run_fusion
+from uavfusion.pipeline.generate import generate_seeds
+from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.sensors.config import default_config
+
+
+@pytest.fixture
+def turn(store):
+    traj_id, _ = simulate_to_store(simulated("turn")[0], store)
+    generate_seeds(store, traj_id, [0, 1], default_config())
+    return store, traj_id
+
+
+def test_cli_fuse_writes_estimates_and_prints_a_summary(turn, capsys):
+    store, traj_id = turn
+    main(["--store", str(store.root), "fuse", traj_id, "--seed", "1", "--filter", "ekf"])
+    out = capsys.readouterr().out
+    assert "position RMSE" in out and "raw GPS RMSE" in out and "mean NIS" in out
+    assert "mean NEES" in out and "attitude RMSE" in out
+    main(["--store", str(store.root), "fuse", traj_id, "--seed", "1", "--filter", "ekf",
+          "--json"])
+    info = json.loads(capsys.readouterr().out)
+    path = info["estimates"]
+    cols = read_columns(path)
+    meta = read_metadata(path)
+    assert meta["kind"] == "estimates" and meta["seed"] == 1 and meta["filter_type"] == "ekf"
+    assert meta["filter"] == info["filter"] and 'type = "ekf"' in meta["config"]
+    assert meta["diverged"] == ""
+    # one row per IMU step at 100 Hz over the 68 s flight
+    assert len(cols["t"]) == pytest.approx(100 * simulated("turn")[1]["t"][-1], abs=2)
+    # the stored RMSE is what a numpy computation on the file gives
+    truth = simulated("turn")[1]
+    j = np.searchsorted(truth["t"], cols["t"] - 1e-9)
+    e = np.hypot(cols["pos_n"] - truth["pos_n"][j], cols["pos_e"] - truth["pos_e"][j])
+    assert np.sqrt(np.mean(e**2)) == pytest.approx(info["rmse_pos_h"], rel=1e-6)
+    assert info["rmse_pos_h"] < info["rmse_gps_h"]
+    assert "estimates/trajectory=" in path and "/seed=1/filter=" in path
+
+
+def test_filter_config_file_and_selection(turn, tmp_path, capsys):
+    store, traj_id = turn
+    cfg = tmp_path / "kf.toml"
+    cfg.write_text('[filter]\ntype = "kf"\nname = "kf_slow"\naccel_psd = 5.0\n'
+                   '[sensors.gps]\nrate_hz = 1\n')
+    main(["--store", str(store.root), "fuse", traj_id, "--config", str(cfg), "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["filter"].startswith("kf_slow-")
+    cols = read_columns(info["estimates"])
+    assert np.sum(np.isfinite(cols["gps_nis"])) == pytest.approx(68, abs=2)  # 1 Hz
+
+
+@pytest.mark.parametrize("args, expect", [
+    (["--filter", "ekx"], "unknown filter type `ekx`"),
+    ([], "give --filter"),
+    (["--filter", "ekf", "--seed", "7"], "has no seed 7"),
+])
+def test_bad_fuse_arguments_one_line(turn, capsys, args, expect):
+    store, traj_id = turn
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "fuse", traj_id, *args])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert expect in err and "\n" not in err
+
+
+def test_divergence_is_reported_and_the_estimates_kept(turn, capsys):
+    store, traj_id = turn
+    path = store.measurement_path(traj_id, 0, "imu")
+    cols = read_columns(path)
+    k = np.searchsorted(cols["t"], 30.0)
+    cols["gyr_x"][k:k + 4] = np.nan  # a broken sensor
+    write_table(path, table_from_columns(cols, read_metadata(path)))
+    res = run_fusion(store, traj_id, 0, {"type": "ekf"})
+    assert "diverged at t = 30.0" in res.diverged and "non-finite" in res.diverged
+    assert res.columns["t"][-1] < 30.0 and len(res.columns["t"]) > 2900
+    meta = read_metadata(res.path)
+    assert meta["diverged"] == res.diverged
+    assert pq.read_metadata(res.path).num_rows == len(res.columns["t"])
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "fuse", traj_id, "--seed", "0", "--filter", "ekf"])
+    assert exc.value.code == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ekf-" in err[0] and "t = 30.0" in err[0]
