@@ -23,7 +23,8 @@ seed and filter id by the fusion pipeline).
 
 This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
 built yet).  The particle cloud and weights of every step are kept when ``keep_particles``
-is set (for recordings; ~24 kB a step for 2,000 particles).
+is set on the filter (the pipeline does when the run is recorded; ~24 kB a step for 2,000
+particles).
 """
 
 import dataclasses
@@ -47,7 +48,6 @@ class PfConfig(KfConfig):
     resample_threshold: float = 0.5  #: resample when N_eff < threshold * particles
     roughening: float = 0.5  #: kernel width h (fraction of the cloud's spread); 0: off
     proposal: str = "optimal"
-    keep_particles: bool = False
 
     def __post_init__(self):
         super().__post_init__()
@@ -68,6 +68,7 @@ class PF:
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.keep_particles = False  #: set by the pipeline when the run is recorded
 
     def run(self, streams):
         cfg, rng = self.config, self.rng
@@ -181,10 +182,10 @@ class PF:
             mean = w @ X
             D = X - mean
             Xm[k], Pm[k] = mean, (D * w[:, None]).T @ D
-            if cfg.keep_particles:
+            if self.keep_particles:
                 clouds.append((X[:, :3].astype(np.float32), w.astype(np.float32)))
         out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej)
         out.extras["ess"] = ess
-        if cfg.keep_particles:
+        if self.keep_particles:
             out.extras["particles"] = clouds
         return out

@@ -95,3 +95,32 @@ def rotate(C, v):
 def rotate_T(C, v):
     """``C.T @ v`` for stacks ``(n, 3, 3)`` and ``(n, 3)``."""
     return np.einsum("nji,nj->ni", C, v)
+
+
+def dcm_to_quat_fast(C):
+    """Unit quaternions ``[x, y, z, w]`` ``(n, 4)`` of rotation matrices ``(n, 3, 3)``,
+    Shepperd's method (the largest of w, x, y, z is computed from the diagonal)."""
+    C = np.asarray(C, float)
+    tr = C[:, 0, 0] + C[:, 1, 1] + C[:, 2, 2]
+    d = np.stack([C[:, 0, 0], C[:, 1, 1], C[:, 2, 2], tr], axis=1)
+    k = np.argmax(d, axis=1)
+    q = np.empty((len(C), 4))
+    for i in range(4):
+        m = k == i
+        if not m.any():
+            continue
+        c = C[m]
+        if i == 3:
+            s = np.sqrt(1.0 + tr[m]) * 2.0
+            q[m] = np.stack([(c[:, 2, 1] - c[:, 1, 2]) / s, (c[:, 0, 2] - c[:, 2, 0]) / s,
+                             (c[:, 1, 0] - c[:, 0, 1]) / s, 0.25 * s], 1)
+        else:
+            j, l_ = (i + 1) % 3, (i + 2) % 3
+            s = np.sqrt(1.0 + c[:, i, i] - c[:, j, j] - c[:, l_, l_]) * 2.0
+            v = np.empty((len(c), 4))
+            v[:, i] = 0.25 * s
+            v[:, j] = (c[:, j, i] + c[:, i, j]) / s
+            v[:, l_] = (c[:, l_, i] + c[:, i, l_]) / s
+            v[:, 3] = (c[:, l_, j] - c[:, j, l_]) / s
+            q[m] = v
+    return q / np.linalg.norm(q, axis=1, keepdims=True)

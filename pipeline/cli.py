@@ -215,6 +215,34 @@ def cmd_fuse(args):
         sys.exit(3)
 
 
+def cmd_view(args):
+    import time
+
+    from uavfusion.pipeline import view
+
+    path = view.find_recording(_store(args), args.target, args.seed, args.filter)
+    if args.web:
+        web = view.WebViewer(path, web_port=args.port)
+        if not web.wait_ready():
+            web.stop()
+            raise UavfusionError("the Rerun web viewer did not start within 30 s")
+        print(f"Rerun web viewer with {path}: {web.url}  (Ctrl-C stops it)", flush=True)
+        try:
+            while web.proc.poll() is None:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            web.stop()
+        return
+    if not view.has_display():
+        raise UavfusionError("no display (DISPLAY is not set): use `uavfusion view "
+                             f"{args.target} --web` to serve the web viewer on 127.0.0.1")
+    import subprocess
+
+    subprocess.run(view.viewer_command(path), check=False)
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         prog="uavfusion",
@@ -257,6 +285,14 @@ def build_parser():
     sp.add_argument("--particles-every", type=int, default=1, metavar="K",
                     help="record the PF cloud every K-th step (default every step)")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sp = add("view", cmd_view, "open a recording in the Rerun viewer (or --web: serve the "
+             "web viewer on 127.0.0.1 and print its URL)")
+    sp.add_argument("target", help="a .rrd file or a trajectory id")
+    sp.add_argument("--seed", type=int, default=None, help="seed of the recording (default 0)")
+    sp.add_argument("--filter", help="filter id (prefix) of the recording")
+    sp.add_argument("--web", action="store_true", help="serve the web viewer on loopback")
+    sp.add_argument("--port", type=int, default=0, help="web viewer port (default: free)")
 
     ds = sub.add_parser("datasets", help="list, show, verify or remove what the store holds",
                         description="list, show, verify or remove what the store holds")

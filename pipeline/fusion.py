@@ -256,6 +256,8 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
 
     with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
         flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", cfg.filter_id))
+        if recorder is not None and hasattr(flt, "keep_particles"):
+            flt.keep_particles = True
         t0 = time.perf_counter()
         out = flt.run(streams)
         seconds = time.perf_counter() - t0

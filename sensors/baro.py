@@ -21,6 +21,11 @@ def isa_pressure(h):
     return P0 * (1.0 - L0 * np.asarray(h) / T0) ** (G0 / (R_AIR * L0))
 
 
+def isa_altitude(p):
+    """Inverse of :func:`isa_pressure`: altitude (m) of an ISA pressure (Pa)."""
+    return T0 / L0 * (1.0 - (np.asarray(p) / P0) ** (R_AIR * L0 / G0))
+
+
 @dataclass(frozen=True, kw_only=True)
 class BaroParams:
     noise_sigma_m: float = 0.2  #: m, white (MS5611 class)

@@ -34,6 +34,9 @@ def test_closed_forms_match_scipy():
     pq = A.quat_multiply(p.as_quat(), q)
     np.testing.assert_allclose(Rotation.from_quat(pq).as_matrix(), (p * ref).as_matrix(),
                                atol=1e-12)
+    R = Rotation.random(2000, random_state=8)
+    qf = A.dcm_to_quat_fast(R.as_matrix())
+    assert np.all(np.abs(np.abs(np.sum(qf * R.as_quat(), 1)) - 1) < 1e-12)
     v = np.random.default_rng(6).normal(size=(500, 3))
     np.testing.assert_allclose(A.rotate_T(ref.as_matrix(), v), ref.inv().apply(v), atol=1e-12)
 
