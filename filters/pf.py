@@ -97,14 +97,18 @@ class PF:
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
         ess = np.empty(n)
         clouds = []
-        k, t_prev, j, cache = -1, t0, 0, {}
+        k, t_prev, j, cache, trans = -1, t0, 0, {}, {}
         logw = np.log(w)
         for t in times:
             k += 1
             dt = t - t_prev
             t_prev = t
-            F, Q = transition(dt, cfg, am) if dt > 0 else (np.eye(10), np.zeros((10, 10)))
-            Q = Q + np.eye(10) * 1e-10  # the dead GPS-error states have no process noise
+            key_t = round(dt, 9)
+            if key_t not in trans:
+                F_, Q_ = transition(dt, cfg, am) if dt > 0 else (np.eye(10), np.zeros((10, 10)))
+                Q_ = Q_ + np.eye(10) * 1e-10  # the dead GPS-error states have no process noise
+                trans[key_t] = (F_, Q_, np.linalg.cholesky(Q_))
+            F, Q, LQ = trans[key_t]
             Xp = X @ F.T  # noise-free prediction of every particle
             # gate each measurement of this time against the predicted particle cloud
             Hs, zs, Rs = [], [], []
@@ -151,11 +155,11 @@ class PF:
                     logw = logw - 0.5 * np.einsum("ni,ij,nj->n", r, Si, r)
                     X = Xp @ A.T + (B @ z)[None, :] + rng.standard_normal((N, 10)) @ L.T
                 else:
-                    X = Xp + rng.standard_normal((N, 10)) @ np.linalg.cholesky(Q).T
+                    X = Xp + rng.standard_normal((N, 10)) @ LQ.T
                     r = z[None, :] - X @ H.T
                     logw = logw - 0.5 * np.einsum("ni,ij,nj->n", r, np.linalg.inv(R), r)
             else:
-                X = Xp + rng.standard_normal((N, 10)) @ np.linalg.cholesky(Q).T
+                X = Xp + rng.standard_normal((N, 10)) @ LQ.T
             logw -= logw.max()
             w = np.exp(logw)
             w /= w.sum()

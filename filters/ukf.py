@@ -11,10 +11,11 @@ each update (``state_add`` composes rotations): quaternions are never averaged a
 
 Speed: filterpy calls ``fx`` once per sigma point (77 here, ~1.3 ms a step for 15 states)
 and loops in Python to build sigma points (124 us a call here) and cross variances
-(650 us an update).  The process step runs as one numba call over all sigma points,
-filterpy's ``predict`` is replaced by the same steps without its re-draw of sigma points
-(done only before an update), and the sigma points, measurement sigma points and cross
-variance are built vectorized with filterpy's own weights and formulas.
+(650 us an update).  The prediction (Cholesky, Merwe sigma points, propagation, unscented
+transform with filterpy's weights) runs as one numba call, without filterpy's re-draw of
+sigma points after it (done only before an update); the update uses filterpy's UKF object
+with its sigma points, measurement sigma points and cross variance built vectorized with
+filterpy's own formulas.
 """
 
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
+from uavfusion.filters.ins import rotvec_mul_quat
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import positive
@@ -91,12 +93,50 @@ def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
     return out
 
 
+@njit(cache=True)
+def merwe_sigmas(xe, P, scale):
+    """Merwe sigma points in filterpy's layout: x, x + rows of chol(scale P)^T, x - ..."""
+    n = xe.shape[0]
+    L = np.linalg.cholesky(scale * P)
+    S = np.empty((2 * n + 1, n))
+    for i in range(n):
+        S[0, i] = xe[i]
+    for k in range(n):
+        for i in range(n):
+            S[1 + k, i] = xe[i] + L[i, k]
+            S[1 + n + k, i] = xe[i] - L[i, k]
+    return S
+
+
+@njit(cache=True)
+def predict_numba(xe, P, x, Wm, Wc, scale, Q, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
+    """The UKF prediction in one call: Merwe sigma points of (xe, P), their propagation, and
+    the unscented transform with filterpy's weights.  Propagates the nominal x in place;
+    returns (xe', P')."""
+    S = merwe_sigmas(xe, P, scale)
+    F = propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par)
+    m = Wm @ F
+    Y = F - m
+    Pn = (Y.T * Wc) @ Y + Q
+    return m, 0.5 * (Pn + Pn.T)
+
+
+@njit(cache=True)
 def state_add(x, dx):
     """x ⊕ dx for error states: the attitude errors compose as rotations,
     exp(-x') = exp(-dx) exp(-x); the rest adds."""
     out = x + dx
-    r = Rotation.from_rotvec(-dx[K.IA:K.IA + 3]) * Rotation.from_rotvec(-x[K.IA:K.IA + 3])
-    out[K.IA:K.IA + 3] = -r.as_rotvec()
+    q = np.array([0.0, 0.0, 0.0, 1.0])
+    a = np.empty(4)
+    b = np.empty(4)
+    rotvec_mul_quat(-x[K.IA], -x[K.IA + 1], -x[K.IA + 2], q, a)  # exp(-x)
+    rotvec_mul_quat(-dx[K.IA], -dx[K.IA + 1], -dx[K.IA + 2], a, b)  # exp(-dx) exp(-x)
+    if b[3] < 0:
+        b = -b
+    s = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+    f = 2.0 * np.arctan2(s, b[3]) / s if s > 1e-12 else 2.0
+    for i in range(3):
+        out[K.IA + i] = -b[i] * f
     return out
 
 
@@ -126,7 +166,8 @@ class _UKF(UnscentedKalmanFilter):
         self.x, self.P = ut(self.sigmas_f, self.Wm, self.Wc, Q)
 
     def redraw(self):
-        self.sigmas_f = self.points_fn.sigma_points(self.x, self.P)
+        self.sigmas_f = merwe_sigmas(self.x, self.P, self.points_fn.alpha**2 * (
+            self.points_fn.n + self.points_fn.kappa))
 
     def cross_variance(self, x, z, sigmas_f, sigmas_h):
         return (self.Wc[:, None] * (sigmas_f - x)).T @ (sigmas_h - z)
@@ -168,6 +209,7 @@ class UKF:
         x, P0, init = K.initial_filter_state(streams, self.assumed, cfg)
         par = K._params(self.assumed, cfg)
         pts = _Points(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
+        scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
         ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
         ukf.state_add = state_add
         ukf.x, ukf.P = np.zeros(K.NS), P0.copy()
@@ -205,11 +247,9 @@ class UKF:
                         K.fill_qd(dt, par, cfg.process_noise_scale, Qd)
                         q_cache[key] = Qd.copy()
 
-                    def prop(S, k=k, dt=dt):
-                        return propagate_sigmas(S, x, f_m[k - 1], f_m[k], w_m[k - 1], w_m[k],
-                                                dt, flat, g, par)
-
-                    ukf.predict_batch(prop, q_cache[key])
+                    ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, scale,
+                                                 q_cache[key], f_m[k - 1], f_m[k], w_m[k - 1],
+                                                 w_m[k], dt, flat, g, par)
                     if not np.all(np.isfinite(x)) or not np.all(np.isfinite(ukf.P)):
                         raise np.linalg.LinAlgError("non-finite state or covariance")
                 for j, s in enumerate(("gps", "baro", "mag")):

@@ -243,6 +243,71 @@ def cmd_view(args):
     subprocess.run(view.viewer_command(path), check=False)
 
 
+def _run_and_report(exp, args):
+    from uavfusion.pipeline.evaluate import evaluate, format_table
+    from uavfusion.pipeline.montecarlo import run_experiment
+
+    store = _store(args)
+    report = run_experiment(exp, store, workers=args.workers, executor_kind=args.executor,
+                            scheduler=args.scheduler, progress=not args.json)
+    summary, _ = evaluate(exp, store, report.traj_id)
+    summary["jobs"] = {"done": len(report.done), "skipped": len(report.skipped),
+                       "failed": [{"job": k, "error": m} for k, m in report.failed]}
+    summary["seconds"] = report.seconds
+    rrds = sorted(str(p) for p in (store.root / "recordings" / f"trajectory={report.traj_id}")
+                  .rglob("filter=*.rrd")) if (store.root / "recordings").is_dir() else []
+    summary["recordings"] = rrds
+    if args.json:
+        _print_json(summary)
+    else:
+        print(format_table(summary))
+        print(f"jobs: {len(report.done)} run, {len(report.skipped)} already done, "
+              f"{len(report.failed)} failed ({report.seconds:.0f} s)")
+        print(f"report:     {summary['report']}")
+        print(f"metrics:    {summary['metrics_parquet']}")
+        for r in rrds[:4]:
+            print(f"recording:  {r}   (uavfusion view {r})")
+    if report.failed:
+        for k, m in report.failed:
+            print(f"uavfusion: error: job {report.traj_id}/{k} failed: {m}", file=sys.stderr)
+        sys.exit(1)
+
+
+def cmd_run(args):
+    from uavfusion.pipeline.experiment import load_experiment
+
+    _run_and_report(load_experiment(args.experiment), args)
+
+
+def cmd_demo(args):
+    from importlib.resources import as_file, files
+
+    from uavfusion.pipeline.experiment import load_experiment
+
+    with as_file(files("uavfusion.examples") / "demo.toml") as p:
+        exp = load_experiment(p)
+    if not args.json:
+        print(f"uavfusion demo: {exp.name}, {len(exp.seeds)} seeds, filters "
+              f"{', '.join(t.get('name', t['type']) for t in exp.filters)}, store "
+              f"{_store(args).root}", flush=True)
+    _run_and_report(exp, args)
+
+
+def cmd_evaluate(args):
+    from uavfusion.pipeline.evaluate import evaluate, format_table
+    from uavfusion.pipeline.experiment import find_experiment
+
+    store = _store(args)
+    exp = find_experiment(store, args.experiment)
+    traj_id = store.resolve(exp.traj_id)
+    summary, _ = evaluate(exp, store, traj_id)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(format_table(summary))
+        print(f"report:     {summary['report']}")
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         prog="uavfusion",
@@ -284,6 +349,26 @@ def build_parser():
                     metavar="ADDR", help="stream to a running Rerun viewer (gRPC)")
     sp.add_argument("--particles-every", type=int, default=1, metavar="K",
                     help="record the PF cloud every K-th step (default every step)")
+    sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    def executor_args(sp):
+        sp.add_argument("--workers", type=int, default=None,
+                        help="worker processes (default: the cores)")
+        sp.add_argument("--executor", choices=("local", "dask"), default="local",
+                        help="local process pool (default) or Dask distributed")
+        sp.add_argument("--scheduler", help="address of a running Dask scheduler")
+        sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sp = add("run", cmd_run, "run a whole experiment file: simulate, generate every seed, "
+             "fuse every filter on every seed (resumable), evaluate")
+    sp.add_argument("experiment", help="experiment file (TOML)")
+    executor_args(sp)
+    sp = add("demo", cmd_demo, "the shipped demo: racetrack_landing, 20 seeds, EKF vs UKF vs "
+             "PF vs KF, one recording, in the store")
+    executor_args(sp)
+    sp = add("evaluate", cmd_evaluate, "evaluate an experiment over the store: RMSE, NEES/NIS, "
+             "t-tests, integrity, figures, report")
+    sp.add_argument("experiment", help="experiment file or the name of a stored experiment")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     sp = add("view", cmd_view, "open a recording in the Rerun viewer (or --web: serve the "

@@ -192,6 +192,7 @@ def estimates_table(out, traj, imu_table=None):
     lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
     cols["lat"], cols["lon"], cols["alt"] = np.degrees(lat), np.degrees(lon), h
     sd = np.sqrt(np.abs(np.diagonal(out.P, axis1=1, axis2=2)))
+    cols["pos_ne_cov"] = out.P[:, 0, 1]  # for horizontal protection levels
     for i, a in enumerate(("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")):
         cols[f"{a}_std"] = sd[:, i]
     # Euler sigmas through the Jacobian d(roll, pitch, yaw) / d(theta_n)
@@ -246,33 +247,61 @@ class FusionResult:
     metrics: dict = field(default_factory=dict)
 
 
+def generation_key(store, traj_id, seed):
+    """The sensor-config hashes of a seed's generation (a job's estimates are stale once
+    the measurements are regenerated from another config)."""
+    out = {}
+    for s in store.sensors(traj_id, seed):
+        out[s] = read_metadata(store.measurement_path(traj_id, seed, s)).get("config_hash")
+    return out
+
+
+def selection_toml(selection):
+    """Canonical TOML of what the filter sees (the default selection merged in)."""
+    from uavfusion.frames.config import dump_toml, to_dict
+
+    sel = {**DEFAULT_SELECTION, **(selection or {})}
+    return dump_toml({k: to_dict(v) for k, v in sorted(sel.items())})
+
+
+def run_id(cfg, selection):
+    """The filter id of a run: the filter's name and a hash of its config and of what it
+    sees, so the same filter fed other rates or outages is stored apart."""
+    from uavfusion.frames.config import content_hash
+
+    return f"{cfg.name or cfg.type}-{content_hash(cfg.to_toml() + selection_toml(selection))}"
+
+
 def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None, write=True,
                recorder=None):
     """Run one filter on one seed and (by default) store its estimates table."""
     cfg, cls = make_filter(table, source)
+    filter_id = run_id(cfg, selection)
     traj = load_trajectory(store, traj_id)
     streams, assumed, tables = load_streams(store, traj, seed, cfg.sensors, selection)
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
-        flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", cfg.filter_id))
+        flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", filter_id))
         if recorder is not None and hasattr(flt, "keep_particles"):
             flt.keep_particles = True
         t0 = time.perf_counter()
         out = flt.run(streams)
         seconds = time.perf_counter() - t0
     cols, dof, err, tr = estimates_table(out, traj, tables["imu"])
-    res = FusionResult(traj_id, seed, cfg.filter_id, cols, dof, seconds, len(out.t),
+    res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out)
     res.metrics = run_metrics(cols, err, tr, tables["gps"], traj.truth, dof)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
-                "filter": cfg.filter_id, "filter_type": cfg.type, "config": cfg.to_toml(),
+                "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
+                "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
                 "diverged": out.diverged or "", "nees_dof": dof,
                 "reference": traj.is_reference,
+                "generation": generation_key(store, traj_id, seed),
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
                                                         **(selection or {})}.items()}}
-        path = store.estimates_path(traj_id, seed, cfg.filter_id)
+        path = store.estimates_path(traj_id, seed, filter_id)
         write_table(path, table_from_columns(cols, meta, float32=_float32(cols)))
         res.path = path
     if recorder is not None:

@@ -1,0 +1,212 @@
+"""Figures of an experiment (matplotlib, PNG) and its ``index.html`` report.
+
+The paper's kinds: the 3D trajectory (Fig. 2), the baro generation steps (Fig. 4), position
+error against raw GPS error with the gyro rate as context (Fig. 6), bias estimates against
+the truth with 3-sigma bands (Fig. 7, and Fig. 8 for a second filter of the same kind), the
+ensemble RMSE against time, the NEES against its bounds, and a Stanford diagram.
+"""
+
+import html
+
+import numpy as np
+import polars as pl
+
+from uavfusion.datasets.store import read_columns
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _plt().close(fig)
+    return path.name
+
+
+def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
+    plt = _plt()
+    from scipy import stats
+
+    d = exp_dir / "figures"
+    d.mkdir(parents=True, exist_ok=True)
+    out = {}
+    truth_path = store.truth_path(traj_id)
+    truth = read_columns(truth_path if truth_path.is_file() else store.reference_path(traj_id))
+    seed = exp.seeds[0]
+
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(truth["pos_e"], truth["pos_n"], -truth["pos_d"], lw=1.2, label="truth")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_zlabel("up (m)")
+    ax.set_title(f"{traj_id}")
+    out["trajectory_3d"] = "figures/" + _save(fig, d / "trajectory_3d.png")
+
+    bp = store.measurement_path(traj_id, seed, "baro")
+    if bp.is_file():
+        from uavfusion.sensors.baro import isa_altitude
+
+        b = read_columns(bp)
+        biased = isa_altitude(b["pressure"])
+        k = slice(0, min(len(b["t"]), int(np.searchsorted(b["t"], 120.0)) + 1))
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(truth["t"][k], truth["alt"][k], "k-", lw=2, label="ideal altitude")
+        ax.plot(b["t"][k], biased[k] - b["bias"][k], ".", ms=2, label="with noise")
+        ax.plot(b["t"][k], biased[k], ".", ms=2, label="with noise and bias")
+        ax.plot(b["t"][k], b["alt"][k], "s", ms=2, label="quantized (measurement)")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("altitude (m)")
+        ax.set_title(f"baro generation, seed {seed} (paper Fig. 4)")
+        ax.legend(fontsize=8)
+        out["baro_generation"] = "figures/" + _save(fig, d / "baro_generation.png")
+
+    first = lf.filter(pl.col("seed") == seed).select(
+        "filter_name", "t", "e_h", "gyr_bias_z", "gyr_bias_z_std", "true_gyr_bias_z",
+        "gyr_bias_x", "gyr_bias_x_std", "true_gyr_bias_x").collect() if "gyr_bias_z" in \
+        lf.collect_schema().names() else lf.filter(pl.col("seed") == seed).select(
+        "filter_name", "t", "e_h").collect()
+    gp = store.measurement_path(traj_id, seed, "gps")
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True,
+                                  gridspec_kw={"height_ratios": [3, 1]})
+    if gp.is_file():
+        g = read_columns(gp, ["t", "pos_n", "pos_e"])
+        step = max(1, int(round(0.2 / np.median(np.diff(g["t"])))))
+        j = np.searchsorted(truth["t"], g["t"][::step])
+        j = np.clip(j, 0, len(truth["t"]) - 1)
+        ax.plot(g["t"][::step], np.hypot(g["pos_n"][::step] - truth["pos_n"][j],
+                                         g["pos_e"][::step] - truth["pos_e"][j]), ".", ms=2,
+                color="0.6", label="raw GPS (5 Hz)")
+    for name, _ in filter_ids:
+        r = first.filter(pl.col("filter_name") == name).sort("t")
+        ax.plot(r["t"], r["e_h"], lw=1, label=name)
+    ax.set_ylabel("horizontal error (m)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"position error vs raw GPS error, seed {seed} (paper Fig. 6)")
+    ax2.plot(truth["t"], np.degrees(truth["gyr_z"]) if "gyr_z" in truth else truth["t"] * 0,
+             "k-", lw=0.8)
+    ax2.set_ylabel("gyro z (deg/s)")
+    ax2.set_xlabel("t (s)")
+    out["error_vs_gps"] = "figures/" + _save(fig, d / "error_vs_gps.png")
+
+    if "gyr_bias_z" in first.columns:
+        fig_no = 7
+        for name, _ in filter_ids:
+            r = first.filter(pl.col("filter_name") == name).sort("t")
+            if r.height == 0 or r["gyr_bias_z"].is_null().all() or r["gyr_bias_z"].is_nan().all():
+                continue
+            fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+            for ax, a in zip(axes, "xz", strict=True):
+                est = np.degrees(r[f"gyr_bias_{a}"].to_numpy()) * 3600
+                sd = np.degrees(r[f"gyr_bias_{a}_std"].to_numpy()) * 3600
+                ax.fill_between(r["t"].to_numpy(), est - 3 * sd, est + 3 * sd, alpha=0.3,
+                                label="estimate +- 3 sigma")
+                ax.plot(r["t"], est, lw=1, label="estimate")
+                ax.plot(r["t"], np.degrees(r[f"true_gyr_bias_{a}"].to_numpy()) * 3600, "k--",
+                        lw=1, label="true bias")
+                ax.set_ylabel(f"gyro bias {a} (deg/h)")
+                lo, hi = np.percentile(est, [2, 98])
+                pad = max(hi - lo, 1.0)
+                ax.set_ylim(lo - pad, hi + pad)
+            axes[0].legend(fontsize=8)
+            axes[0].set_title(f"{name}: gyro bias estimate, seed {seed} (paper Fig. {fig_no})")
+            axes[1].set_xlabel("t (s)")
+            out[f"gyro_bias_{name}"] = "figures/" + _save(fig, d / f"gyro_bias_{name}.png")
+            fig_no = 8
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for name, _ in filter_ids:
+        r = ens.filter(pl.col("filter_name") == name).sort("t")
+        ax.plot(r["t"], r["rmse_h"], lw=1, label=name)
+        ax.fill_between(r["t"].to_numpy(), r["e_h_p05"].to_numpy(), r["e_h_p95"].to_numpy(),
+                        alpha=0.15)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("horizontal RMSE (m)")
+    ax.set_title(f"ensemble RMSE over {len(exp.seeds)} seeds (bands: 5-95 %)")
+    ax.legend(fontsize=8)
+    out["ensemble_rmse"] = "figures/" + _save(fig, d / "ensemble_rmse.png")
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for name, fid in filter_ids:
+        r = ens.filter(pl.col("filter_name") == name).sort("t")
+        if r.height == 0:
+            continue
+        from uavfusion.datasets.store import read_metadata
+
+        dof = read_metadata(store.estimates_path(traj_id, seed, fid)).get("nees_dof", 9)
+        n = int(r["runs"].max())
+        lo, hi = stats.chi2.ppf([0.025, 0.975], n * dof) / n
+        line, = ax.semilogy(r["t"], r["anees"], lw=1, label=f"{name} (dof {dof})")
+        ax.axhspan(lo, hi, color=line.get_color(), alpha=0.1)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("average NEES")
+    ax.set_title("NEES against its 95 % chi-square bounds (shaded)")
+    ax.legend(fontsize=8)
+    out["nees"] = "figures/" + _save(fig, d / "nees.png")
+
+    ev = exp.evaluation
+    kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
+    s = lf.select("filter_name", "e_h", "pos_n_std", "pos_e_std").collect()
+    hpl = kh * np.sqrt(np.maximum(s["pos_n_std"].to_numpy(), s["pos_e_std"].to_numpy()) ** 2)
+    e = s["e_h"].to_numpy()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    top = max(np.nanmax(hpl), np.nanmax(e), ev.alert_limit_h_m) * 1.1
+    ax.hist2d(np.clip(e, 0, top), np.clip(hpl, 0, top), bins=120, range=[[0, top], [0, top]],
+              cmin=1, cmap="viridis", norm=_plt().matplotlib.colors.LogNorm())
+    ax.plot([0, top], [0, top], "k-", lw=1)
+    ax.axvline(ev.alert_limit_h_m, color="r", lw=1)
+    ax.axhline(ev.alert_limit_h_m, color="r", lw=1)
+    ax.set_xlabel("horizontal position error (m)")
+    ax.set_ylabel("horizontal protection level (m)")
+    ax.set_title(f"Stanford diagram, all filters (AL {ev.alert_limit_h_m:g} m)")
+    out["stanford"] = "figures/" + _save(fig, d / "stanford.png")
+    return out
+
+
+def write_report(exp_dir, summary, runs):
+    """``index.html``: the tables and the figures together."""
+    rows = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(str(v if not isinstance(v, float) else round(v, 3)))}"
+                         "</td>" for v in r) + "</tr>" for r in runs.iter_rows())
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in runs.columns)
+    filt = "".join(
+        f"<tr><td>{html.escape(f['filter'])}</td><td>{f['runs']}</td>"
+        f"<td>{f['rmse_pos_h']:.3f}</td><td>{f['rmse_pos_3d']:.3f}</td>"
+        f"<td>{f['rmse_vel_3d']:.3f}</td><td>{f['availability_h']:.3f}</td>"
+        f"<td>{f['hmi_h'] + f['hmi_v']}</td></tr>" for f in summary["filters"])
+    cons = "".join(
+        f"<tr><td>{html.escape(c['filter'])}</td><td>{c['anees']:.2f}</td>"
+        f"<td>[{c['nees_low']:.2f}, {c['nees_high']:.2f}]</td><td>{c['nees_consistent']}</td>"
+        "</tr>" for c in summary["consistency"])
+    tt = "".join(
+        f"<tr><td>{html.escape(t['a'])} - {html.escape(t['b'])}</td><td>{t['metric']}</td>"
+        f"<td>{t['mean_diff']:+.3f}</td><td>[{t['ci95_low']:+.3f}, {t['ci95_high']:+.3f}]</td>"
+        f"<td>{t['p_value']:.3g}</td><td>{t['test']}</td></tr>" for t in summary["ttests"])
+    figs = "".join(f'<figure><img src="{html.escape(p)}" alt="{html.escape(k)}">'
+                   f"<figcaption>{html.escape(k)}</figcaption></figure>"
+                   for k, p in summary.get("figures", {}).items())
+    page = f"""<!doctype html><html><head><meta charset="utf-8">
+<title>{html.escape(summary['experiment'])}</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse;font-size:12px}}
+td,th{{border:1px solid #ccc;padding:2px 6px}}img{{max-width:900px}}</style></head><body>
+<h1>{html.escape(summary['experiment'])}</h1>
+<p>trajectory {html.escape(summary['trajectory'])}, {len(summary['seeds'])} seeds, errors
+{html.escape(summary['versus'])}</p>
+<h2>Filters</h2><table><tr><th>filter</th><th>runs</th><th>RMSE h (m)</th><th>RMSE 3D (m)</th>
+<th>RMSE vel (m/s)</th><th>availability h</th><th>HMI</th></tr>{filt}</table>
+<h2>Consistency</h2><table><tr><th>filter</th><th>ANEES</th><th>95 % bounds</th>
+<th>consistent</th></tr>{cons}</table>
+<h2>t-tests</h2><table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95 % CI</th>
+<th>p</th><th>test</th></tr>{tt}</table>
+<h2>Figures</h2>{figs}
+<h2>Per run</h2><table><tr>{head}</tr>{rows}</table></body></html>"""
+    path = exp_dir / "index.html"
+    path.write_text(page)
+    return path

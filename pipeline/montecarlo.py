@@ -1,0 +1,211 @@
+"""Monte Carlo runs of an experiment on an executor: local processes or Dask distributed.
+
+Jobs are keyed by content: (trajectory, seed, sensor generation, filter config and what it
+sees) name the estimates file and its metadata, so a re-run skips what is done, an
+interrupted experiment resumes where it stopped (writes are atomic: a killed job leaves no
+partial file), and adding a filter runs only the new jobs.  Both executors are
+``concurrent.futures`` executors (``Client.get_executor()`` for Dask), so the same code runs
+on this machine and on a cluster; workers pin BLAS to one thread (small matrices only get
+slower with more, NOTES.md).
+"""
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+
+from uavfusion.datasets.store import Store, read_metadata, write_text
+from uavfusion.frames import UavfusionError
+
+
+@dataclass
+class Job:
+    seed: int
+    name: str
+    table: dict
+    filter_id: str
+    record: bool
+
+    @property
+    def key(self):
+        return f"seed={self.seed}/filter={self.filter_id}"
+
+
+@dataclass
+class RunReport:
+    exp_id: str
+    traj_id: str
+    done: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    failed: list = field(default_factory=list)  # (key, message)
+    seconds: float = 0.0
+
+
+def _job(root, traj_id, seed, table, selection, record):
+    """One fusion job in a worker process: returns (ok, message)."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from uavfusion.pipeline.fusion import run_fusion
+    from uavfusion.pipeline.recording import make_recorder
+
+    store = Store(root)
+    try:
+        rec = make_recorder(store) if record else None
+        res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec)
+        return True, res.diverged
+    except Exception as exc:  # reported with the job's key; the others go on
+        return False, f"{type(exc).__name__}: {exc}"
+
+
+def plan(exp, store, traj_id):
+    """All jobs of the experiment and whether each is already done."""
+    from uavfusion.pipeline.fusion import generation_key, make_filter, run_id
+
+    jobs, todo = [], []
+    first = exp.seeds[0]
+    gens = {}
+    for table in exp.filters:
+        cfg, _ = make_filter(table, exp.source)
+        fid = run_id(cfg, exp.selection)
+        name = cfg.name or cfg.type
+        for seed in exp.seeds:
+            job = Job(seed, name, table, fid, exp.record.wants(seed, first, name))
+            jobs.append(job)
+            path = store.estimates_path(traj_id, seed, fid)
+            if path.is_file():
+                if seed not in gens:
+                    gens[seed] = generation_key(store, traj_id, seed)
+                if read_metadata(path).get("generation") == gens[seed] and (
+                        not job.record or _recording(store, traj_id, job).is_file()):
+                    continue
+            todo.append(job)
+    return jobs, todo
+
+
+def _recording(store, traj_id, job):
+    from uavfusion.pipeline.recording import default_rrd_path
+
+    return default_rrd_path(store, traj_id, job.seed, job.filter_id)
+
+
+def executor(kind="local", workers=None, scheduler=None):
+    """A ``concurrent.futures`` executor and a function closing it."""
+    workers = workers or os.cpu_count() or 1
+    if kind == "local":
+        import multiprocessing as mp
+
+        old = os.environ.get("OPENBLAS_NUM_THREADS")
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # inherited by the spawned workers
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+        def close():
+            ex.shutdown(wait=True, cancel_futures=True)
+            if old is None:
+                os.environ.pop("OPENBLAS_NUM_THREADS", None)
+            else:
+                os.environ["OPENBLAS_NUM_THREADS"] = old
+        return ex, close
+    if kind == "dask":
+        try:
+            import dask
+            from dask.distributed import Client, LocalCluster
+        except ImportError:
+            raise UavfusionError("the dask executor needs `pip install uavfusion[dask]`") from None
+        # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536, which cost numpy tasks 21 % here
+        dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                         "distributed.nanny.pre-spawn-environ.OPENBLAS_NUM_THREADS": 1})
+        if scheduler:
+            client = Client(scheduler)
+            cluster = None
+        else:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None)
+            client = Client(cluster)
+        ex = client.get_executor()
+
+        def close():
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        return ex, close
+    raise UavfusionError(f"unknown executor `{kind}` (local or dask)")
+
+
+def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler=None,
+                   progress=True, evaluate=True):
+    """Simulate if needed, generate every seed, run every job, then evaluate."""
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.simulate import load_spec, simulate_to_store
+
+    t0 = time.perf_counter()
+    if exp.trajectory.endswith(".toml"):
+        traj_id, _ = simulate_to_store(load_spec(exp.trajectory), store)
+    else:
+        traj_id = store.resolve(exp.trajectory)
+    exp_dir = store.root / "experiments" / exp.exp_id
+    write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
+    if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
+        raise UavfusionError(f"no truth for {traj_id}")
+    if store.truth_path(traj_id).is_file():
+        generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
+                       progress=progress)
+    jobs, todo = plan(exp, store, traj_id)
+    report = RunReport(exp.exp_id, traj_id)
+    report.skipped = [j.key for j in jobs if j not in todo]
+    if todo:
+        ex, close = executor(executor_kind, workers, scheduler)
+        bar = _Bar(progress, len(todo), exp.exp_id)
+        try:
+            futs = {ex.submit(_job, str(store.root), traj_id, j.seed, j.table, exp.selection,
+                              j.record): j for j in todo}
+            for f in as_completed(futs):
+                j = futs[f]
+                try:
+                    ok, msg = f.result()
+                except Exception as exc:  # a worker that died
+                    ok, msg = False, f"{type(exc).__name__}: {exc}"
+                (report.done.append(j.key) if ok else report.failed.append((j.key, msg)))
+                if ok and msg:
+                    bar.log(f"job {j.key}: {msg}")
+                if not ok:
+                    bar.log(f"job {traj_id}/{j.key} failed: {msg}")
+                bar.advance()
+        finally:
+            bar.close()
+            close()
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+class _Bar:
+    def __init__(self, on, total, label):
+        self.p = None
+        if on and total:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.p = Progress("[progress.description]{task.description}", BarColumn(),
+                              MofNCompleteColumn(), "jobs", TimeElapsedColumn(),
+                              TimeRemainingColumn(), transient=True)
+            self.p.start()
+            self.task = self.p.add_task(label, total=total)
+
+    def advance(self):
+        if self.p:
+            self.p.advance(self.task)
+
+    def log(self, msg):
+        import sys
+
+        if self.p:
+            self.p.console.print(msg)
+        else:
+            print(msg, file=sys.stderr)
+
+    def close(self):
+        if self.p:
+            self.p.stop()
