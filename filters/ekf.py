@@ -433,7 +433,9 @@ class EKF:
         self.config = config
         self.assumed = assumed
 
-    def run(self, streams):
+    def run(self, streams, on_chunk=None, chunk_s=5.0):
+        """Run over all IMU steps; with ``on_chunk``, in chunks of ``chunk_s`` seconds, each
+        handed as an :class:`Output` to ``on_chunk`` as soon as it is done (live views)."""
         cfg = self.config
         imu = streams.imu
         if imu is None or len(imu["t"]) < 2:
@@ -468,12 +470,40 @@ class EKF:
         o_nis = np.full((n, 3), np.nan)
         o_rej = np.zeros((n, 3), bool)
         o_inn = np.full((n, 8), np.nan)
-        status, k = ekf_run(t, np.ascontiguousarray(imu["acc"][k0:]),
-                            np.ascontiguousarray(imu["gyr"][k0:]), x, P, _params(
-                                self.assumed, cfg), gps_t, gps_p, gps_v, baro_t, baro_z, mag_t,
-                            mag_m, mag_dec, streams.flat, streams.g_flat, streams.origin[2],
-                            gates, cfg.process_noise_scale, cfg.measurement_noise_scale,
-                            o_x, o_P, o_d, o_nis, o_rej, o_inn)
+        f_m = np.ascontiguousarray(imu["acc"][k0:])
+        w_m = np.ascontiguousarray(imu["gyr"][k0:])
+        par = _params(self.assumed, cfg)
+        # chunks of the IMU steps: x and P carry over (the loop updates them in place); a
+        # chunk starts one sample early so its first prediction starts where the last ended
+        step = n if on_chunk is None else max(2, int(round(chunk_s / np.median(np.diff(t)))))
+        a, status, k = 0, 0, n
+        while a < n:
+            b = min(n, a + step)
+            s0 = max(a - 1, 0)
+            t_lo = t[s0] + 1e-9 if a > 0 else -np.inf
+
+            def win(tt, *arrs, t_lo=t_lo, t_hi=t[b - 1] + 1e-9):
+                m = (tt > t_lo) & (tt <= t_hi)
+                return (np.ascontiguousarray(tt[m]), *(np.ascontiguousarray(v[m]) for v in arrs))
+
+            gt, gp, gv = win(gps_t, gps_p, gps_v) if len(gps_t) else (gps_t, gps_p, gps_v)
+            bt, bz = win(baro_t, baro_z) if len(baro_t) else (baro_t, baro_z)
+            mt, mm = win(mag_t, mag_m) if len(mag_t) else (mag_t, mag_m)
+            sl = slice(s0, b)
+            keep = (o_nis[s0].copy(), o_rej[s0].copy(), o_inn[s0].copy())
+            status, kk = ekf_run(t[sl], f_m[sl], w_m[sl], x, P, par, gt, gp, gv, bt, bz, mt,
+                                 mm, mag_dec, streams.flat, streams.g_flat, streams.origin[2],
+                                 gates, cfg.process_noise_scale, cfg.measurement_noise_scale,
+                                 o_x[sl], o_P[sl], o_d[sl], o_nis[sl], o_rej[sl], o_inn[sl])
+            if a > 0:  # the overlap row was the last chunk's: keep its update records
+                o_nis[s0], o_rej[s0], o_inn[s0] = keep
+            if status:
+                k = s0 + kk
+                break
+            if on_chunk is not None:
+                on_chunk(ins_output(cfg, streams, t[a:b], o_x[a:b], o_P[a:b], o_d[a:b],
+                                    o_nis[a:b], o_rej[a:b], o_inn[a:b], ""))
+            a = b
         diverged = ""
         if status:
             cause = "non-finite state" if status == 1 else "covariance not positive definite"

@@ -283,10 +283,19 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
 
     with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
         flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", filter_id))
-        if recorder is not None and hasattr(flt, "keep_particles"):
-            flt.keep_particles = True
+        kwargs = {}
+        if recorder is not None:
+            recorder.start(traj_id, seed, filter_id, traj, streams)
+            if hasattr(flt, "keep_particles"):
+                flt.keep_particles = True
+            if recorder.live and "on_chunk" in flt.run.__code__.co_varnames:
+                # a live viewer follows the run chunk by chunk
+                def on_chunk(part):
+                    cols, *_ = estimates_table(part, traj, tables["imu"])
+                    recorder.chunk(cols, part)
+                kwargs["on_chunk"] = on_chunk
         t0 = time.perf_counter()
-        out = flt.run(streams)
+        out = flt.run(streams, **kwargs)
         seconds = time.perf_counter() - t0
     cols, dof, err, tr = estimates_table(out, traj, tables["imu"])
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
@@ -305,7 +314,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
         write_table(path, table_from_columns(cols, meta, float32=_float32(cols)))
         res.path = path
     if recorder is not None:
-        recorder(res, traj, streams)
+        recorder.finish(res)
     return res
 
 

@@ -22,6 +22,8 @@ little.  Entities (world in NED, ``ViewCoordinates.RIGHT_HAND_Z_DOWN``):
 ==============================  ==================================================
 
 Timelines: ``sim_time`` (seconds, the shared clock) and ``step`` (filter step index).
+With ``--live``, the EKF runs in 5 s chunks and every chunk's steps go to the viewer (and
+the file) as soon as they are computed; other filters send theirs at the end of the run.
 """
 
 import socket
@@ -183,18 +185,46 @@ def _events(res, streams, sel_rate=5.0):
 
 def record_fusion(rec, res, traj, streams, particles_every=1):
     """Write one fusion run (a :class:`FusionResult`) into ``rec``."""
+    record_steps(rec, res.columns, res.output, traj, streams, 0)
+    record_run(rec, res, traj, streams, particles_every)
+
+
+def record_run(rec, res, traj, streams, particles_every=1):
+    """What is logged once a run is over: paths, GPS fixes, events, the PF cloud."""
     from uavfusion.pipeline.fusion import _truth_at
 
     rr = rec.rr
     c, out = res.columns, res.output
     t = c["t"]
-    step = np.arange(len(t))
     truth = traj.truth
     tp = np.column_stack([truth["pos_n"], truth["pos_e"], truth["pos_d"]])
-    tq = np.column_stack([truth[k] for k in ("q_x", "q_y", "q_z", "q_w")])
     label = "reference" if traj.is_reference else "truth"
     rec.static(f"world/{label}/path", rr.LineStrips3D([tp[:: max(1, len(tp) // 20000)]],
                                                       colors=[[120, 200, 120]]))
+    rec.static("world/est/path", rr.LineStrips3D([out.pos_n[:: max(1, len(t) // 20000)]],
+                                                 colors=[[80, 160, 255]]))
+    gps = streams.gps
+    if gps is not None and len(gps["t"]):
+        rec.points("world/gps", gps["t"], gps["pos"], radius=0.6, color=(255, 120, 0))
+        g, _ = _truth_at(truth, gps["t"])
+        for i, a in enumerate("ned"):
+            rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
+    et, texts, levels = _events(res, streams)
+    rec.text("events", et, texts, levels)
+    clouds = out.extras.get("particles")
+    if clouds:
+        _particles(rec, t, clouds, c, particles_every)
+
+
+def record_steps(rec, c, out, traj, streams, first_step):
+    """The per-step entities of the rows ``c`` (estimates columns) and ``out``."""
+    from uavfusion.pipeline.fusion import _truth_at
+
+    t = c["t"]
+    step = first_step + np.arange(len(t))
+    truth = traj.truth
+    tq = np.column_stack([truth[k] for k in ("q_x", "q_y", "q_z", "q_w")])
+    label = "reference" if traj.is_reference else "truth"
     tr, _ = _truth_at(truth, t)
     pos_t = np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
     if np.all(np.isfinite(tq)):
@@ -202,16 +232,8 @@ def record_fusion(rec, res, traj, streams, particles_every=1):
                   np.column_stack([tr[k] for k in ("q_x", "q_y", "q_z", "q_w")]), step)
     q = out.q_nb if np.all(np.isfinite(out.q_nb)) else np.tile([0, 0, 0, 1.0], (len(t), 1))
     rec.poses("world/est/pose", t, out.pos_n, q, step)
-    rec.static("world/est/path", rr.LineStrips3D([out.pos_n[:: max(1, len(t) // 20000)]],
-                                                 colors=[[80, 160, 255]]))
     half, qe = cov_ellipsoids(out.P[:, :3, :3])
     rec.ellipsoids("world/est/cov", t, out.pos_n, half, qe, step)
-    gps = streams.gps
-    if gps is not None and len(gps["t"]):
-        rec.points("world/gps", gps["t"], gps["pos"], radius=0.6, color=(255, 120, 0))
-        g, _ = _truth_at(truth, gps["t"])
-        for i, a in enumerate("ned"):
-            rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
     for i, a in enumerate("ned"):
         e = out.pos_n[:, i] - pos_t[:, i]
         s = c[f"pos_{a}_std"]
@@ -237,11 +259,6 @@ def record_fusion(rec, res, traj, streams, particles_every=1):
             k = np.isfinite(c[f"{s}_nis"])
             rec.scalars(f"nis/{s}", t[k], c[f"{s}_nis"][k])
     rec.scalars("nees", t, np.nan_to_num(c["nees"], nan=0.0))
-    et, texts, levels = _events(res, streams)
-    rec.text("events", et, texts, levels)
-    clouds = out.extras.get("particles")
-    if clouds:
-        _particles(rec, t, clouds, c, particles_every)
 
 
 def _particles(rec, t, clouds, c, every):
@@ -281,22 +298,47 @@ def default_rrd_path(store, traj_id, seed, filter_id):
             / f"filter={filter_id}.rrd")
 
 
-def make_recorder(store, *, path=None, live=None, particles_every=1):
-    """A ``recorder(res, traj, streams)`` callback for :func:`fusion.run_fusion`."""
-    def recorder(res, traj, streams):
-        p = Path(path) if path else (default_rrd_path(store, res.traj_id, res.seed,
-                                                      res.filter_id) if path is None else None)
-        rec = Recording(f"{res.traj_id} seed {res.seed} {res.filter_id}", path=p, live=live,
-                        recording_id=f"{res.traj_id}/seed={res.seed}/{res.filter_id}")
-        if live and not rec.live_ok:
+class Recorder:
+    """Records a fusion run for :func:`fusion.run_fusion`.
+
+    ``start`` opens the recording before the filter runs; filters that run in chunks (the
+    EKF) hand each finished chunk to ``chunk``, which sends its steps at once, so a live
+    viewer follows the run as it happens; ``finish`` sends the rest and closes the file.
+    """
+
+    def __init__(self, store, path=None, live=None, particles_every=1):
+        self.store, self.path, self.live = store, path, live
+        self.particles_every = particles_every
+        self.rec, self.steps = None, 0
+
+    def start(self, traj_id, seed, filter_id, traj, streams):
+        p = Path(self.path) if self.path else default_rrd_path(self.store, traj_id, seed,
+                                                               filter_id)
+        self.p, self.traj, self.streams = p, traj, streams
+        self.rec = Recording(f"{traj_id} seed {seed} {filter_id}", path=p, live=self.live,
+                             recording_id=f"{traj_id}/seed={seed}/{filter_id}")
+        if self.live and not self.rec.live_ok:
             import sys
 
-            print(f"uavfusion: no Rerun viewer listening at {live}; recording to {p} only",
-                  file=sys.stderr)
-        record_fusion(rec, res, traj, streams, particles_every)
-        rec.close()
-        res.rrd = str(p) if p else None
-    return recorder
+            print(f"uavfusion: no Rerun viewer listening at {self.live}; recording to {p} "
+                  "only", file=sys.stderr)
+
+    def chunk(self, cols, out):
+        record_steps(self.rec, cols, out, self.traj, self.streams, self.steps)
+        self.rec.rec.flush()
+        self.steps += len(cols["t"])
+
+    def finish(self, res):
+        if self.steps == 0:
+            record_steps(self.rec, res.columns, res.output, self.traj, self.streams, 0)
+        record_run(self.rec, res, self.traj, self.streams, self.particles_every)
+        self.rec.close()
+        res.rrd = str(self.p)
+
+
+def make_recorder(store, *, path=None, live=None, particles_every=1):
+    """A :class:`Recorder` for :func:`fusion.run_fusion` (``path`` None: in the store)."""
+    return Recorder(store, path, live, particles_every)
 
 
 def record_dataset(store, traj_id, seed=None, path=None):

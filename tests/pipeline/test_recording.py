@@ -231,3 +231,36 @@ def test_datasets_show_rrd_records_truth_and_the_baro_generation_steps(turn, cap
 
 
 import urllib.parse  # noqa: E402
+
+
+def test_chunked_ekf_run_equals_the_whole_run_and_streams_as_it_goes(turn):
+    from uavfusion.pipeline.fusion import load_streams, load_trajectory, make_filter
+
+    store, traj_id = turn
+    traj = load_trajectory(store, traj_id)
+    cfg, cls = make_filter({"type": "ekf"})
+    streams, assumed, _ = load_streams(store, traj, 0, cfg.sensors)
+    whole = cls(cfg, assumed).run(streams)
+    seen = []
+    chunked = cls(cfg, assumed).run(streams, on_chunk=lambda part: seen.append(part.t[-1]),
+                                    chunk_s=5.0)
+    assert len(seen) == pytest.approx(whole.t[-1] / 5.0, abs=1.5)  # one per 5 s of flight
+    assert seen[0] < whole.t[-1] / 5  # handed over long before the end
+    np.testing.assert_array_equal(chunked.pos_n, whole.pos_n)
+    np.testing.assert_array_equal(chunked.P, whole.P)
+    for s in whole.nis:
+        np.testing.assert_array_equal(chunked.nis[s], whole.nis[s])
+    for name, (v, sd) in whole.biases.items():
+        np.testing.assert_array_equal(chunked.biases[name][0], v)
+        np.testing.assert_array_equal(chunked.biases[name][1], sd)
+
+
+def test_live_recording_in_chunks_holds_every_step(turn, tmp_path):
+    store, traj_id = turn
+    path = tmp_path / "live.rrd"
+    port = _free_port()  # nobody listens: the file still gets the chunked stream
+    res = run_fusion(store, traj_id, 0, {"type": "ekf"},
+                     recorder=make_recorder(store, path=path, live=f"127.0.0.1:{port}"))
+    _, rows, _ = read(path)
+    for e in ("/world/est/pose", "/errors/pos_e", "/bias/gyr_bias_x", "/nees"):
+        assert rows[e] == res.steps, e
