@@ -5,8 +5,9 @@ TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y"
          "lat", "lon", "alt"]
 FORCES = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
 SENSORS = {
-    "imu": ["t", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z",
-            "acc_bias_x", "acc_bias_y", "acc_bias_z", "gyr_bias_x", "gyr_bias_y", "gyr_bias_z"],
+    # the true error terms (acc_bias_*, gyr_bias_*, err_*, bias) are there where the model
+    # has them: simulated generations, not imported logs
+    "imu": ["t", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"],
     "gps": ["t", "lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
             "eph", "epv"],
     "baro": ["t", "alt"],

@@ -2,7 +2,8 @@
 
 Position and velocity from the first GPS fix, roll and pitch from the mean specific force
 of the first half second (the vehicle is assumed unaccelerated then), heading from the
-magnetometer when fused, else from the GPS course.  The returned sigmas are what a filter
+magnetometer when it is fused or when the vehicle is too slow for a GPS course (< 3 m/s),
+else from the GPS course.  The returned sigmas are what a filter
 should put in P0.
 """
 
@@ -32,7 +33,9 @@ def initial_state(streams, assumed, use_mag):
         roll, pitch = level(f)
         sig_rp = float(np.hypot(assumed.accel_bias_init / 9.81, np.radians(1.0)))
     speed = float(np.hypot(vel[0], vel[1]))
-    if use_mag and streams.mag is not None and len(streams.mag["t"]):
+    have_mag = streams.mag is not None and len(streams.mag["t"]) and \
+        streams.mag_field_n is not None
+    if have_mag and (use_mag or speed <= 3.0):  # no usable course: the magnetometer
         m = streams.mag["mag"][: max(1, int(np.searchsorted(streams.mag["t"], t0 + 0.5)))].mean(0)
         cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
         mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]

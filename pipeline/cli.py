@@ -308,6 +308,23 @@ def cmd_evaluate(args):
         print(f"report:     {summary['report']}")
 
 
+def cmd_import(args):
+    from uavfusion.pipeline.importer import import_log
+
+    store = _store(args)
+    traj_id, log = import_log(args.log, store, name=args.name,
+                              allow_partial=args.allow_partial, instance=args.instance)
+    for p in log.problems:
+        print(f"uavfusion: warning: {args.log}: {p}", file=sys.stderr)
+    counts = {k: len(v["t"]) for k, v in log.tables.items()}
+    if args.json:
+        _print_json({"trajectory": traj_id, "samples": counts, "problems": log.problems,
+                     "reference": None if log.reference is None else len(log.reference["t"]),
+                     "origin": log.origin})
+    else:
+        print(traj_id)
+
+
 def build_parser():
     p = argparse.ArgumentParser(
         prog="uavfusion",
@@ -369,6 +386,15 @@ def build_parser():
     sp = add("evaluate", cmd_evaluate, "evaluate an experiment over the store: RMSE, NEES/NIS, "
              "t-tests, integrity, figures, report")
     sp.add_argument("experiment", help="experiment file or the name of a stored experiment")
+    sp.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sp = add("import", cmd_import, "import a real flight log (PX4 .ulg) into the store: "
+             "measurements under seed 0, the autopilot's estimate as the reference")
+    sp.add_argument("log", help="log file")
+    sp.add_argument("--name", help="name of the trajectory (default: the file name)")
+    sp.add_argument("--instance", type=int, default=0, help="sensor instance (default 0)")
+    sp.add_argument("--allow-partial", action="store_true",
+                    help="store the log even without the minimum for fusion")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     sp = add("view", cmd_view, "open a recording in the Rerun viewer (or --web: serve the "

@@ -78,15 +78,19 @@ def _sensor_params(meta, name):
 
 
 def load_streams(store, traj, seed, sensors, selection=None):
-    """Selected measurement streams of one seed and the generation's true params."""
-    selection = {**DEFAULT_SELECTION, **(selection or {})}
+    """Selected measurement streams of one seed and the generation's true params.  An
+    imported log's streams are taken whole unless a selection asks otherwise."""
+    default = {k: Selection() for k in DEFAULT_SELECTION} if traj.is_reference \
+        else DEFAULT_SELECTION
+    selection = {**default, **(selection or {})}
     have = store.sensors(traj.traj_id, seed)
     if not have:
         raise UavfusionError(f"no measurements for seed {seed} of {traj.traj_id}; run "
                              f"`uavfusion generate {traj.traj_id} --seeds {seed}`")
     tables, params, dense_dt = {}, {}, None
     for name in ("imu", "gps", "baro", "mag"):
-        if name not in have or name not in sensors:
+        # the magnetometer is read even when not fused: it can initialize the heading
+        if name not in have or (name not in sensors and name != "mag"):
             tables[name], params[name] = None, None
             continue
         path = store.measurement_path(traj.traj_id, seed, name)

@@ -1,0 +1,53 @@
+"""Benchmark: import throughput (MB/s) of every PX4 ULog of the set, and pyulog's parse with
+and without the topic filter, in one run.  Prints JSON.  (DataFlash and tlog import are not
+built yet.)
+"""
+
+import contextlib
+import io
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from uavfusion.datasets.store import Store
+from uavfusion.pipeline.importer import import_log
+
+ROOT = Path(__file__).resolve().parents[1]
+LOGS = sorted({*(ROOT.parent / "shared" / "realdata" / "px4").glob("*.ulg"),
+               *(ROOT / "tests" / "data").glob("*.ulg")}, key=lambda p: p.name)
+
+
+def main():
+    from pyulog import ULog
+
+    from uavfusion.datasets.ulog import TOPICS
+
+    rows, seen = [], set()
+    with tempfile.TemporaryDirectory() as d:
+        for p in LOGS:
+            if p.name in seen:
+                continue
+            seen.add(p.name)
+            mb = p.stat().st_size / 1e6
+            t0 = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()):
+                traj_id, log = import_log(p, Store(d), allow_partial=True)
+            t_imp = time.perf_counter() - t0
+            with contextlib.redirect_stdout(io.StringIO()):
+                t0 = time.perf_counter()
+                ULog(str(p), message_name_filter_list=TOPICS)
+                t_f = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                ULog(str(p))
+                t_all = time.perf_counter() - t0
+            rows.append({"log": p.name, "mb": round(mb, 2), "import_s": round(t_imp, 3),
+                         "import_mb_per_s": round(mb / t_imp, 1),
+                         "pyulog_filtered_s": round(t_f, 3), "pyulog_all_topics_s": round(t_all, 3),
+                         "samples": {k: len(v["t"]) for k, v in log.tables.items()},
+                         "problems": len(log.problems)})
+    print(json.dumps({"benchmark": "import", "logs": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

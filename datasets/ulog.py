@@ -1,0 +1,201 @@
+"""PX4 ULog import through pyulog (topics filtered at parse time: much faster).
+
+IMU from ``sensor_combined``; GPS from ``vehicle_gps_position`` (or ``sensor_gps``) in both
+field layouts (integer ``lat``/``lon`` 1e-7 deg and ``alt`` mm in PX4 <= 1.13, float
+``latitude_deg``/``longitude_deg``/``altitude_*_m`` from 1.14); baro from ``vehicle_air_data``
+(or the old ``sensor_combined`` baro fields); magnetometer from ``vehicle_magnetometer``
+(gauss -> tesla); the onboard EKF2 estimate from ``vehicle_attitude`` (q is [w, x, y, z]),
+``vehicle_local_position`` and ``vehicle_global_position``.  ``timestamp_sample`` is used
+where present.  Heights are ellipsoidal where the log has them (``alt_ellipsoid``); the
+reference's AMSL altitude is shifted by the GPS's own ellipsoid - AMSL offset.
+"""
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers
+from uavfusion.frames import UavfusionError
+
+TOPICS = ["sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_air_data",
+          "vehicle_magnetometer", "vehicle_attitude", "vehicle_local_position",
+          "vehicle_global_position", "estimator_states", "estimator_status"]
+
+
+def _get(ulog, name, instance=0):
+    for d in ulog.data_list:
+        if d.name == name and d.multi_id == instance:
+            return d.data
+    return None
+
+
+def _time(d):
+    """``timestamp_sample`` where the log filled it in, else ``timestamp`` (us)."""
+    if "timestamp_sample" in d:
+        ts = d["timestamp_sample"]
+        return np.where(ts > 0, ts, d["timestamp"])
+    return d["timestamp"]
+
+
+def read_ulog(path, instance=0):
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    try:
+        from pyulog import ULog
+
+        with contextlib.redirect_stdout(out):  # pyulog prints its warnings
+            ulog = ULog(str(path), message_name_filter_list=TOPICS,
+                        disable_str_exceptions=True)
+    except Exception as exc:  # pyulog raises many kinds on non-ULog input
+        raise UavfusionError(f"{path}: not a readable ULog file ({type(exc).__name__}: "
+                             f"{exc})") from None
+    log = LogData(str(path), "ulog")
+    P = log.problems
+    seen = {}
+    for line in out.getvalue().splitlines():
+        key = line.split(" for message id")[0].strip() if line.strip() else ""
+        if key:
+            seen[key] = seen.get(key, 0) + 1
+    for key, n in seen.items():
+        P.append(f"pyulog: {key}" + (f" ({n} times)" if n > 1 else ""))
+    if ulog.file_corruption:
+        P.append("the file is corrupted (pyulog skipped unreadable messages)")
+    info = ulog.msg_info_dict
+    log.meta.update({k: str(info[k]) for k in ("sys_name", "ver_hw", "ver_sw",
+                                                "ver_sw_release", "sys_uuid") if k in info})
+    params = ulog.initial_parameters
+    log.meta["parameters"] = {k: float(v) for k, v in params.items()
+                              if k.startswith(("EKF2_GPS", "EKF2_BARO", "EKF2_MAG", "IMU_",
+                                               "SENS_BOARD", "MAV_TYPE", "SYS_AUTOSTART"))}
+
+    sc = _get(ulog, "sensor_combined", instance)
+    if sc is None:
+        P.append("topic sensor_combined missing: no IMU")
+    else:
+        i = clean_time("imu", sc["timestamp"], P)
+        t = sc["timestamp"][i]
+        log.tables["imu"] = {"t_us": t, **{f"gyr_{a}": sc[f"gyro_rad[{k}]"][i].astype(float)
+                                           for k, a in enumerate("xyz")},
+                             **{f"acc_{a}": sc[f"accelerometer_m_s2[{k}]"][i].astype(float)
+                                for k, a in enumerate("xyz")}}
+        if "baro_alt_meter" in sc:  # PX4 <= 1.8 kept the baro here
+            log.tables["baro"] = {"t_us": t, "alt": sc["baro_alt_meter"][i].astype(float)}
+
+    gps = None
+    for name in ("vehicle_gps_position", "sensor_gps"):
+        gps = _get(ulog, name, instance)
+        if gps is not None:
+            break
+    if gps is None:
+        P.append("topics vehicle_gps_position and sensor_gps missing: no GPS")
+    else:
+        t = _time(gps)
+        if "latitude_deg" in gps:
+            lat, lon = gps["latitude_deg"].astype(float), gps["longitude_deg"].astype(float)
+            msl = gps["altitude_msl_m"].astype(float)
+            alt = gps["altitude_ellipsoid_m"].astype(float) if "altitude_ellipsoid_m" in gps \
+                else msl
+        else:
+            lat, lon = gps["lat"] * 1e-7, gps["lon"] * 1e-7
+            msl = gps["alt"] * 1e-3
+            alt = gps["alt_ellipsoid"] * 1e-3 if "alt_ellipsoid" in gps and np.any(
+                gps["alt_ellipsoid"]) else msl
+        fix = gps["fix_type"] >= 3 if "fix_type" in gps else np.ones(len(t), bool)
+        if (~fix).any():
+            P.append(f"gps: {int((~fix).sum())} samples without a 3D fix were skipped")
+        i = np.flatnonzero(fix)
+        i = i[clean_time("gps", t[i], P)]
+        g = {"t_us": t[i], "lat": lat[i], "lon": lon[i], "alt": alt[i],
+             "vel_n": gps["vel_n_m_s"][i].astype(float), "vel_e": gps["vel_e_m_s"][i].astype(
+                 float), "vel_d": gps["vel_d_m_s"][i].astype(float),
+             "eph": gps["eph"][i].astype(float), "epv": gps["epv"][i].astype(float),
+             "speed_sigma": gps["s_variance_m_s"][i].astype(float)}
+        if len(i):
+            keep = gps_outliers(g, P)
+            g = {k: v[keep] for k, v in g.items()}
+            log.meta["geoid_offset_m"] = float(np.median(alt[i] - msl[i]))
+        log.tables["gps"] = g
+
+    ad = _get(ulog, "vehicle_air_data", instance)
+    if ad is not None:
+        t = _time(ad)
+        i = clean_time("baro", t, P)
+        log.tables["baro"] = {"t_us": t[i], "alt": ad["baro_alt_meter"][i].astype(float),
+                              "pressure": ad["baro_pressure_pa"][i].astype(float)}
+    elif "baro" not in log.tables:
+        P.append("topic vehicle_air_data missing: no baro")
+
+    vm = _get(ulog, "vehicle_magnetometer", instance)
+    if vm is not None:
+        t = _time(vm)
+        i = clean_time("mag", t, P)
+        log.tables["mag"] = {"t_us": t[i], **{f"mag_{a}": vm[f"magnetometer_ga[{k}]"][i] * 1e-4
+                                              for k, a in enumerate("xyz")}}
+    else:
+        P.append("topic vehicle_magnetometer missing: no magnetometer")
+
+    log.reference = _reference(ulog, log, P)
+    return finish(log)
+
+
+def _reference(ulog, log, P):
+    att = _get(ulog, "vehicle_attitude")
+    lp = _get(ulog, "vehicle_local_position")
+    gp = _get(ulog, "vehicle_global_position")
+    if att is None or (lp is None and gp is None):
+        P.append("no onboard estimate (vehicle_attitude and vehicle_local/global_position)")
+        return None
+    base = gp if gp is not None else lp
+    t = _time(base)
+    i = clean_time("reference", t, P)
+    t = t[i]
+    ta = _time(att)
+    ia = clean_time("attitude", ta, P)
+    ta = ta[ia]
+    q = np.column_stack([att[f"q[{k}]"][ia] for k in (1, 2, 3, 0)]).astype(float)  # xyzw
+    ok = np.linalg.norm(q, axis=1) > 0.5
+    rot = Slerp(ta[ok].astype(float), Rotation.from_quat(q[ok]))
+    inside = (t >= ta[ok][0]) & (t <= ta[ok][-1])
+    t, i = t[inside], i[inside]
+    qi = rot(t.astype(float)).as_quat()
+    qi *= np.where(qi[:, 3:4] < 0, -1.0, 1.0)
+    ref = {"t_us": t, "q_x": qi[:, 0], "q_y": qi[:, 1], "q_z": qi[:, 2], "q_w": qi[:, 3]}
+    ypr = Rotation.from_quat(qi).as_euler("ZYX")
+    ref["roll"], ref["pitch"], ref["yaw"] = ypr[:, 2], ypr[:, 1], ypr[:, 0]
+    off = log.meta.get("geoid_offset_m", 0.0)
+    if gp is not None:
+        ref["lat"], ref["lon"] = gp["lat"][i].astype(float), gp["lon"][i].astype(float)
+        ref["alt"] = gp["alt"][i].astype(float) + off
+        if "vel_n" in gp:
+            ref["vel_n"], ref["vel_e"], ref["vel_d"] = (gp[k][i].astype(float) for k in (
+                "vel_n", "vel_e", "vel_d"))
+        elif lp is not None:  # newer PX4: velocity only in the local position
+            tl = _time(lp).astype(float)
+            for k, c in (("vx", "vel_n"), ("vy", "vel_e"), ("vz", "vel_d")):
+                ref[c] = np.interp(t.astype(float), tl, lp[k].astype(float))
+    else:
+        from uavfusion.frames import earth as E
+
+        lat0, lon0 = np.radians(lp["ref_lat"][i]), np.radians(lp["ref_lon"][i])
+        h0 = lp["ref_alt"][i].astype(float) + off if "ref_alt" in lp else np.zeros(len(i))
+        g = log.tables.get("gps")
+        if (lat0[0] == 0 and lon0[0] == 0) and g is not None and len(g["lat"]):
+            # EKF2 had no geodetic reference: anchor its local frame at the first fix
+            P.append("reference: the onboard local frame has no geodetic origin; anchored "
+                     "at the first GPS fix")
+            lat0 = np.full(len(i), np.radians(g["lat"][0]))
+            lon0 = np.full(len(i), np.radians(g["lon"][0]))
+            h0 = np.full(len(i), g["alt"][0] + lp["z"][i][0])
+        lat, lon, h = E.ned_to_geodetic(np.column_stack([lp["x"][i], lp["y"][i], lp["z"][i]]),
+                                        lat0[0], lon0[0], np.atleast_1d(h0)[0])
+        ref["lat"], ref["lon"], ref["alt"] = np.degrees(lat), np.degrees(lon), h
+        ref["vel_n"], ref["vel_e"], ref["vel_d"] = (lp[k][i].astype(float) for k in (
+            "vx", "vy", "vz"))
+    for a in "xyz":
+        ref[f"acc_{a}"] = np.full(len(t), np.nan)
+        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
+    if len(t):
+        keep = gps_outliers(ref, P, tag="reference")  # scrubbed or bit-rotten positions
+        ref = {k: v[keep] for k, v in ref.items()}
+    return ref

@@ -1,0 +1,97 @@
+"""``uavfusion import``: a real flight log into the store as a trajectory ``log-<name>-<hash>``.
+
+Its measurements go under seed 0 (with the assumed sensor parameters a filter should start
+from in their metadata: the consumer IMU preset, the receiver's median reported accuracy
+for GPS, a loose baro bias), and the autopilot's own estimate goes in ``reference/`` with
+the truth table's columns, marked ``kind = "reference"``.  Nothing is written unless the
+log has the minimum for fusion (an IMU, and GPS or baro), or ``--allow-partial``; the files
+are written atomically and the trajectory's TOML last, so a failed import leaves nothing.
+"""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from uavfusion.datasets.store import table_from_columns, write_table, write_text
+from uavfusion.frames import UavfusionError
+from uavfusion.frames.config import dump_toml, to_dict
+from uavfusion.sensors import baro, gps, imu, mag
+
+READERS = {".ulg": "ulog"}
+
+
+def read_log(path, instance=0):
+    path = Path(path)
+    if not path.is_file():
+        raise UavfusionError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise UavfusionError(f"{path}: the file is empty")
+    kind = READERS.get(path.suffix.lower())
+    if kind is None:
+        raise UavfusionError(f"{path}: unknown log type `{path.suffix}` (supported: "
+                             f"{', '.join(READERS)}; DataFlash .bin and MAVLink .tlog are not "
+                             "imported yet)")
+    from uavfusion.datasets.ulog import read_ulog
+
+    return read_ulog(path, instance)
+
+
+def _assumed_params(log):
+    """Sensor params for the filters' default assumed model of a real log."""
+    g = log.tables.get("gps")
+    eph = float(np.median(g["eph"])) if g is not None and len(g["t"]) else 2.5
+    epv = float(np.median(g["epv"])) if g is not None and len(g["t"]) else 4.0
+    sv = float(np.median(g["speed_sigma"])) if g is not None and len(g["t"]) else 0.3
+    return {
+        "imu": imu.ImuParams(**imu.PRESETS["consumer"]),
+        "gps": gps.GpsParams(pos_sigma_h_m=0.0, pos_sigma_v_m=0.0, pos_white_h_m=max(eph, 0.5),
+                             pos_white_v_m=max(epv, 0.8), vel_sigma_mps=max(sv, 0.1)),
+        "baro": baro.BaroParams(noise_sigma_m=0.5, bias_m=0.0, bias_sigma_m=30.0,
+                                drift_sigma_m=2.0, drift_tau_s=300.0),
+        "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05),
+    }
+
+
+def import_log(path, store, *, name=None, allow_partial=False, instance=0):
+    """Import ``path``; returns ``(traj_id, log)``."""
+    log = read_log(path, instance)
+    path = Path(path)
+    have = {k for k, v in log.tables.items() if len(v["t"])}
+    if not allow_partial and ("imu" not in have or not ({"gps", "baro"} & have)):
+        has = ", ".join(sorted(have)) or "nothing"
+        raise UavfusionError(f"{path}: not enough for fusion (has {has}; needs an IMU and GPS "
+                             "or baro); --allow-partial stores it anyway")
+    if not allow_partial and "gps" in have and len(log.tables["gps"]["t"]) < 2:
+        raise UavfusionError(f"{path}: only {len(log.tables['gps']['t'])} GPS fix survived "
+                             "the checks; --allow-partial stores it anyway")
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:6]
+    label = "".join(c if c.isalnum() or c in "-_" else "_" for c in (name or path.stem))
+    traj_id = f"log-{label}-{digest}"
+    params = _assumed_params(log)
+    base = {"trajectory": traj_id, "source": str(path.name), "format": log.format,
+            "origin": list(log.origin), **{k: v for k, v in log.meta.items()
+                                           if k not in ("origin",)}}
+    for sensor, cols in log.tables.items():
+        if not len(cols["t"]):
+            continue
+        spec = params[sensor]
+        toml = dump_toml({"sensor": sensor, "preset": "", "params": to_dict(spec)})
+        meta = {**base, "kind": "measurements", "seed": 0, "sensor": sensor,
+                "config": toml, "config_hash": hashlib.sha256(toml.encode()).hexdigest()[:12],
+                "preset": ""}
+        if sensor == "gps":
+            cols = {k: v for k, v in cols.items() if k != "speed_sigma"}
+        write_table(store.measurement_path(traj_id, 0, sensor), table_from_columns(cols, meta))
+    if log.reference is not None:
+        ref = log.reference
+        order = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z",
+                 "q_w", "roll", "pitch", "yaw", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y",
+                 "gyr_z", "lat", "lon", "alt"]
+        write_table(store.reference_path(traj_id), table_from_columns(
+            {k: ref[k] for k in order}, {**base, "kind": "reference", "earth": "wgs84"}))
+    write_text(store.spec_path(traj_id), dump_toml({
+        "name": label, "kind": "log", "source": str(path.name), "format": log.format,
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "origin": list(log.origin),
+        "problems": log.problems}))
+    return traj_id, log

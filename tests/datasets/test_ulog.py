@@ -1,0 +1,149 @@
+"""PX4 ULog import: topics, units, time, robustness, bad input, and the EKF against the
+onboard estimate."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import REALDATA
+
+from uavfusion.datasets.store import read_columns, read_metadata
+from uavfusion.pipeline.cli import main
+from uavfusion.pipeline.fusion import run_fusion
+from uavfusion.pipeline.importer import import_log
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+VTOL = DATA / "real_vtol_ground_sample_small.ulg"
+MISSION = DATA / "real_quad_mission_esc_status.ulg"
+BENCH = DATA / "real_quad_bench_multi_ekf.ulg"
+CORRUPT = REALDATA / "px4" / "real_quad_corrupt_msg_id.ulg"
+SITL = REALDATA / "px4" / "sitl_quad_position.ulg"
+
+
+def needs(path):
+    return pytest.mark.skipif(not path.is_file(), reason=f"{path} is not here (the shared "
+                              "realdata folder is not beside the checkout)")
+
+
+def stack(d, *names):
+    return np.column_stack([d[n] for n in names])
+
+
+@pytest.mark.parametrize("path", [VTOL, MISSION, BENCH])
+def test_import_topics_units_and_time(path, store):
+    traj_id, log = import_log(path, store)
+    assert traj_id.startswith(f"log-{path.stem}-")
+    assert set(store.sensors(traj_id, 0)) == {"imu", "gps", "baro", "mag"}
+    for s in ("imu", "gps", "baro", "mag"):
+        c = read_columns(store.measurement_path(traj_id, 0, s))
+        assert np.all(np.diff(c["t"]) > 0), s  # one clock, monotonic
+        assert c["t"][0] >= 0
+    imu = read_columns(store.measurement_path(traj_id, 0, "imu"))
+    f = np.linalg.norm(stack(imu, "acc_x", "acc_y", "acc_z"), axis=1)
+    assert 9.0 < np.median(f) < 14.0  # m/s^2 with gravity
+    gps = read_columns(store.measurement_path(traj_id, 0, "gps"))
+    span = np.ptp(stack(gps, "pos_n", "pos_e"), axis=0)
+    assert np.all(span < 200.0)  # within the flown area (metres, NED from the first fix)
+    mag = read_columns(store.measurement_path(traj_id, 0, "mag"))
+    b = np.median(np.linalg.norm(stack(mag, "mag_x", "mag_y", "mag_z"), axis=1))
+    assert 15e-6 < b < 80e-6  # tesla: the Earth's field
+    ref = read_columns(store.reference_path(traj_id))
+    q = stack(ref, "q_x", "q_y", "q_z", "q_w")
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
+    assert read_metadata(store.reference_path(traj_id))["kind"] == "reference"
+    assert read_metadata(store.measurement_path(traj_id, 0, "imu"))["sys_name"] == "PX4"
+
+
+def test_static_vehicle_reads_gravity_and_no_rotation(store):
+    traj_id, _ = import_log(VTOL, store)  # armed on the ground
+    imu = read_columns(store.measurement_path(traj_id, 0, "imu"))
+    f = np.linalg.norm(stack(imu, "acc_x", "acc_y", "acc_z"), axis=1)
+    assert np.median(f) == pytest.approx(9.81, rel=0.03)
+    assert np.median(imu["acc_z"]) < -9.0  # body z down: f_z is -g
+    w = np.linalg.norm(stack(imu, "gyr_x", "gyr_y", "gyr_z"), axis=1)
+    assert np.median(w) < 0.02  # rad/s
+    rate = 1 / np.median(np.diff(imu["t"]))
+    assert rate > 100  # sensor_combined at ~200 Hz
+
+
+def test_ekf_tracks_the_onboard_estimate_on_the_ground_log(store):
+    traj_id, _ = import_log(VTOL, store)
+    m = run_fusion(store, traj_id, 0, {"type": "ekf"}, write=False).metrics
+    assert m["rmse_pos_h"] < 3.0 and m["rmse_roll_deg"] < 3.0 and m["rmse_pitch_deg"] < 3.0
+
+
+def test_kf_tracks_the_onboard_estimate_on_the_mission(store):
+    # sensor_combined is logged at ~10 Hz there: too slow for INS, fine for GPS/baro
+    traj_id, _ = import_log(MISSION, store)
+    m = run_fusion(store, traj_id, 0, {"type": "kf"}, write=False).metrics
+    assert m["rmse_pos_h"] < 3.0, m
+
+
+@needs(SITL)
+def test_ekf_with_magnetometer_tracks_onboard_on_the_sitl_flight(store):
+    traj_id, _ = import_log(SITL, store)
+    m = run_fusion(store, traj_id, 0, {"type": "ekf", "sensors": ["imu", "gps", "baro", "mag"]},
+                   write=False).metrics
+    assert m["rmse_pos_h"] < 5.0 and m["rmse_roll_deg"] < 5.0 and m["rmse_pitch_deg"] < 5.0, m
+
+
+@needs(CORRUPT)
+def test_corrupted_log_imports_what_it_can_and_reports_the_rest(store, capsys):
+    main(["--store", str(store.root), "import", str(CORRUPT), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    err = capsys.readouterr().err
+    assert any("corrupted" in p for p in out["problems"])
+    assert out["samples"]["imu"] > 10000
+    traj_id = out["trajectory"]
+    ref = read_columns(store.reference_path(traj_id))
+    assert np.ptp(ref["lat"]) < 0.1  # the 10-degree jumps were dropped
+    assert "Traceback" not in err
+
+
+def test_bad_input_one_clear_line_nothing_written(tmp_path, capsys):
+    st = tmp_path / "s"
+    not_log = tmp_path / "notes.ulg"
+    not_log.write_text("this is not a log\n" * 20)
+    empty = tmp_path / "empty.ulg"
+    empty.write_bytes(b"")
+    other = tmp_path / "flight.csv"
+    other.write_text("t,x\n0,1\n")
+    for path, expect in ((not_log, "not a readable ULog"), (empty, "empty"),
+                         (other, "unknown log type `.csv`"),
+                         (tmp_path / "missing.ulg", "no such file")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--store", str(st), "import", str(path)])
+        assert exc.value.code == 2
+        e = capsys.readouterr().err.strip()
+        assert expect in e and str(path.name) in e and "\n" not in e, e
+    assert not st.exists()
+
+
+def test_below_the_minimum_is_refused_unless_allow_partial(store, monkeypatch):
+    from uavfusion.frames import UavfusionError
+    from uavfusion.pipeline import importer
+
+    real = importer.read_log
+
+    def no_imu(path, instance=0):
+        log = real(path, instance)
+        log.tables.pop("imu")
+        return log
+
+    monkeypatch.setattr(importer, "read_log", no_imu)
+    with pytest.raises(UavfusionError, match="not enough for fusion"):
+        import_log(VTOL, store)
+    assert store.trajectories() == [] and not (store.root / "measurements").exists()
+    traj_id, _ = import_log(VTOL, store, allow_partial=True)
+    assert "imu" not in store.sensors(traj_id, 0)
+
+
+def test_cli_list_and_verify_cover_imported_logs(store, capsys):
+    main(["--store", str(store.root), "import", str(BENCH)])
+    traj_id = capsys.readouterr().out.strip()
+    main(["datasets", "list", "--json", "--store", str(store.root)])
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["trajectory"] == traj_id and rows[0]["kind"] == "log"
+    main(["datasets", "verify", "--store", str(store.root)])
+    assert "0 problems" in capsys.readouterr().out
