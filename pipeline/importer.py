@@ -18,7 +18,7 @@ from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import dump_toml, to_dict
 from uavfusion.sensors import baro, gps, imu, mag
 
-READERS = {".ulg": "ulog"}
+READERS = {".ulg": "ulog", ".bin": "dataflash", ".log": "dataflash"}
 
 
 def read_log(path, instance=0):
@@ -30,8 +30,11 @@ def read_log(path, instance=0):
     kind = READERS.get(path.suffix.lower())
     if kind is None:
         raise UavfusionError(f"{path}: unknown log type `{path.suffix}` (supported: "
-                             f"{', '.join(READERS)}; DataFlash .bin and MAVLink .tlog are not "
-                             "imported yet)")
+                             f"{', '.join(READERS)}; MAVLink .tlog is not imported yet)")
+    if kind == "dataflash":
+        from uavfusion.datasets.dataflash import read_dataflash
+
+        return read_dataflash(path, instance)
     from uavfusion.datasets.ulog import read_ulog
 
     return read_ulog(path, instance)
@@ -49,7 +52,8 @@ def _assumed_params(log):
                              pos_white_v_m=max(epv, 0.8), vel_sigma_mps=max(sv, 0.1)),
         "baro": baro.BaroParams(noise_sigma_m=0.5, bias_m=0.0, bias_sigma_m=30.0,
                                 drift_sigma_m=2.0, drift_tau_s=300.0),
-        "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05),
+        "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05,
+                             declination_deg=log.meta.get("declination_deg", 0.0)),
     }
 
 
