@@ -70,6 +70,7 @@ def finish(log, t0_us=None):
         p = E.geodetic_to_ned(np.radians(c["lat"]), np.radians(c["lon"]), c["alt"], *o)
         c["pos_n"], c["pos_e"], c["pos_d"] = p[:, 0], p[:, 1], p[:, 2]
     log.meta["origin"] = list(log.origin)
+    log.meta["t0_boot_s"] = t0 / 1e6  # the log's boot clock at t = 0
     return log
 
 

@@ -18,7 +18,7 @@ from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import dump_toml, to_dict
 from uavfusion.sensors import baro, gps, imu, mag
 
-READERS = {".ulg": "ulog", ".bin": "dataflash", ".log": "dataflash"}
+READERS = {".ulg": "ulog", ".bin": "dataflash", ".log": "dataflash", ".tlog": "tlog"}
 
 
 def read_log(path, instance=0):
@@ -30,7 +30,11 @@ def read_log(path, instance=0):
     kind = READERS.get(path.suffix.lower())
     if kind is None:
         raise UavfusionError(f"{path}: unknown log type `{path.suffix}` (supported: "
-                             f"{', '.join(READERS)}; MAVLink .tlog is not imported yet)")
+                             f"{', '.join(READERS)})")
+    if kind == "tlog":
+        from uavfusion.datasets.tlog import read_tlog
+
+        return read_tlog(path, instance)
     if kind == "dataflash":
         from uavfusion.datasets.dataflash import read_dataflash
 

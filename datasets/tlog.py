@@ -1,0 +1,155 @@
+"""MAVLink telemetry (``.tlog``) import through pymavlink, one reader, one type list.
+
+Times come from the payload (``time_boot_ms`` / ``time_usec``), never from the receive
+time; a ``time_usec`` that is Unix time (GPS_RAW_INT on some autopilots) is mapped onto the
+boot clock with SYSTEM_TIME's (unix, boot) pairs.  Units on the link: RAW_IMU and SCALED_IMU
+in mG, mrad/s, mgauss; HIGHRES_IMU in m/s^2, rad/s, gauss; GPS_RAW_INT in 1e-7 deg, mm,
+cm/s, centidegrees, ``eph``/``epv`` as HDOP/VDOP x 100 (``h_acc``/``v_acc`` in mm where
+set), no vertical speed (derived from the fixes' altitude); SCALED_PRESSURE in hPa
+(turned into an ISA altitude); ATTITUDE in rad, ATTITUDE_QUATERNION [w, x, y, z];
+GLOBAL_POSITION_INT in 1e-7 deg, mm, cm/s.  Only the first system id seen (the vehicle)
+is read.
+"""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers
+from uavfusion.frames import UavfusionError
+from uavfusion.sensors.baro import isa_altitude
+
+TYPES = ["RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "GPS_RAW_INT", "SCALED_PRESSURE",
+         "ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "SYSTEM_TIME", "HEARTBEAT",
+         "STATUSTEXT"]
+G0 = 9.80665
+
+
+def read_tlog(path, instance=0):
+    from pymavlink import mavutil
+
+    try:
+        conn = mavutil.mavlink_connection(str(path))
+    except Exception as exc:
+        raise UavfusionError(f"{path}: not a readable MAVLink telemetry log ({exc})") from None
+    rows = {t: [] for t in TYPES}
+    log = LogData(str(path), "tlog")
+    sysid, n = None, 0
+    try:
+        while True:
+            m = conn.recv_match(type=TYPES)
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA":
+                continue
+            if sysid is None and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                sysid = m.get_srcSystem()
+            if sysid is not None and m.get_srcSystem() != sysid:
+                continue
+            n += 1
+            rows[m.get_type()].append(m.to_dict())
+    except Exception as exc:
+        log.problems.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
+    if n == 0:
+        raise UavfusionError(f"{path}: no MAVLink messages could be read")
+    P = log.problems
+    texts = [r.get("text", "") for r in rows["STATUSTEXT"]]
+    fw = [s for s in texts if s.startswith(("ArduCopter", "ArduPlane", "ArduRover", "PX4"))]
+    if fw:
+        log.meta["firmware"] = fw[0]
+        log.meta["vehicle"] = fw[0].split()[0]
+    st = rows["SYSTEM_TIME"]
+    unix_to_boot = None
+    if st:
+        off = np.median([r["time_unix_usec"] - r["time_boot_ms"] * 1000 for r in st
+                         if r["time_unix_usec"] > 0])
+        unix_to_boot = float(off) if np.isfinite(off) else None
+
+    def boot_us(r):
+        if "time_boot_ms" in r:
+            return int(r["time_boot_ms"]) * 1000
+        t = int(r["time_usec"])
+        if t > 10**15 and unix_to_boot is not None:  # Unix time
+            return int(t - unix_to_boot)
+        return t
+
+    def col(rs, k, s=1.0):
+        return np.array([r[k] for r in rs], float) * s
+
+    imu_rows = rows["HIGHRES_IMU"] or rows["RAW_IMU"] or rows["SCALED_IMU"]
+    if imu_rows:
+        t = np.array([boot_us(r) for r in imu_rows], np.int64)
+        i = clean_time("imu", t, P)
+        hi = imu_rows is rows["HIGHRES_IMU"]
+        sa, sg = (1.0, 1.0) if hi else (G0 * 1e-3, 1e-3)
+        log.tables["imu"] = {"t_us": t[i], **{f"acc_{a}": col(imu_rows, f"{a}acc", sa)[i]
+                                              for a in "xyz"},
+                             **{f"gyr_{a}": col(imu_rows, f"{a}gyro", sg)[i] for a in "xyz"}}
+        sm = 1e-4 if hi else 1e-7
+        log.tables["mag"] = {"t_us": t[i], **{f"mag_{a}": col(imu_rows, f"{a}mag", sm)[i]
+                                              for a in "xyz"}}
+    else:
+        P.append("no RAW_IMU, SCALED_IMU or HIGHRES_IMU: no IMU")
+    g = [r for r in rows["GPS_RAW_INT"] if r["fix_type"] >= 3]
+    if len(g) < len(rows["GPS_RAW_INT"]):
+        P.append(f"gps: {len(rows['GPS_RAW_INT']) - len(g)} samples without a 3D fix skipped")
+    if g:
+        t = np.array([boot_us(r) for r in g], np.int64)
+        i = clean_time("gps", t, P)
+        vel, cog = col(g, "vel", 0.01)[i], np.radians(col(g, "cog", 0.01)[i])
+        hacc = col(g, "h_acc", 1e-3)[i] if "h_acc" in g[0] else np.zeros(len(i))
+        vacc = col(g, "v_acc", 1e-3)[i] if "v_acc" in g[0] else np.zeros(len(i))
+        eph = np.where(hacc > 0, hacc, 2.0 * col(g, "eph", 0.01)[i])
+        epv = np.where(vacc > 0, vacc, 2.0 * col(g, "epv", 0.01)[i])
+        alt = col(g, "alt", 1e-3)[i]
+        # GPS_RAW_INT has no vertical speed: difference the fixes' own altitude
+        vd = -np.gradient(alt, t[i] / 1e6) if len(i) > 2 else np.zeros(len(i))
+        gg = {"t_us": t[i], "lat": col(g, "lat", 1e-7)[i], "lon": col(g, "lon", 1e-7)[i],
+              "alt": alt, "vel_n": vel * np.cos(cog), "vel_e": vel * np.sin(cog), "vel_d": vd,
+              "eph": eph, "epv": epv, "speed_sigma": np.full(len(i), 0.5)}
+        keep = gps_outliers(gg, P)
+        log.tables["gps"] = {k: v[keep] for k, v in gg.items()}
+    else:
+        P.append("no GPS_RAW_INT with a 3D fix: no GPS")
+    if rows["SCALED_PRESSURE"]:
+        r = rows["SCALED_PRESSURE"]
+        t = np.array([boot_us(x) for x in r], np.int64)
+        i = clean_time("baro", t, P)
+        p = col(r, "press_abs", 100.0)[i]
+        log.tables["baro"] = {"t_us": t[i], "alt": isa_altitude(p), "pressure": p}
+    else:
+        P.append("no SCALED_PRESSURE: no baro")
+    log.reference = _reference(rows, P, boot_us, col)
+    return finish(log)
+
+
+def _reference(rows, P, boot_us, col):
+    gp, att, attq = rows["GLOBAL_POSITION_INT"], rows["ATTITUDE"], rows["ATTITUDE_QUATERNION"]
+    if not gp or not (att or attq):
+        P.append("no onboard estimate (GLOBAL_POSITION_INT and ATTITUDE)")
+        return None
+    t = np.array([boot_us(r) for r in gp], np.int64)
+    i = clean_time("reference", t, P)
+    t = t[i]
+    tf = t.astype(float)
+    if attq:
+        ta = np.array([boot_us(r) for r in attq], float)
+        q = np.column_stack([col(attq, k) for k in ("q2", "q3", "q4", "q1")])
+        ypr = Rotation.from_quat(q).as_euler("ZYX")
+        ang = np.column_stack([ypr[:, 2], ypr[:, 1], ypr[:, 0]])
+    else:
+        ta = np.array([boot_us(r) for r in att], float)
+        ang = np.column_stack([col(att, k) for k in ("roll", "pitch", "yaw")])
+    ang = np.column_stack([np.interp(tf, ta, np.unwrap(ang[:, j])) for j in range(3)])
+    q = Rotation.from_euler("ZYX", ang[:, ::-1]).as_quat()
+    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    ref = {"t_us": t, "lat": col(gp, "lat", 1e-7)[i], "lon": col(gp, "lon", 1e-7)[i],
+           "alt": col(gp, "alt", 1e-3)[i], "vel_n": col(gp, "vx", 0.01)[i],
+           "vel_e": col(gp, "vy", 0.01)[i], "vel_d": col(gp, "vz", 0.01)[i],
+           "q_x": q[:, 0], "q_y": q[:, 1], "q_z": q[:, 2], "q_w": q[:, 3],
+           "roll": ang[:, 0], "pitch": ang[:, 1],
+           "yaw": (ang[:, 2] + np.pi) % (2 * np.pi) - np.pi}
+    for a in "xyz":
+        ref[f"acc_{a}"] = np.full(len(t), np.nan)
+        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
+    keep = gps_outliers(ref, P, tag="reference")
+    return {k: v[keep] for k, v in ref.items()}
