@@ -58,7 +58,13 @@ def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
         raise UavfusionError(f"no estimates for {traj_id} yet: run the experiment first")
     lf = pl.concat(frames, how="diagonal_relaxed")
     lf = lf.filter(pl.col("t") >= skip_s).with_columns(_key())
-    lf = lf.join(truth_frame(store, traj_id), on="tk", how="left")
+    if store.truth_path(traj_id).is_file():  # simulated: the steps are truth samples
+        lf = lf.join(truth_frame(store, traj_id), on="tk", how="left")
+    else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
+        ref = truth_frame(store, traj_id).with_columns((pl.col("tk") / 1e6).alias("t_ref"))
+        lf = (lf.sort("t").join_asof(ref.drop("tk").sort("t_ref"), left_on="t",
+                                     right_on="t_ref", strategy="nearest", tolerance=0.25)
+              .drop_nulls("true_pos_n"))
     def wrap(e):
         return (e + np.pi) % (2 * np.pi) - np.pi
 
@@ -208,8 +214,8 @@ def evaluate(exp, store, traj_id, *, figures=True):
         "seeds": list(exp.seeds), "seed_root": exp.seed_root,
         "filters": [
             {"filter": name, "filter_id": fid, "runs": int(r.height),
-             **{m: float(r[m].mean()) for m in r.columns if m.startswith(("rmse_", "mean_",
-                                                                         "availability"))},
+             **{m: _f(r[m].mean()) for m in r.columns if m.startswith(("rmse_", "mean_",
+                                                                      "availability"))},
              **{m: int(r[m].sum()) for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")}}
             for name, fid in filter_ids
             for r in [runs.filter(pl.col("filter_name") == name)] if r.height],
@@ -230,6 +236,11 @@ def evaluate(exp, store, traj_id, *, figures=True):
     write_atomic(exp_dir / "summary.json",
                  lambda tmp: open(tmp, "w").write(json.dumps(summary, indent=2)))
     return summary, runs
+
+
+def _f(v):
+    """A float for JSON, NaN for a metric a filter does not have (polars gives None)."""
+    return float("nan") if v is None else float(v)
 
 
 def format_table(summary):

@@ -51,7 +51,17 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     out["trajectory_3d"] = "figures/" + _save(fig, d / "trajectory_3d.png")
 
     bp = store.measurement_path(traj_id, seed, "baro")
-    if bp.is_file():
+    if bp.is_file() and not store.truth_path(traj_id).is_file():
+        # an imported log: the measurement beside the reference
+        b = read_columns(bp, ["t", "alt"])
+        fig, ax = plt.subplots(figsize=(8, 4))
+        ax.plot(truth["t"], truth["alt"], "k-", lw=2, label="onboard estimate")
+        ax.plot(b["t"], b["alt"], ".", ms=2, label="baro measurement")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("altitude (m)")
+        ax.legend(fontsize=8)
+        out["baro_generation"] = "figures/" + _save(fig, d / "baro_generation.png")
+    elif bp.is_file():
         from uavfusion.sensors.baro import isa_altitude
 
         b = read_columns(bp)
@@ -68,11 +78,10 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
         ax.legend(fontsize=8)
         out["baro_generation"] = "figures/" + _save(fig, d / "baro_generation.png")
 
-    first = lf.filter(pl.col("seed") == seed).select(
-        "filter_name", "t", "e_h", "gyr_bias_z", "gyr_bias_z_std", "true_gyr_bias_z",
-        "gyr_bias_x", "gyr_bias_x_std", "true_gyr_bias_x").collect() if "gyr_bias_z" in \
-        lf.collect_schema().names() else lf.filter(pl.col("seed") == seed).select(
-        "filter_name", "t", "e_h").collect()
+    names = lf.collect_schema().names()
+    want = ["filter_name", "t", "e_h", "gyr_bias_z", "gyr_bias_z_std", "true_gyr_bias_z",
+            "gyr_bias_x", "gyr_bias_x_std", "true_gyr_bias_x"]
+    first = lf.filter(pl.col("seed") == seed).select([c for c in want if c in names]).collect()
     gp = store.measurement_path(traj_id, seed, "gps")
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True,
                                   gridspec_kw={"height_ratios": [3, 1]})
@@ -109,8 +118,9 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
                 ax.fill_between(r["t"].to_numpy(), est - 3 * sd, est + 3 * sd, alpha=0.3,
                                 label="estimate +- 3 sigma")
                 ax.plot(r["t"], est, lw=1, label="estimate")
-                ax.plot(r["t"], np.degrees(r[f"true_gyr_bias_{a}"].to_numpy()) * 3600, "k--",
-                        lw=1, label="true bias")
+                if f"true_gyr_bias_{a}" in r.columns:  # simulated flights know the truth
+                    ax.plot(r["t"], np.degrees(r[f"true_gyr_bias_{a}"].to_numpy()) * 3600,
+                            "k--", lw=1, label="true bias")
                 ax.set_ylabel(f"gyro bias {a} (deg/h)")
                 lo, hi = np.percentile(est, [2, 98])
                 pad = max(hi - lo, 1.0)

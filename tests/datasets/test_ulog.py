@@ -147,3 +147,22 @@ def test_cli_list_and_verify_cover_imported_logs(store, capsys):
     assert rows[0]["trajectory"] == traj_id and rows[0]["kind"] == "log"
     main(["datasets", "verify", "--store", str(store.root)])
     assert "0 problems" in capsys.readouterr().out
+
+
+def test_experiment_on_an_imported_log_compares_with_the_onboard_estimator(store, tmp_path):
+    from uavfusion.pipeline.evaluate import evaluate
+    from uavfusion.pipeline.experiment import load_experiment
+    from uavfusion.pipeline.montecarlo import run_experiment
+
+    traj_id, _ = import_log(VTOL, store)
+    f = tmp_path / "log.toml"
+    f.write_text(f'name = "onlog"\ntrajectory = "{traj_id}"\nseeds = [0]\n'
+                 '[sensors]\nimu = {{}}\ngps = {{}}\nbaro = {{}}\n'.replace("{{}}", "{}")
+                 + '[[filter]]\nname = "ekf"\ntype = "ekf"\n[[filter]]\nname = "kf"\n'
+                 'type = "kf"\n[evaluation]\nskip_s = 1\n')
+    exp = load_experiment(f)
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert not rep.failed
+    summary, runs = evaluate(exp, store, traj_id, figures=False)
+    assert summary["versus"] == "vs onboard estimator"
+    assert runs["rmse_pos_h"].is_finite().all() and (runs["rmse_pos_h"] < 3.0).all()
