@@ -43,28 +43,35 @@ def truth_frame(store, traj_id):
 
 
 def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
-    """A lazy frame of every run's estimates joined to the truth, with their errors."""
-    frames = []
+    """Lazy frames of every run's estimates joined to the truth, with their errors: one
+    frame per run file (a file is scanned in its row order, so per-run sums do not depend
+    on the parallelism)."""
+    simulated = store.truth_path(traj_id).is_file()
+    truth = truth_frame(store, traj_id)
+    parts = []
     for name, fid in filter_ids:
-        files = [store.estimates_path(traj_id, s, fid) for s in seeds]
-        files = [str(f) for f in files if f.is_file()]
-        if not files:
-            continue
-        lf = pl.scan_parquet(files, hive_partitioning=True)
-        frames.append(lf.filter(pl.col("seed").is_in(list(seeds)))
-                      .with_columns(pl.lit(name).alias("filter_name"),
-                                    pl.lit(fid).alias("filter_id")))
-    if not frames:
+        for s in seeds:
+            f = store.estimates_path(traj_id, s, fid)
+            if not f.is_file():
+                continue
+            lf = (pl.scan_parquet(str(f))
+                  .with_columns(pl.lit(name).alias("filter_name"), pl.lit(fid).alias("filter_id"),
+                                pl.lit(s, dtype=pl.Int64).alias("seed"))
+                  .filter(pl.col("t") >= skip_s).with_columns(_key()))
+            if simulated:  # the steps are truth samples
+                lf = lf.join(truth, on="tk", how="left")
+            else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
+                ref = truth.with_columns((pl.col("tk") / 1e6).alias("t_ref")).drop("tk")
+                lf = (lf.join_asof(ref.sort("t_ref"), left_on="t", right_on="t_ref",
+                                   strategy="nearest", tolerance=0.25)
+                      .drop_nulls("true_pos_n"))
+            parts.append(_errors(lf))
+    if not parts:
         raise UavfusionError(f"no estimates for {traj_id} yet: run the experiment first")
-    lf = pl.concat(frames, how="diagonal_relaxed")
-    lf = lf.filter(pl.col("t") >= skip_s).with_columns(_key())
-    if store.truth_path(traj_id).is_file():  # simulated: the steps are truth samples
-        lf = lf.join(truth_frame(store, traj_id), on="tk", how="left")
-    else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
-        ref = truth_frame(store, traj_id).with_columns((pl.col("tk") / 1e6).alias("t_ref"))
-        lf = (lf.sort("t").join_asof(ref.drop("tk").sort("t_ref"), left_on="t",
-                                     right_on="t_ref", strategy="nearest", tolerance=0.25)
-              .drop_nulls("true_pos_n"))
+    return parts
+
+
+def _errors(lf):
     def wrap(e):
         return (e + np.pi) % (2 * np.pi) - np.pi
 
@@ -81,21 +88,35 @@ def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
     ).with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h"))
 
 
+def combined(parts):
+    """All runs in one lazy frame (for statistics across runs and figures)."""
+    return pl.concat(parts, how="diagonal_relaxed")
+
+
 def _rms(expr):
     return (expr**2).mean().sqrt()
 
 
-def per_run(lf, ev):
-    """One row per (filter, seed) with its metrics."""
-    a, b = pl.col("pos_n_std") ** 2, pl.col("pos_e_std") ** 2
-    c = pl.col("pos_ne_cov") if "pos_ne_cov" in lf.collect_schema().names() else pl.lit(0.0)
-    major = ((a + b) / 2 + (((a - b) / 2) ** 2 + c**2).sqrt()).sqrt()
+def per_run(parts, ev):
+    """One row per (filter, seed) with its metrics, aggregated run file by run file."""
     kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
     kv = float(stats.norm.isf(ev.integrity_risk / 2))
-    lf = lf.with_columns((kh * major).alias("hpl"), (kv * pl.col("pos_d_std")).alias("vpl"))
+    rows = []
+    for lf in parts:
+        names = lf.collect_schema().names()
+        a, b = pl.col("pos_n_std") ** 2, pl.col("pos_e_std") ** 2
+        c = pl.col("pos_ne_cov") if "pos_ne_cov" in names else pl.lit(0.0)
+        major = ((a + b) / 2 + (((a - b) / 2) ** 2 + c**2).sqrt()).sqrt()
+        lf = lf.with_columns((kh * major).alias("hpl"), (kv * pl.col("pos_d_std")).alias("vpl"))
+        rows.append(lf.select([pl.col("filter_name").first(), pl.col("filter_id").first(),
+                               pl.col("seed").first(), *_aggs(ev, names)]))
+    return pl.concat(pl.collect_all(rows), how="diagonal_relaxed").sort(["filter_name",
+                                                                          "seed"])
+
+
+def _aggs(ev, names):
     ah, av = ev.alert_limit_h_m, ev.alert_limit_v_m
     ed = pl.col("e_d").abs()
-    names = lf.collect_schema().names()
     aggs = [
         _rms(pl.col("e_n")).alias("rmse_pos_n"), _rms(pl.col("e_e")).alias("rmse_pos_e"),
         _rms(pl.col("e_d")).alias("rmse_pos_d"), _rms(pl.col("e_h")).alias("rmse_pos_h"),
@@ -120,11 +141,7 @@ def per_run(lf, ev):
     for s in DOFS:
         if f"{s}_nis" in names:
             aggs.append(pl.col(f"{s}_nis").mean().alias(f"mean_nis_{s}"))
-    # sorted first: a parallel scan may order rows differently from run to run, and the
-    # sums of a mean then differ in the last bit
-    return (lf.sort(["filter_name", "seed", "t"])
-            .group_by(["filter_name", "filter_id", "seed"], maintain_order=True).agg(aggs)
-            .sort(["filter_name", "seed"]).collect())
+    return aggs
 
 
 def ensemble_over_time(lf, every_s=1.0):
@@ -199,8 +216,9 @@ def evaluate(exp, store, traj_id, *, figures=True):
     for table in exp.filters:
         cfg, _ = make_filter(table, exp.source)
         filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
-    lf = scan_runs(store, traj_id, filter_ids, exp.seeds, exp.evaluation.skip_s)
-    runs = per_run(lf, exp.evaluation)
+    parts = scan_runs(store, traj_id, filter_ids, exp.seeds, exp.evaluation.skip_s)
+    runs = per_run(parts, exp.evaluation)
+    lf = combined(parts)
     exp_dir = store.root / "experiments" / exp.exp_id
     exp_dir.mkdir(parents=True, exist_ok=True)
     meta_ref = read_metadata(store.truth_path(traj_id) if store.truth_path(traj_id).is_file()

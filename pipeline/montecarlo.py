@@ -41,16 +41,28 @@ class RunReport:
     seconds: float = 0.0
 
 
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "POLARS_MAX_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+
+
 def _job(root, traj_id, seed, table, selection, record):
-    """One fusion job in a worker process: returns (ok, message)."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    """One fusion job in a worker process: returns (ok, message).
+
+    The worker is one of N parallel jobs: BLAS, pyarrow and polars get one thread each
+    (their own pools made two workers barely faster than one: 1.10x measured)."""
+    import pyarrow as pa
+    from threadpoolctl import threadpool_limits
+
+    pa.set_cpu_count(1)
+    pa.set_io_thread_count(1)
     from uavfusion.pipeline.fusion import run_fusion
     from uavfusion.pipeline.recording import make_recorder
 
     store = Store(root)
     try:
-        rec = make_recorder(store) if record else None
-        res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec)
+        with threadpool_limits(1):
+            rec = make_recorder(store) if record else None
+            res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec)
         return True, res.diverged
     except Exception as exc:  # reported with the job's key; the others go on
         return False, f"{type(exc).__name__}: {exc}"
@@ -93,16 +105,17 @@ def executor(kind="local", workers=None, scheduler=None):
     if kind == "local":
         import multiprocessing as mp
 
-        old = os.environ.get("OPENBLAS_NUM_THREADS")
-        os.environ["OPENBLAS_NUM_THREADS"] = "1"  # inherited by the spawned workers
+        old = {k: os.environ.get(k) for k in ONE_THREAD}
+        os.environ.update(ONE_THREAD)  # inherited by the spawned workers, read at import
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
 
         def close():
             ex.shutdown(wait=True, cancel_futures=True)
-            if old is None:
-                os.environ.pop("OPENBLAS_NUM_THREADS", None)
-            else:
-                os.environ["OPENBLAS_NUM_THREADS"] = old
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         return ex, close
     if kind == "dask":
         try:
@@ -112,7 +125,8 @@ def executor(kind="local", workers=None, scheduler=None):
             raise UavfusionError("the dask executor needs `pip install uavfusion[dask]`") from None
         # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536, which cost numpy tasks 21 % here
         dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                         "distributed.nanny.pre-spawn-environ.OPENBLAS_NUM_THREADS": 1})
+                         **{f"distributed.nanny.pre-spawn-environ.{k}": v
+                            for k, v in ONE_THREAD.items()}})
         if scheduler:
             client = Client(scheduler)
             cluster = None
