@@ -1,6 +1,6 @@
-"""Benchmark: import throughput (MB/s) of every PX4 ULog of the set, and pyulog's parse with
-and without the topic filter, in one run.  Prints JSON.  (DataFlash and tlog import are not
-built yet.)
+"""Benchmark: import throughput (MB/s) of every log of the set (PX4 ULog through pyulog with
+its topic filter, ArduPilot DataFlash and MAVLink telemetry through pymavlink with one type
+list), and pyulog's parse with and without the topic filter, in one run.  Prints JSON.
 """
 
 import contextlib
@@ -14,8 +14,10 @@ from uavfusion.datasets.store import Store
 from uavfusion.pipeline.importer import import_log
 
 ROOT = Path(__file__).resolve().parents[1]
-LOGS = sorted({*(ROOT.parent / "shared" / "realdata" / "px4").glob("*.ulg"),
-               *(ROOT / "tests" / "data").glob("*.ulg")}, key=lambda p: p.name)
+REAL = ROOT.parent / "shared" / "realdata"
+LOGS = sorted({*(REAL / "px4").glob("*.ulg"), *(ROOT / "tests" / "data").glob("*.ulg"),
+               *(REAL / "ardupilot").glob("*.[bB][iI][nN]"), *(REAL / "ardupilot").glob("*.tlog")},
+              key=lambda p: p.name)
 
 
 def main():
@@ -34,18 +36,19 @@ def main():
             with contextlib.redirect_stdout(io.StringIO()):
                 traj_id, log = import_log(p, Store(d), allow_partial=True)
             t_imp = time.perf_counter() - t0
-            with contextlib.redirect_stdout(io.StringIO()):
-                t0 = time.perf_counter()
-                ULog(str(p), message_name_filter_list=TOPICS)
-                t_f = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                ULog(str(p))
-                t_all = time.perf_counter() - t0
-            rows.append({"log": p.name, "mb": round(mb, 2), "import_s": round(t_imp, 3),
-                         "import_mb_per_s": round(mb / t_imp, 1),
-                         "pyulog_filtered_s": round(t_f, 3), "pyulog_all_topics_s": round(t_all, 3),
-                         "samples": {k: len(v["t"]) for k, v in log.tables.items()},
-                         "problems": len(log.problems)})
+            row = {"log": p.name, "format": log.format, "mb": round(mb, 2),
+                   "import_s": round(t_imp, 3), "import_mb_per_s": round(mb / t_imp, 1),
+                   "samples": {k: len(v["t"]) for k, v in log.tables.items()},
+                   "problems": len(log.problems)}
+            if p.suffix == ".ulg":
+                with contextlib.redirect_stdout(io.StringIO()):
+                    t0 = time.perf_counter()
+                    ULog(str(p), message_name_filter_list=TOPICS)
+                    row["pyulog_filtered_s"] = round(time.perf_counter() - t0, 3)
+                    t0 = time.perf_counter()
+                    ULog(str(p))
+                    row["pyulog_all_topics_s"] = round(time.perf_counter() - t0, 3)
+            rows.append(row)
     print(json.dumps({"benchmark": "import", "logs": rows}, indent=2))
 
 
