@@ -37,7 +37,7 @@ from numba import njit
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.init import initial_state, leveling_jacobian
-from uavfusion.filters.ins import WS, ins_step, nav_rates, quat_to_dcm, rotvec_mul_quat
+from uavfusion.filters.ins import WS, ins_step, nav_rates, quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import positive
 
@@ -50,7 +50,7 @@ XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
 # parameter vector layout
 (Q_G, Q_A, Q_BG, Q_BA, R_GWH, R_GWV, GM_H, GM_V, TAU_G, R_GV, R_B, Q_BB, R_M, N_PAR) = range(14)
 
-_A, _E2 = E.A, E.E2
+_A = E.A
 
 
 @njit(cache=True)
@@ -61,11 +61,8 @@ def _correct(x, dx, flat):
         x[1] -= dx[1]
         x[2] -= dx[2]
     else:
-        lat, h = x[0], x[2]
-        sl = np.sin(lat)
-        w = np.sqrt(1.0 - _E2 * sl * sl)
-        rn = _A * (1.0 - _E2) / w**3 + h
-        re = _A / w + h
+        lat = x[0]
+        rn, re = radii_h(lat, x[2])
         x[0] -= dx[0] / rn
         x[1] -= dx[1] / (re * np.cos(lat))
         x[2] += dx[2]
@@ -274,10 +271,7 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
                     yg[i] = gps_p[ig, i] - x[i] - x[XGE + i]
             else:
                 lat, h = x[0], x[2]
-                sl = np.sin(lat)
-                w = np.sqrt(1.0 - _E2 * sl * sl)
-                rn = _A * (1.0 - _E2) / w**3 + h
-                re = _A / w + h
+                rn, re = radii_h(lat, h)
                 yg[0] = (gps_p[ig, 0] - lat) * rn - x[XGE]
                 yg[1] = (gps_p[ig, 1] - x[1]) * re * np.cos(lat) - x[XGE + 1]
                 yg[2] = -(gps_p[ig, 2] - h) - x[XGE + 2]

@@ -29,6 +29,14 @@ def gravity(lat, h):
 
 
 @njit(cache=True)
+def radii_h(lat, h):
+    """``(R_N + h, R_E + h)``: meridian and transverse radii plus height (m)."""
+    sl = np.sin(lat)
+    w = np.sqrt(1.0 - _E2 * sl * sl)
+    return _A * (1.0 - _E2) / w**3 + h, _A / w + h
+
+
+@njit(cache=True)
 def quat_to_dcm(q, C):
     x, y, z, w = q[0], q[1], q[2], q[3]
     C[0, 0] = 1 - 2 * (y * y + z * z)
@@ -86,9 +94,7 @@ def nav_rates(lat, h, vn, ve, flat, w_ie, w_en):
             w_en[i] = 0.0
         return 1.0, 1.0
     sl, cl = np.sin(lat), np.cos(lat)
-    w = np.sqrt(1.0 - _E2 * sl * sl)
-    rn = _A * (1.0 - _E2) / w**3 + h
-    re = _A / w + h
+    rn, re = radii_h(lat, h)
     w_ie[0], w_ie[1], w_ie[2] = _OM * cl, 0.0, -_OM * sl
     w_en[0], w_en[1], w_en[2] = ve / re, -vn / rn, -ve * sl / cl / re
     return rn, re

@@ -27,12 +27,10 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
-from uavfusion.filters.ins import rotvec_mul_quat
+from uavfusion.filters.ins import radii_h, rotvec_mul_quat
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import positive
-
-_A, _E2 = E.A, E.E2
 
 
 @njit(cache=True)
@@ -42,11 +40,8 @@ def _diff(xe, xt, flat, d):
         for i in range(3):
             d[i] = xe[i] - xt[i]
     else:
-        lat, h = xe[0], xe[2]
-        sl = np.sin(lat)
-        w = np.sqrt(1.0 - _E2 * sl * sl)
-        rn = _A * (1.0 - _E2) / w**3 + h
-        re = _A / w + h
+        lat = xe[0]
+        rn, re = radii_h(lat, xe[2])
         d[0] = (xe[0] - xt[0]) * rn
         d[1] = (xe[1] - xt[1]) * re * np.cos(lat)
         d[2] = -(xe[2] - xt[2])

@@ -18,6 +18,7 @@ grid twice as fine as the output), compiled with numba because it is inherently 
 import numpy as np
 from numba import njit
 
+from uavfusion.filters.ins import gravity
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler
 from uavfusion.pipeline.trajectory import compile_phases, profile
@@ -28,14 +29,6 @@ TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
 FORCE_COLUMNS = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
-_GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
-
-
-@njit(cache=True)
-def _gravity(lat, h):
-    s2 = np.sin(lat) ** 2
-    g0 = _GEQ * (1.0 + _K * s2) / np.sqrt(1.0 - _E2 * s2)
-    return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 / _A**2 * h * h)
 
 
 @njit(cache=True)
@@ -76,7 +69,7 @@ def _rhs(x, F, M, mass, inertia, flat, g_ref, dx):
         dx[2] = -vd
         dx[3] = fn - (ae * vd - ad * ve)
         dx[4] = fe - (ad * vn - an * vd)
-        dx[5] = fd - (an * ve - ae * vn) + _gravity(lat, h)
+        dx[5] = fd - (an * ve - ae * vn) + gravity(lat, h)
         inn, ine, ind = ien + enn, ene, ied + ened
         ox = wx - (c00 * inn + c10 * ine + c20 * ind)
         oy = wy - (c01 * inn + c11 * ine + c21 * ind)
