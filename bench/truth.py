@@ -2,7 +2,8 @@
 
 Prints JSON: wall seconds (best of 3, after one warm-up that compiles the numba kernels),
 truth samples per second, and the split between the kinematic profile / inverse dynamics
-(numpy, on the half-step grid) and the forward RK4 6DoF integration (numba).
+(numpy, at the output samples) and the forward RK4 6DoF integration (numba, midpoint
+forces interpolated).
 """
 
 import dataclasses
@@ -37,7 +38,7 @@ def main():
         wall, (truth, _, _) = best(lambda spec=spec: flight.simulate(spec))
         phases, g = compile_phases(spec)
         n = len(truth["t"])
-        t2 = np.arange(2 * n - 1) / (2 * rate)
+        t2 = np.arange(n) / rate  # the profile is evaluated at the output samples
         prof_s, _ = best(lambda s=spec, t2=t2, ph=phases, g=g: profile(s, t2, ph, g))
         results.append({"rate_hz": rate, "samples": n, "flight_s": float(truth["t"][-1]),
                         "wall_s": round(wall, 4), "samples_per_s": round(n / wall),

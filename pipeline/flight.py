@@ -11,8 +11,9 @@ velocity ``v_n``, attitude ``q_nb`` ``[x, y, z, w]`` and the inertial body rate
 * attitude: ``q_dot = 1/2 q (x) [omega_nb_b, 0]`` with
   ``omega_nb_b = omega_ib_b - C_bn (omega_ie_n + omega_en_n)``.
 
-Classic RK4 with the forces at the step ends and the midpoint (the profile is evaluated on a
-grid twice as fine as the output), compiled with numba because it is inherently sequential.
+Classic RK4 with the forces at the step ends and the midpoint (the midpoint forces are
+interpolated to 4th order from the output samples), compiled with numba because it is
+inherently sequential.
 """
 
 import numpy as np
@@ -141,8 +142,14 @@ def simulate(spec):
     phases, g_ref = compile_phases(spec)
     t_out = output_times(spec)
     dt = 1.0 / spec.rate_hz
-    t2 = np.arange(2 * len(t_out) - 1) * (0.5 * dt)
-    prof2 = profile(spec, t2, phases, g_ref)
+    prof = profile(spec, t_out, phases, g_ref)
+    # RK4 needs the forces at the half steps too: 4-point (4th-order) interpolation of the
+    # smooth (C2) force and moment series, a third of the cost of evaluating the profile
+    # on a grid twice as fine, at the same accuracy
+    F2 = _with_midpoints(prof["F_b"])
+    M2 = _with_midpoints(prof["M_b"])
+    prof2 = {"lat": prof["lat"], "lon": prof["lon"], "h": prof["h"], "v_n": prof["v_n"],
+             "q_nb": prof["q_nb"], "omega_ib_b": prof["omega_ib_b"], "F_b": F2, "M_b": M2}
     flat = spec.earth == "flat"
     x0 = np.empty(13)
     if flat:
@@ -153,8 +160,8 @@ def simulate(spec):
     x0[6:10] = prof2["q_nb"][0]
     x0[10:13] = prof2["omega_ib_b"][0]
     inertia = np.asarray(spec.vehicle.inertia_kgm2, float)
-    X = integrate_rk4(x0, np.ascontiguousarray(prof2["F_b"]), np.ascontiguousarray(
-        prof2["M_b"]), dt, float(spec.vehicle.mass_kg), inertia, flat, float(g_ref))
+    X = integrate_rk4(x0, F2, M2, dt, float(spec.vehicle.mass_kg), inertia, flat,
+                      float(g_ref))
     st = spec.start
     lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), st.alt_m
     if flat:
@@ -166,12 +173,27 @@ def simulate(spec):
     q = X[:, 6:10]
     q = q * np.where(q[:, 3:4] < 0, -1.0, 1.0)  # one hemisphere, w >= 0
     rpy = quat_to_euler(q)
-    F_b = prof2["F_b"][::2]
-    M_b = prof2["M_b"][::2]
+    F_b, M_b = prof["F_b"], prof["M_b"]
     f_b = F_b / spec.vehicle.mass_kg
     cols = [t_out, *pos_n.T, *X[:, 3:6].T, *q.T, *rpy.T, *f_b.T, *X[:, 10:13].T,
             np.degrees(lat), np.degrees(lon), h]
     truth = dict(zip(TRUTH_COLUMNS, cols, strict=True))
     forces = dict(zip(FORCE_COLUMNS, [t_out, *F_b.T, *M_b.T], strict=True))
-    prof = {k: (v[::2] if isinstance(v, np.ndarray) else v) for k, v in prof2.items()}
     return truth, forces, prof
+
+
+def _with_midpoints(y):
+    """``y`` (n, 3) sampled every dt, with its values at the half steps inserted (2n-1, 3):
+    ``(-y[k-1] + 9 y[k] + 9 y[k+1] - y[k+2]) / 16`` inside, one-sided cubic at the ends."""
+    n = len(y)
+    out = np.empty((2 * n - 1, y.shape[1]))
+    out[0::2] = y
+    if n < 4:
+        out[1::2] = 0.5 * (y[:-1] + y[1:])
+        return out
+    mid = np.empty((n - 1, y.shape[1]))
+    mid[1:-1] = (-y[:-3] + 9.0 * y[1:-2] + 9.0 * y[2:-1] - y[3:]) / 16.0
+    mid[0] = (5.0 * y[0] + 15.0 * y[1] - 5.0 * y[2] + y[3]) / 16.0
+    mid[-1] = (5.0 * y[-1] + 15.0 * y[-2] - 5.0 * y[-3] + y[-4]) / 16.0
+    out[1::2] = mid
+    return out

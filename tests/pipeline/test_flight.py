@@ -161,3 +161,13 @@ def test_landing_touches_down_on_the_runway():
     np.testing.assert_allclose(speed, spec.segments[-1].touchdown_speed_mps, rtol=1e-3)
     np.testing.assert_allclose(truth["vel_d"][-1], spec.segments[-1].touchdown_sink_mps,
                                rtol=1e-3)
+
+
+def test_midpoint_forces_are_exact_for_cubics():
+    from uavfusion.pipeline.flight import _with_midpoints
+
+    t = np.arange(40) * 0.1
+    y = np.column_stack([t**3 - 2 * t, 0.5 * t**2, np.ones_like(t)])
+    tm = np.arange(79) * 0.05
+    ref = np.column_stack([tm**3 - 2 * tm, 0.5 * tm**2, np.ones_like(tm)])
+    np.testing.assert_allclose(_with_midpoints(y), ref, atol=1e-12)
