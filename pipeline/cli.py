@@ -388,7 +388,8 @@ def build_parser():
     sp.add_argument("experiment", help="experiment file or the name of a stored experiment")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
-    sp = add("import", cmd_import, "import a real flight log (PX4 .ulg) into the store: "
+    sp = add("import", cmd_import, "import a real flight log (PX4 .ulg, ArduPilot .bin/.log, "
+             "MAVLink .tlog) into the store: "
              "measurements under seed 0, the autopilot's estimate as the reference")
     sp.add_argument("log", help="log file")
     sp.add_argument("--name", help="name of the trajectory (default: the file name)")
