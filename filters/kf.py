@@ -12,7 +12,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
-from uavfusion.filters.kinematic import curvature_drop, cv_matrices, events, tangent_velocity
+from uavfusion.filters.kinematic import cv_matrices, events, measurement, tangent_velocity
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import positive
 
@@ -111,7 +111,7 @@ class KF:
         x0, P0, t0 = initial(streams, am, cfg)
         kf = KalmanFilter(dim_x=10, dim_z=6)
         kf.x, kf.P = x0.copy(), P0.copy()
-        (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
+        models = measurement_models(am, cfg)
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         ev = [e for e in events(streams, cfg.sensors) if e[0] >= t0]
@@ -130,13 +130,7 @@ class KF:
             while j < len(ev) and ev[j][0] == t:
                 _, which, i = ev[j]
                 j += 1
-                if which == 0:
-                    z = np.concatenate([streams.gps["pos"][i], vel_t[i]])
-                    H, R = Hg, Rg
-                else:
-                    z = np.array([streams.baro["alt"][i] - streams.origin[2]
-                                  - curvature_drop(kf.x[:3])[0]])
-                    H, R = Hb, Rb
+                z, H, R = measurement(streams, which, i, vel_t, kf.x[:3], models)
                 y = z - H @ kf.x
                 S = H @ kf.P @ H.T + R
                 d2 = float(y @ np.linalg.solve(S, y))

@@ -44,3 +44,14 @@ def cv_matrices(dt, q_acc):
     F = np.array([[1.0, dt], [0.0, 1.0]])
     Q = q_acc * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
     return F, Q
+
+
+def measurement(streams, which, i, vel_t, pos, models):
+    """``(z, H, R)`` of aiding event ``i`` (``which`` 0: GPS fix, 1: baro sample); ``pos``
+    (3,) is the current position estimate, for the baro's curvature correction, and
+    ``models`` the ``((Hg, Rg), (Hb, Rb))`` of :func:`kf.measurement_models`."""
+    (Hg, Rg), (Hb, Rb) = models
+    if which == 0:
+        return np.concatenate([streams.gps["pos"][i], vel_t[i]]), Hg, Rg
+    z = streams.baro["alt"][i] - streams.origin[2] - curvature_drop(pos)[0]
+    return np.array([z]), Hb, Rb

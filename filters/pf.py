@@ -35,7 +35,7 @@ import numpy as np
 from uavfusion.filters import resample
 from uavfusion.filters.base import chi2_gate, register
 from uavfusion.filters.kf import KfConfig, initial, kinematic_output, measurement_models, transition
-from uavfusion.filters.kinematic import curvature_drop, events, tangent_velocity
+from uavfusion.filters.kinematic import events, measurement, tangent_velocity
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import require
 
@@ -86,7 +86,7 @@ class PF:
         x0, P0, t0 = initial(streams, am, cfg)
         X = rng.multivariate_normal(x0, P0, size=N, method="cholesky")
         w = np.full(N, 1.0 / N)
-        (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
+        models = measurement_models(am, cfg)
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         resampler = resample.METHODS[cfg.resample]
@@ -112,19 +112,14 @@ class PF:
             Xp = X @ F.T  # noise-free prediction of every particle
             # gate each measurement of this time against the predicted particle cloud
             Hs, zs, Rs = [], [], []
-            while j < len(ev) and ev[j][0] == t:
-                _, which, i = ev[j]
-                j += 1
-                if which == 0:
-                    z = np.concatenate([streams.gps["pos"][i], vel_t[i]])
-                    H, R = Hg, Rg
-                else:
-                    z = np.array([streams.baro["alt"][i] - streams.origin[2]
-                                  - curvature_drop(w @ Xp[:, :3])[0]])
-                    H, R = Hb, Rb
+            if j < len(ev) and ev[j][0] == t:  # the predicted cloud, once per time step
                 mean = w @ Xp
                 D = Xp - mean
                 Pp = (D * w[:, None]).T @ D + Q
+            while j < len(ev) and ev[j][0] == t:
+                _, which, i = ev[j]
+                j += 1
+                z, H, R = measurement(streams, which, i, vel_t, mean[:3], models)
                 y = z - H @ mean
                 d2 = float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
                 nis[k, which] = d2

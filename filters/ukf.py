@@ -135,15 +135,6 @@ def state_add(x, dx):
     return out
 
 
-class _Points(MerweScaledSigmaPoints):
-    """filterpy's Merwe points and weights; sigma points built without a Python loop."""
-
-    def sigma_points(self, x, P):
-        lam = self.alpha**2 * (self.n + self.kappa) - self.n
-        U = np.linalg.cholesky((lam + self.n) * P).T  # rows as filterpy's scipy cholesky
-        return np.vstack([x, x + U, x - U])
-
-
 def ut(sigmas, Wm, Wc, noise_cov):
     """filterpy's ``unscented_transform`` for plain residuals, without its ``diag(Wc)``
     product of size (2n+1)^2."""
@@ -154,11 +145,6 @@ def ut(sigmas, Wm, Wc, noise_cov):
 
 class _UKF(UnscentedKalmanFilter):
     """filterpy's UKF with its per-sigma-point loops vectorized (same formulas)."""
-
-    def predict_batch(self, propagate, Q):
-        sigmas = self.points_fn.sigma_points(self.x, self.P)
-        self.sigmas_f = propagate(sigmas)
-        self.x, self.P = ut(self.sigmas_f, self.Wm, self.Wc, Q)
 
     def redraw(self):
         self.sigmas_f = merwe_sigmas(self.x, self.P, self.points_fn.alpha**2 * (
@@ -203,7 +189,7 @@ class UKF:
             raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
         x, P0, init = K.initial_filter_state(streams, self.assumed, cfg)
         par = K._params(self.assumed, cfg)
-        pts = _Points(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
+        pts = MerweScaledSigmaPoints(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
         scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
         ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
         ukf.state_add = state_add

@@ -14,6 +14,7 @@ import numpy as np
 
 from uavfusion.datasets.store import Store, read_metadata, table_from_columns, write_table
 from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.simulate import load_truth
 
 #: columns stored as float32 (their noise is far above float32's resolution); the rest,
@@ -106,7 +107,7 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
     plan = {s: _todo(store, traj_id, s, config, force) for s in seeds}
     jobs = [s for s in seeds if plan[s]]
     skipped = [s for s in seeds if not plan[s]]
-    bar = _progress(progress, len(jobs), traj_id)
+    bar = Bar(progress, len(jobs), f"generating {traj_id}", unit="seeds")
     if workers <= 1 or len(jobs) <= 1:
         for s in jobs:
             write_seed(store, traj_id, s, config, truth, plan[s])
@@ -120,25 +121,3 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
                 bar.advance()
     bar.close()
     return {"generated": jobs, "skipped": skipped}
-
-
-class _progress:
-    """A rich progress bar over seeds (or nothing)."""
-
-    def __init__(self, on, total, label):
-        self.p = None
-        if on and total:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-            self.p = Progress("[progress.description]{task.description}", BarColumn(),
-                              MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
-            self.p.start()
-            self.task = self.p.add_task(f"generating {label}", total=total)
-
-    def advance(self):
-        if self.p:
-            self.p.advance(self.task)
-
-    def close(self):
-        if self.p:
-            self.p.stop()

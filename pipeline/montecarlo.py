@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from uavfusion.datasets.store import Store, read_metadata, write_text
 from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.progress import Bar
 
 
 @dataclass
@@ -167,7 +168,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     report.skipped = [j.key for j in jobs if j not in todo]
     if todo:
         ex, close = executor(executor_kind, workers, scheduler)
-        bar = _Bar(progress, len(todo), exp.exp_id)
+        bar = Bar(progress, len(todo), exp.exp_id, unit="jobs")
         try:
             futs = {ex.submit(_job, str(store.root), traj_id, j.seed, j.table, exp.selection,
                               j.record): j for j in todo}
@@ -188,38 +189,3 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
             close()
     report.seconds = time.perf_counter() - t0
     return report
-
-
-class _Bar:
-    def __init__(self, on, total, label):
-        self.p = None
-        if on and total:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self.p = Progress("[progress.description]{task.description}", BarColumn(),
-                              MofNCompleteColumn(), "jobs", TimeElapsedColumn(),
-                              TimeRemainingColumn(), transient=True)
-            self.p.start()
-            self.task = self.p.add_task(label, total=total)
-
-    def advance(self):
-        if self.p:
-            self.p.advance(self.task)
-
-    def log(self, msg):
-        import sys
-
-        if self.p:
-            self.p.console.print(msg)
-        else:
-            print(msg, file=sys.stderr)
-
-    def close(self):
-        if self.p:
-            self.p.stop()

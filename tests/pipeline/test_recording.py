@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+import urllib.parse
 import urllib.request
 
 import numpy as np
@@ -229,8 +230,6 @@ def test_datasets_show_rrd_records_truth_and_the_baro_generation_steps(turn, cap
               "/world/truth/pose", "/imu/gyr_x"):
         assert rows[e] == n, e
 
-
-import urllib.parse  # noqa: E402
 
 
 def test_chunked_ekf_run_equals_the_whole_run_and_streams_as_it_goes(turn):
