@@ -6,6 +6,7 @@ Euler angles are ZYX (yaw, pitch, roll) and returned as ``(n, 3)`` arrays ordere
 """
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 
@@ -124,3 +125,34 @@ def dcm_to_quat_fast(C):
             v[:, 3] = (c[:, l_, j] - c[:, j, l_]) / s
             q[m] = v
     return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+@njit(cache=True)
+def _wrap(a):
+    """Angle (rad) into [-pi, pi)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit(cache=True)
+def quat_to_euler_fast(q):
+    """ZYX Euler angles ``[roll, pitch, yaw]`` (n, 3) (rad) of unit quaternions ``[x, y, z, w]``
+    (n, 4) in closed form: Bernardes and Viollet's (2022) method, as in scipy's ``as_euler``
+    (at the gimbal lock the roll is set to 0, as scipy does), without scipy's per-rotation
+    cost (numba)."""
+    n = q.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        x, y, z, w = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        # intrinsic ZYX = extrinsic xyz: a, b, c, d of the paper for axes (0, 1, 2)
+        a, b, c, d = w - y, x + z, y + w, z - x
+        theta2 = 2.0 * np.arctan2(np.hypot(c, d), np.hypot(a, b))
+        plus, minus = np.arctan2(b, a), np.arctan2(d, c)
+        if theta2 <= 1e-7:  # gimbal lock (scipy's test): the whole turn in yaw
+            roll, yaw = 0.0, 2.0 * plus
+        elif np.pi - theta2 <= 1e-7:
+            roll, yaw = 0.0, 2.0 * minus
+        else:
+            roll, yaw = plus - minus, plus + minus
+        pitch = theta2 - 0.5 * np.pi
+        out[i, 0], out[i, 1], out[i, 2] = _wrap(roll), pitch, _wrap(yaw)
+    return out

@@ -19,9 +19,9 @@ inherently sequential.
 import numpy as np
 from numba import njit
 
-from uavfusion.filters.ins import gravity
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import quat_to_euler
+from uavfusion.frames.attitude import quat_to_euler_fast
+from uavfusion.pipeline.kinematics import geodetic_to_ned
 from uavfusion.pipeline.trajectory import compile_phases, profile
 
 TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
@@ -30,10 +30,11 @@ TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
 FORCE_COLUMNS = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
+_GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
 
 
 @njit(cache=True)
-def _rhs(x, F, M, mass, inertia, flat, g_ref, dx):
+def _rhs(x, Fx, Fy, Fz, Mx, My, Mz, im, inertia, flat, g_ref, dx):
     qx, qy, qz, qw = x[6], x[7], x[8], x[9]
     # C_nb from the unit quaternion
     c00 = 1 - 2 * (qy * qy + qz * qz)
@@ -45,7 +46,7 @@ def _rhs(x, F, M, mass, inertia, flat, g_ref, dx):
     c20 = 2 * (qx * qz - qy * qw)
     c21 = 2 * (qy * qz + qx * qw)
     c22 = 1 - 2 * (qx * qx + qy * qy)
-    fx, fy, fz = F[0] / mass, F[1] / mass, F[2] / mass
+    fx, fy, fz = Fx * im, Fy * im, Fz * im
     fn = c00 * fx + c01 * fy + c02 * fz
     fe = c10 * fx + c11 * fy + c12 * fz
     fd = c20 * fx + c21 * fy + c22 * fz
@@ -58,19 +59,23 @@ def _rhs(x, F, M, mass, inertia, flat, g_ref, dx):
     else:
         lat, h = x[0], x[2]
         sl, cl = np.sin(lat), np.cos(lat)
-        w = np.sqrt(1.0 - _E2 * sl * sl)
-        rn = _A * (1.0 - _E2) / w**3 + h
-        re = _A / w + h
+        s2 = sl * sl
+        iw = 1.0 / np.sqrt(1.0 - _E2 * s2)
+        irn = 1.0 / (_A * (1.0 - _E2) * iw * iw * iw + h)
+        ire = 1.0 / (_A * iw + h)
         ien, ied = _OM * cl, -_OM * sl
-        enn, ene, ened = ve / re, -vn / rn, -ve * sl / cl / re
+        enn, ene, ened = ve * ire, -vn * irn, -ve * sl / cl * ire
         # Coriolis + centripetal of the frame: (2 w_ie + w_en) x v
         an, ae, ad = 2 * ien + enn, ene, 2 * ied + ened
-        dx[0] = vn / rn
-        dx[1] = ve / (re * cl)
+        # normal gravity (filters.ins.gravity, with the sine and root shared)
+        g = _GEQ * (1.0 + _K * s2) * iw * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h
+                                           + 3.0 / _A**2 * h * h)
+        dx[0] = vn * irn
+        dx[1] = ve * ire / cl
         dx[2] = -vd
         dx[3] = fn - (ae * vd - ad * ve)
         dx[4] = fe - (ad * vn - an * vd)
-        dx[5] = fd - (an * ve - ae * vn) + gravity(lat, h)
+        dx[5] = fd - (an * ve - ae * vn) + g
         inn, ine, ind = ien + enn, ene, ied + ened
         ox = wx - (c00 * inn + c10 * ine + c20 * ind)
         oy = wy - (c01 * inn + c11 * ine + c21 * ind)
@@ -80,42 +85,76 @@ def _rhs(x, F, M, mass, inertia, flat, g_ref, dx):
     dx[8] = 0.5 * (qw * oz + qx * oy - qy * ox)
     dx[9] = -0.5 * (qx * ox + qy * oy + qz * oz)
     ix, iy, iz = inertia[0], inertia[1], inertia[2]
-    dx[10] = (M[0] - (wy * iz * wz - wz * iy * wy)) / ix
-    dx[11] = (M[1] - (wz * ix * wx - wx * iz * wz)) / iy
-    dx[12] = (M[2] - (wx * iy * wy - wy * ix * wx)) / iz
+    dx[10] = (Mx - (wy * iz * wz - wz * iy * wy)) / ix
+    dx[11] = (My - (wz * ix * wx - wx * iz * wz)) / iy
+    dx[12] = (Mz - (wx * iy * wy - wy * ix * wx)) / iz
 
 
 @njit(cache=True)
-def integrate_rk4(x0, F2, M2, dt, mass, inertia, flat, g_ref):
-    """RK4 over ``(len(F2) - 1) // 2`` steps; F2/M2 hold forces at every half step.
+def _midpoint(y, i, m):
+    """``y[:, m]`` (n, 3) at ``t_i + dt/2`` by 4-point (cubic) interpolation of the samples:
+    ``(-y[i-1] + 9 y[i] + 9 y[i+1] - y[i+2]) / 16`` inside, one-sided cubics at the ends."""
+    n = y.shape[0]
+    if 0 < i < n - 2:
+        return (9.0 * (y[i, m] + y[i + 1, m]) - y[i - 1, m] - y[i + 2, m]) * 0.0625
+    if n < 4:
+        return 0.5 * (y[i, m] + y[i + 1, m])
+    if i == 0:
+        return (5.0 * y[0, m] + 15.0 * y[1, m] - 5.0 * y[2, m] + y[3, m]) * 0.0625
+    return (5.0 * y[n - 1, m] + 15.0 * y[n - 2, m] - 5.0 * y[n - 3, m] + y[n - 4, m]) * 0.0625
 
-    Returns the states ``(n, 13)`` at the full steps, the first row being ``x0``.
+
+@njit(cache=True)
+def with_midpoints(y):
+    """``y`` (n, 3) sampled every dt, with :func:`_midpoint` values inserted (2n-1, 3)."""
+    n = y.shape[0]
+    out = np.empty((2 * n - 1, y.shape[1]))
+    for i in range(n):
+        for m in range(y.shape[1]):
+            out[2 * i, m] = y[i, m]
+            if i < n - 1:
+                out[2 * i + 1, m] = _midpoint(y, i, m)
+    return out
+
+
+@njit(cache=True)
+def integrate_rk4(x0, F, M, dt, mass, inertia, flat, g_ref):
+    """RK4 over ``len(F) - 1`` steps of ``dt``; ``F``, ``M`` (n, 3) at the step ends.
+
+    The midpoint forces come from :func:`_midpoint`: 4th-order, like RK4 itself, for the
+    smooth (C2) force and moment series, at a third of the cost of evaluating the profile
+    on a grid twice as fine.  Returns the states ``(n, 13)``, the first row being ``x0``.
     """
-    n = (F2.shape[0] - 1) // 2 + 1
+    n = F.shape[0]
     out = np.empty((n, 13))
-    out[0] = x0
     x = x0.copy()
+    out[0] = x
     xt = np.empty(13)
     k1, k2, k3, k4 = np.empty(13), np.empty(13), np.empty(13), np.empty(13)
-    h2, h6 = 0.5 * dt, dt / 6.0
+    h2, h6, im = 0.5 * dt, dt / 6.0, 1.0 / mass
     for i in range(n - 1):
-        j = 2 * i
-        _rhs(x, F2[j], M2[j], mass, inertia, flat, g_ref, k1)
+        Fx, Fy, Fz = _midpoint(F, i, 0), _midpoint(F, i, 1), _midpoint(F, i, 2)
+        Mx, My, Mz = _midpoint(M, i, 0), _midpoint(M, i, 1), _midpoint(M, i, 2)
+        _rhs(x, F[i, 0], F[i, 1], F[i, 2], M[i, 0], M[i, 1], M[i, 2], im, inertia, flat,
+             g_ref, k1)
         for m in range(13):
             xt[m] = x[m] + h2 * k1[m]
-        _rhs(xt, F2[j + 1], M2[j + 1], mass, inertia, flat, g_ref, k2)
+        _rhs(xt, Fx, Fy, Fz, Mx, My, Mz, im, inertia, flat, g_ref, k2)
         for m in range(13):
             xt[m] = x[m] + h2 * k2[m]
-        _rhs(xt, F2[j + 1], M2[j + 1], mass, inertia, flat, g_ref, k3)
+        _rhs(xt, Fx, Fy, Fz, Mx, My, Mz, im, inertia, flat, g_ref, k3)
         for m in range(13):
             xt[m] = x[m] + dt * k3[m]
-        _rhs(xt, F2[j + 2], M2[j + 2], mass, inertia, flat, g_ref, k4)
+        j = i + 1
+        _rhs(xt, F[j, 0], F[j, 1], F[j, 2], M[j, 0], M[j, 1], M[j, 2], im, inertia, flat,
+             g_ref, k4)
         for m in range(13):
             x[m] += h6 * (k1[m] + 2.0 * k2[m] + 2.0 * k3[m] + k4[m])
-        qn = np.sqrt(x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2)
+        qn = 1.0 / np.sqrt(x[6] ** 2 + x[7] ** 2 + x[8] ** 2 + x[9] ** 2)
         for m in range(6, 10):
-            x[m] /= qn
-        out[i + 1] = x
+            x[m] *= qn
+        for m in range(13):
+            out[j, m] = x[m]
     return out
 
 
@@ -128,7 +167,8 @@ def output_times(spec):
 
 
 def simulate(spec):
-    """Run the spec: inverse dynamics on a half-step grid, then forward 6DoF integration.
+    """Run the spec: the profile and inverse dynamics at the output times, then the forward
+    6DoF integration of the forces and moments.
 
     Returns
     -------
@@ -143,25 +183,15 @@ def simulate(spec):
     t_out = output_times(spec)
     dt = 1.0 / spec.rate_hz
     prof = profile(spec, t_out, phases, g_ref)
-    # RK4 needs the forces at the half steps too: 4-point (4th-order) interpolation of the
-    # smooth (C2) force and moment series, a third of the cost of evaluating the profile
-    # on a grid twice as fine, at the same accuracy
-    F2 = _with_midpoints(prof["F_b"])
-    M2 = _with_midpoints(prof["M_b"])
-    prof2 = {"lat": prof["lat"], "lon": prof["lon"], "h": prof["h"], "v_n": prof["v_n"],
-             "q_nb": prof["q_nb"], "omega_ib_b": prof["omega_ib_b"], "F_b": F2, "M_b": M2}
     flat = spec.earth == "flat"
     x0 = np.empty(13)
-    if flat:
-        x0[0:3] = 0.0
-    else:
-        x0[0:3] = prof2["lat"][0], prof2["lon"][0], prof2["h"][0]
-    x0[3:6] = prof2["v_n"][0]
-    x0[6:10] = prof2["q_nb"][0]
-    x0[10:13] = prof2["omega_ib_b"][0]
+    x0[0:3] = 0.0 if flat else (prof["lat"][0], prof["lon"][0], prof["h"][0])
+    x0[3:6] = prof["v_n"][0]
+    x0[6:10] = prof["q_nb"][0]
+    x0[10:13] = prof["omega_ib_b"][0]
     inertia = np.asarray(spec.vehicle.inertia_kgm2, float)
-    X = integrate_rk4(x0, F2, M2, dt, float(spec.vehicle.mass_kg), inertia, flat,
-                      float(g_ref))
+    X = integrate_rk4(x0, prof["F_b"], prof["M_b"], dt, float(spec.vehicle.mass_kg),
+                      inertia, flat, float(g_ref))
     st = spec.start
     lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), st.alt_m
     if flat:
@@ -169,10 +199,10 @@ def simulate(spec):
         lat, lon, h = E.ned_to_geodetic(pos_n, lat0, lon0, h0)
     else:
         lat, lon, h = X[:, 0], X[:, 1], X[:, 2]
-        pos_n = E.geodetic_to_ned(lat, lon, h, lat0, lon0, h0)
+        pos_n = geodetic_to_ned(lat, lon, h, lat0, lon0, h0)
     q = X[:, 6:10]
     q = q * np.where(q[:, 3:4] < 0, -1.0, 1.0)  # one hemisphere, w >= 0
-    rpy = quat_to_euler(q)
+    rpy = quat_to_euler_fast(q)
     F_b, M_b = prof["F_b"], prof["M_b"]
     f_b = F_b / spec.vehicle.mass_kg
     cols = [t_out, *pos_n.T, *X[:, 3:6].T, *q.T, *rpy.T, *f_b.T, *X[:, 10:13].T,
@@ -181,19 +211,3 @@ def simulate(spec):
     forces = dict(zip(FORCE_COLUMNS, [t_out, *F_b.T, *M_b.T], strict=True))
     return truth, forces, prof
 
-
-def _with_midpoints(y):
-    """``y`` (n, 3) sampled every dt, with its values at the half steps inserted (2n-1, 3):
-    ``(-y[k-1] + 9 y[k] + 9 y[k+1] - y[k+2]) / 16`` inside, one-sided cubic at the ends."""
-    n = len(y)
-    out = np.empty((2 * n - 1, y.shape[1]))
-    out[0::2] = y
-    if n < 4:
-        out[1::2] = 0.5 * (y[:-1] + y[1:])
-        return out
-    mid = np.empty((n - 1, y.shape[1]))
-    mid[1:-1] = (-y[:-3] + 9.0 * y[1:-2] + 9.0 * y[2:-1] - y[3:]) / 16.0
-    mid[0] = (5.0 * y[0] + 15.0 * y[1] - 5.0 * y[2] + y[3]) / 16.0
-    mid[-1] = (5.0 * y[-1] + 15.0 * y[-2] - 5.0 * y[-3] + y[-4]) / 16.0
-    out[1::2] = mid
-    return out

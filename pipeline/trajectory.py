@@ -19,13 +19,12 @@ that :mod:`uavfusion.pipeline.flight` integrates forward.
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import cumulative_simpson
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import quat_from_euler_zyx, quat_multiply, quat_to_dcm_fast, rotate_T
+from uavfusion.pipeline import kinematics as K
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(96)
 AXES = {"roll": 0, "pitch": 1, "yaw": 2}
@@ -232,12 +231,21 @@ def duration(spec):
     return phases[-1].t0 + phases[-1].T
 
 
-def _cross(a, b):
-    return np.cross(a, b)
+def phase_table(phases):
+    """The phases as arrays for the kernels: ``(m, 9)`` ``t0, T, V0, V1, gam0, gam1, phi0,
+    phi1, dalpha``, the rotation axis ``(m,)`` and the body offsets ``q_wb0`` ``(m, 4)``."""
+    table = np.array([[p.t0, p.T, p.V0, p.V1, p.gam0, p.gam1, p.phi0, p.phi1, p.dalpha]
+                      for p in phases])
+    axis = np.array([p.axis for p in phases], dtype=np.int64)
+    q_wb0 = np.array([p.q_wb0 for p in phases], dtype=float)
+    return table, axis, q_wb0
 
 
 def profile(spec, t, phases=None, g_ref=None):
     """Evaluate the kinematic profile and the inverse dynamics on the time grid ``t``.
+
+    The equations are in the module docstring; the sample-by-sample work runs in the numba
+    kernels of :mod:`uavfusion.pipeline.kinematics`.
 
     Parameters
     ----------
@@ -256,99 +264,29 @@ def profile(spec, t, phases=None, g_ref=None):
     if phases is None:
         phases, g_ref = compile_phases(spec)
     st = spec.start
-    lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), st.alt_m
-    t = np.asarray(t, float)
-    t0 = np.array([p.t0 for p in phases])
-    k = np.clip(np.searchsorted(t0, t, side="right") - 1, 0, len(phases) - 1)
-
-    def col(name):
-        return np.array([getattr(p, name) for p in phases])[k]
-
-    T = col("T")
-    s, s1, s2 = smoothstep((t - col("t0")) / T)
-
-    def ramp(a, b):
-        x0, d = col(a), col(b) - col(a)
-        return x0 + d * s, d * s1 / T, d * s2 / T**2
-
-    V, Vd, _ = ramp("V0", "V1")
-    gam, gd, gdd = ramp("gam0", "gam1")
-    phi, pd, pdd = ramp("phi0", "phi1")
-    alpha, ad, add = col("dalpha") * s, col("dalpha") * s1 / T, col("dalpha") * s2 / T**2
-    axis = col("axis")
-
-    g = g_ref
-    psid = g * np.tan(phi) / V
-    psidd = g * (pd / np.cos(phi) ** 2 * V - np.tan(phi) * Vd) / V**2
+    lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), float(st.alt_m)
+    t = np.ascontiguousarray(t, dtype=float)
+    table, axis, q_wb0 = phase_table(phases)
+    k = np.clip(np.searchsorted(table[:, 0], t, side="right") - 1, 0, len(phases) - 1)
+    g = float(g_ref)
+    r = K.ramps(t, k, table, g)
     dt = t[1] - t[0] if len(t) > 1 else 1.0
-    psi = np.radians(st.heading_deg) + cumulative_simpson(psid, dx=dt, initial=0.0)
-
-    cg, sg, cp, sp, cs, ss = np.cos(gam), np.sin(gam), np.cos(phi), np.sin(phi), np.cos(psi), \
-        np.sin(psi)
-    v_n = V[:, None] * np.stack([cg * cs, cg * ss, -sg], -1)
-    a_n = Vd[:, None] * np.stack([cg * cs, cg * ss, -sg], -1) + V[:, None] * np.stack(
-        [-sg * gd * cs - cg * ss * psid, -sg * gd * ss + cg * cs * psid, -cg * gd], -1)
-
-    # path-frame rates from Euler rates (ZYX) and their derivatives
-    w_nw = np.stack([pd - psid * sg, gd * cp + psid * cg * sp, -gd * sp + psid * cg * cp], -1)
-    dw_nw = np.stack([
-        pdd - psidd * sg - psid * cg * gd,
-        gdd * cp - gd * sp * pd + psidd * cg * sp - psid * sg * gd * sp + psid * cg * cp * pd,
-        -gdd * sp - gd * cp * pd + psidd * cg * cp - psid * sg * gd * cp - psid * cg * sp * pd,
-    ], -1)
-
-    e_axis = np.zeros((len(t), 3))
-    has = axis >= 0
-    e_axis[has, axis[has]] = 1.0
-    q_nw = quat_from_euler_zyx(phi, gam, psi)
-    if has.any() or np.any(col_q(phases, k)[:, 3] != 1.0):
-        r_wb = Rotation.from_quat(col_q(phases, k)) * Rotation.from_rotvec(e_axis * alpha[:, None])
-        C_wb = r_wb.as_matrix()
-        q_nb = quat_multiply(q_nw, r_wb.as_quat())
-    else:  # no body-axis rotations anywhere: b = w
-        C_wb = None
-        q_nb = q_nw
-    C_nb = quat_to_dcm_fast(q_nb)
-    w_wb = e_axis * ad[:, None]
-    w_nw_b = w_nw if C_wb is None else rotate_T(C_wb, w_nw)
-    dw_nw_b = dw_nw if C_wb is None else rotate_T(C_wb, dw_nw)
-    omega_nb_b = w_nw_b + w_wb
-    domega_nb_b = dw_nw_b - _cross(w_wb, w_nw_b) + e_axis * add[:, None]
-
-    def cumint(y):
-        return cumulative_simpson(y, dx=dt, axis=0, initial=0.0)
-
-    if spec.earth == "flat":
-        pos_n = cumint(v_n)
+    psi = K.cumulative_simpson(r[:, 11].copy(), dt, np.radians(st.heading_deg))
+    v_n, a_n, q_nb, w_nb, dw_nb = K.path_kinematics(r, psi, k, axis, q_wb0)
+    flat = spec.earth == "flat"
+    if flat:
+        pos_n = np.stack([K.cumulative_simpson(v_n[:, j].copy(), dt, 0.0) for j in range(3)],
+                         axis=-1)
         lat, lon, h = E.ned_to_geodetic(pos_n, lat0, lon0, h0)
-        f_n = a_n - np.array([0.0, 0.0, g])
-        omega_ib_b, domega_ib_b = omega_nb_b, domega_nb_b
     else:
-        h = h0 - cumint(v_n[:, 2])
-        lat = np.full_like(t, lat0)
-        for _ in range(3):  # lat enters its own rate only through the radii: converges fast
-            r_n, r_e = E.radii(lat)
-            lat = lat0 + cumint(v_n[:, 0] / (r_n + h))
-        r_n, r_e = E.radii(lat)
-        lon = lon0 + cumint(v_n[:, 1] / ((r_e + h) * np.cos(lat)))
-        pos_n = E.geodetic_to_ned(lat, lon, h, lat0, lon0, h0)
-        w_ie = E.omega_ie_n(lat)
-        w_en = E.omega_en_n(lat, h, v_n)
-        f_n = a_n + _cross(2.0 * w_ie + w_en, v_n) - E.gravity_n(lat, h)
-        w_in = w_ie + w_en
-        w_in_b = rotate_T(C_nb, w_in)
-        omega_ib_b = omega_nb_b + w_in_b
-        dw_in = np.gradient(w_in, t, axis=0)
-        domega_ib_b = domega_nb_b - _cross(omega_nb_b, w_in_b) + rotate_T(C_nb, dw_in)
-
-    f_b = rotate_T(C_nb, f_n)
+        lat, lon, h = K.geodetic_position(v_n, dt, lat0, lon0, h0)
+        pos_n = K.geodetic_to_ned(lat, lon, h, lat0, lon0, h0)
+    f_b, omega_ib_b, domega_ib_b = K.earth_terms(t, lat, h, v_n, a_n, q_nb, w_nb, dw_nb,
+                                                 flat, g)
     inertia = np.asarray(spec.vehicle.inertia_kgm2, float)
-    F_b = spec.vehicle.mass_kg * f_b
-    M_b = inertia * domega_ib_b + _cross(omega_ib_b, inertia * omega_ib_b)
+    F_b, M_b = K.inverse_dynamics(f_b, omega_ib_b, domega_ib_b, float(spec.vehicle.mass_kg),
+                                  inertia)
+    segment = np.array([p.segment for p in phases])[k]
     return dict(t=t, lat=lat, lon=lon, h=h, pos_n=pos_n, v_n=v_n, a_n=a_n,
                 q_nb=q_nb, omega_ib_b=omega_ib_b, domega_ib_b=domega_ib_b,
-                f_b=f_b, F_b=F_b, M_b=M_b, segment=col("segment"), g_ref=g)
-
-
-def col_q(phases, k):
-    return np.array([p.q_wb0 for p in phases])[k]
+                f_b=f_b, F_b=F_b, M_b=M_b, segment=segment, g_ref=g)

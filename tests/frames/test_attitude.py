@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -46,3 +48,18 @@ def test_attitude_error_small_angle():
     dq = Rotation.from_rotvec([[1e-3, -2e-3, 5e-4]])
     q_est = (Rotation.from_quat(q) * dq).as_quat()
     np.testing.assert_allclose(A.attitude_error(q_est, q), dq.as_rotvec(), atol=1e-12)
+
+
+def test_fast_euler_matches_scipy_everywhere_and_at_the_gimbal_lock():
+    rng = np.random.default_rng(3)
+    q = Rotation.random(20000, random_state=rng).as_quat()
+    err = A.wrap_pi(A.quat_to_euler_fast(q) - A.quat_to_euler(q))
+    assert np.abs(err).max() < 1e-12
+    # near and at pitch = +-90 deg (scipy: the third angle, roll, is set to 0 in the lock)
+    for pitch in (np.pi / 2, np.pi / 2 - 1e-9, -np.pi / 2 + 1e-12, np.pi / 2 - 1e-5):
+        q = A.euler_to_quat(np.array([0.1]), np.array([pitch]), np.array([0.3]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # scipy warns of the gimbal lock
+            ref = A.quat_to_euler(q)
+        np.testing.assert_allclose(A.quat_to_euler_fast(q), ref, atol=1e-12)
+        np.testing.assert_allclose(A.quat_to_euler_fast(q)[0, 1], pitch, atol=1e-12)

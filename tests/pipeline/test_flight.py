@@ -164,10 +164,22 @@ def test_landing_touches_down_on_the_runway():
 
 
 def test_midpoint_forces_are_exact_for_cubics():
-    from uavfusion.pipeline.flight import _with_midpoints
+    from uavfusion.pipeline.flight import with_midpoints
 
     t = np.arange(40) * 0.1
     y = np.column_stack([t**3 - 2 * t, 0.5 * t**2, np.ones_like(t)])
     tm = np.arange(79) * 0.05
     ref = np.column_stack([tm**3 - 2 * tm, 0.5 * tm**2, np.ones_like(tm)])
-    np.testing.assert_allclose(_with_midpoints(y), ref, atol=1e-12)
+    np.testing.assert_allclose(with_midpoints(y), ref, atol=1e-12)
+
+
+def test_kernel_simpson_is_scipys_rule():
+    from scipy.integrate import cumulative_simpson
+
+    from uavfusion.pipeline.kinematics import cumulative_simpson as kernel
+
+    y = np.random.default_rng(2).normal(size=(4, 101))
+    for n in (2, 3, 4, 100, 101):
+        np.testing.assert_allclose(kernel(y[0, :n].copy(), 0.1, 2.0),
+                                   2.0 + cumulative_simpson(y[0, :n], dx=0.1, initial=0.0),
+                                   atol=1e-13)
