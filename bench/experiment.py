@@ -1,7 +1,13 @@
 """Benchmark: N seeds x EKF on the 10-minute racetrack_landing with 1 and with 2 workers
 (speedup) and the evaluation time over the N runs, in one run.  Prints JSON.
 
-    python bench/experiment.py [--seeds 100]
+    python bench/experiment.py [--seeds 100] [--rounds 5]
+
+These virtual machines lose minutes at a time to the host ("steal": up to half the CPU
+in one run here), which made a 1-worker run and a 2-worker run minutes apart incomparable
+(speedups from 1.3x to 2.3x).  So the seeds are split into rounds and each round runs with
+1 and with 2 workers back to back (the order alternating), and the walls are summed per
+worker count: both see the same machine.  The generation is not timed.
 """
 
 import argparse
@@ -9,6 +15,8 @@ import json
 import tempfile
 import time
 from pathlib import Path
+
+from machine import Steal
 
 from uavfusion.datasets.store import Store
 from uavfusion.pipeline.evaluate import evaluate
@@ -20,16 +28,10 @@ from uavfusion.pipeline.simulate import load_spec, simulate_to_store
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=100)
-    args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as d:
-        exp_file = Path(d) / "bench.toml"
-        exp_file.write_text(f"""
+EXPERIMENT = """
 name = "bench"
-trajectory = "{SPEC}"
-seeds = {{ count = {args.seeds}, root = 0 }}
+trajectory = "{spec}"
+seeds = "{first}-{last}"
 [sensors]
 imu = {{ preset = "consumer", rate_hz = 100 }}
 gps = {{ rate_hz = 5 }}
@@ -37,27 +39,58 @@ baro = {{ rate_hz = 10 }}
 [[filter]]
 name = "ekf"
 type = "ekf"
-""")
-        exp = load_experiment(exp_file)
-        times = {}
-        for workers in (1, 2):
-            store = Store(Path(d) / f"store{workers}")
+"""
+
+
+def experiment(d, first, last):
+    f = Path(d) / f"bench-{first}-{last}.toml"
+    f.write_text(EXPERIMENT.format(spec=SPEC, first=first, last=last))
+    return load_experiment(f)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=100)
+    ap.add_argument("--rounds", type=int, default=5)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        full = experiment(d, 0, args.seeds - 1)
+        stores = {w: Store(Path(d) / f"store{w}") for w in (1, 2)}
+        for store in stores.values():
             traj_id, _ = simulate_to_store(load_spec(SPEC), store)
-            generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=2)
-            t0 = time.perf_counter()  # the fusion jobs only: generation is not timed
-            run_experiment(exp, store, workers=workers, progress=False)
-            times[workers] = time.perf_counter() - t0
+            generate_seeds(store, traj_id, list(full.seeds), full.sensors, workers=2)
+        times, steal, rounds = {1: 0.0, 2: 0.0}, {1: 0.0, 2: 0.0}, []
+        edges = [round(i * args.seeds / args.rounds) for i in range(args.rounds + 1)]
+        for r in range(args.rounds):
+            exp = experiment(d, edges[r], edges[r + 1] - 1)
+            row = {"seeds": len(exp.seeds)}
+            for workers in ((1, 2) if r % 2 == 0 else (2, 1)):
+                with Steal() as st:
+                    t0 = time.perf_counter()
+                    rep = run_experiment(exp, stores[workers], workers=workers, progress=False)
+                    wall = time.perf_counter() - t0
+                assert len(rep.done) == len(exp.seeds) and not rep.failed, rep.failed
+                times[workers] += wall
+                steal[workers] += st.seconds or 0.0
+                row[f"wall_s_{workers}"] = round(wall, 2)
+                row[f"steal_s_{workers}"] = st.seconds
+            rounds.append(row)
+        store = stores[2]
+        with Steal() as st:
+            t0 = time.perf_counter()
+            evaluate(full, store, traj_id, figures=False)
+            t_eval = time.perf_counter() - t0
         t0 = time.perf_counter()
-        evaluate(exp, store, traj_id, figures=False)
-        t_eval = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        evaluate(exp, store, traj_id, figures=True)
+        evaluate(full, store, traj_id, figures=True)
         t_fig = time.perf_counter() - t0
     print(json.dumps({
         "benchmark": "experiment", "spec": SPEC.name, "seeds": args.seeds, "filter": "ekf",
         "wall_s_1_worker": round(times[1], 2), "wall_s_2_workers": round(times[2], 2),
         "speedup": round(times[1] / times[2], 3), "evaluation_s": round(t_eval, 3),
         "evaluation_with_figures_s": round(t_fig, 3),
+        "steal_s": {"1_worker": round(steal[1], 2), "2_workers": round(steal[2], 2),
+                    "evaluation": st.seconds},
+        "rounds": rounds,
         "targets": {"speedup": 1.7, "evaluation_s": 2.0}}, indent=2))
 
 

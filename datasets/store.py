@@ -73,14 +73,19 @@ def write_atomic(path, write):
         raise
 
 
-def write_table(path, table):
+def write_table(path, table, plain=()):
     """Write a pyarrow Table to Parquet atomically.
 
     zstd with byte-stream-split floats and no dictionary: noisy float columns do not
     repeat, so dictionary encoding only costs time (measured on one racetrack seed:
     0.31 s and 18.3 MB with pyarrow's defaults, 0.08 s and 10.7 MB with these).
+    Columns named in ``plain`` keep the plain encoding: polars decodes byte-stream-split
+    at about half the speed, so the columns every evaluation scans are stored plain (an
+    EKF run's estimates: 11.4 MB instead of 10.4 MB, evaluated in 0.24 s instead of
+    0.40 s for 16 runs, polars 2.2).
     """
-    floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
+    floats = [f.name for f in table.schema if pa.types.is_floating(f.type)
+              and f.name not in plain]
     write_atomic(path, lambda tmp: pq.write_table(
         table, tmp, compression="zstd", use_dictionary=False,
         use_byte_stream_split=floats or False))

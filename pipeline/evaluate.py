@@ -31,23 +31,33 @@ def _key(col="t"):
     return (pl.col(col) * 1e6).round().cast(pl.Int64).alias("tk")
 
 
-def truth_frame(store, traj_id):
+def _truth_frame(store, traj_id):
     path = store.truth_path(traj_id)
     if not path.is_file():
         path = store.reference_path(traj_id)
     cols = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pitch", "yaw"]
     have = pl.read_parquet_schema(path)
-    return (pl.scan_parquet(path).select([c for c in cols if c in have])
+    # read once and joined from memory by every run (a scan per run decoded it 100 times)
+    return (pl.read_parquet(path, columns=[c for c in cols if c in have])
             .with_columns(_key()).rename({c: f"true_{c}" for c in cols[1:] if c in have})
-            .drop("t"))
+            .drop("t").lazy())
+
+
+#: the stored errors (pipeline.fusion.ERROR_COLUMNS) under the evaluation's short names
+_STORED = {"err_pos_n": "e_n", "err_pos_e": "e_e", "err_pos_d": "e_d", "err_vel_n": "ev_n",
+           "err_vel_e": "ev_e", "err_vel_d": "ev_d", "err_roll": "e_roll",
+           "err_pitch": "e_pitch", "err_yaw": "e_yaw"}
 
 
 def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
-    """Lazy frames of every run's estimates joined to the truth, with their errors: one
-    frame per run file (a file is scanned in its row order, so per-run sums do not depend
-    on the parallelism)."""
+    """Lazy frames of every run's estimates with their errors: one frame per run file (a
+    file is scanned in its row order, so per-run sums do not depend on the parallelism).
+
+    The fusion stores each step's errors against the truth (or an imported log's
+    reference) beside the estimate, so no join is needed; estimates written before that
+    are joined to the truth here."""
     simulated = store.truth_path(traj_id).is_file()
-    truth = truth_frame(store, traj_id)
+    truth = None
     parts = []
     for name, fid in filter_ids:
         for s in seeds:
@@ -57,18 +67,35 @@ def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
             lf = (pl.scan_parquet(str(f))
                   .with_columns(pl.lit(name).alias("filter_name"), pl.lit(fid).alias("filter_id"),
                                 pl.lit(s, dtype=pl.Int64).alias("seed"))
-                  .filter(pl.col("t") >= skip_s).with_columns(_key()))
-            if simulated:  # the steps are truth samples
-                lf = lf.join(truth, on="tk", how="left")
-            else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
-                ref = truth.with_columns((pl.col("tk") / 1e6).alias("t_ref")).drop("tk")
-                lf = (lf.join_asof(ref.sort("t_ref"), left_on="t", right_on="t_ref",
-                                   strategy="nearest", tolerance=0.25)
-                      .drop_nulls("true_pos_n"))
-            parts.append(_errors(lf))
+                  .filter(pl.col("t") >= skip_s)
+                  # float32 on disk (pipeline.fusion._float32), sums in float64
+                  .with_columns(pl.col(pl.Float32).cast(pl.Float64)))
+            if "err_pos_n" in lf.collect_schema().names():
+                lf = lf.rename(_STORED)
+                if not simulated:  # steps too far from the log's reference have no error
+                    lf = lf.filter(pl.col("e_n").is_not_nan())
+                lf = lf.with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt()
+                                     .alias("e_h"))
+            else:
+                truth = _truth_frame(store, traj_id) if truth is None else truth
+                lf = _join_truth(lf, truth, simulated)
+            parts.append(lf)
     if not parts:
         raise UavfusionError(f"no estimates for {traj_id} yet: run the experiment first")
     return parts
+
+
+def _join_truth(lf, truth, simulated):
+    """Errors of estimates without stored errors, by a join to the truth."""
+    lf = lf.with_columns(_key())
+    if simulated:  # the steps are truth samples
+        lf = lf.join(truth, on="tk", how="left")
+    else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
+        ref = truth.with_columns((pl.col("tk") / 1e6).alias("t_ref")).drop("tk")
+        lf = (lf.join_asof(ref.sort("t_ref"), left_on="t", right_on="t_ref",
+                           strategy="nearest", tolerance=0.25)
+              .drop_nulls("true_pos_n"))
+    return _errors(lf)
 
 
 def _errors(lf):

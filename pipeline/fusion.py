@@ -11,15 +11,21 @@ import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
 from uavfusion.filters import base
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import quat_to_euler
+from uavfusion.frames.attitude import quat_to_euler_fast
 from uavfusion.frames.config import build
+from uavfusion.pipeline.errors import (
+    EVALUATED_COLUMNS,
+    error_columns,
+    errors_vs_truth,
+    nees,
+    truth_at,
+)
 from uavfusion.pipeline.generate import rng_for
 from uavfusion.pipeline.simulate import load_truth
 from uavfusion.sensors.config import MODELS, Selection
@@ -132,54 +138,6 @@ def load_streams(store, traj, seed, sensors, selection=None):
     return streams, assumed, tables
 
 
-def _truth_at(truth, t):
-    """Truth rows at times t (nearest sample if within 1 ms, else linear interpolation)."""
-    tt = truth["t"]
-    j = np.clip(np.searchsorted(tt, t), 0, len(tt) - 1)
-    j0 = np.clip(j - 1, 0, len(tt) - 1)
-    j = np.where(np.abs(tt[j0] - t) < np.abs(tt[j] - t), j0, j)
-    if np.all(np.abs(tt[j] - t) < 1e-3):
-        return {k: v[j] for k, v in truth.items()}, j
-    out = {k: np.interp(t, tt, v) for k, v in truth.items() if k not in ("q_x", "q_y", "q_z",
-                                                                          "q_w")}
-    from scipy.spatial.transform import Slerp
-
-    r = Slerp(tt, Rotation.from_quat(np.column_stack([truth[c] for c in ("q_x", "q_y", "q_z",
-                                                                          "q_w")])))
-    q = r(np.clip(t, tt[0], tt[-1])).as_quat()
-    out.update({c: q[:, i] for i, c in enumerate(("q_x", "q_y", "q_z", "q_w"))})
-    return out, None
-
-
-def errors_vs_truth(out, truth):
-    """Errors (estimate minus truth) of position, velocity and attitude (n frame) (n, 9)."""
-    tr, _ = _truth_at(truth, out.t)
-    dp = out.pos_n - np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
-    dv = out.vel_n - np.column_stack([tr["vel_n"], tr["vel_e"], tr["vel_d"]])
-    q_t = np.column_stack([tr[c] for c in ("q_x", "q_y", "q_z", "q_w")])
-    if np.all(np.isfinite(out.q_nb)):
-        # C_est = (I + [theta x]) C_true  ->  theta = rotvec(C_est C_true^T)
-        th = (Rotation.from_quat(out.q_nb) * Rotation.from_quat(q_t).inv()).as_rotvec()
-    else:
-        th = np.full_like(dp, np.nan)
-    return np.column_stack([dp, dv, th]), tr
-
-
-def nees(err, P, idx):
-    """NEES of the error components ``idx`` with the matching block of P, per row."""
-    e = err[:, idx]
-    B = P[:, idx][:, :, idx]
-    ok = np.all(np.isfinite(e), 1) & np.all(np.isfinite(B.reshape(len(B), -1)), 1)
-    out = np.full(len(e), np.nan)
-    if ok.any():
-        try:
-            sol = np.linalg.solve(B[ok], e[ok][..., None])[..., 0]
-        except np.linalg.LinAlgError:  # a collapsed (singular) covariance somewhere
-            sol = np.einsum("nij,nj->ni", np.linalg.pinv(B[ok]), e[ok])
-        out[ok] = np.einsum("ni,ni->n", e[ok], sol)
-    return out
-
-
 def estimates_table(out, traj, imu_table=None):
     """Columns of the estimates table for an :class:`Output` (and NEES against the truth)."""
     cols = {"t": out.t}
@@ -190,7 +148,8 @@ def estimates_table(out, traj, imu_table=None):
     for i, a in enumerate(("q_x", "q_y", "q_z", "q_w")):
         cols[a] = out.q_nb[:, i]
     has_att = bool(np.all(np.isfinite(out.q_nb)))
-    rpy = quat_to_euler(out.q_nb) if has_att else np.full((len(out.t), 3), np.nan)
+    rpy = quat_to_euler_fast(np.ascontiguousarray(out.q_nb)) if has_att else np.full(
+        (len(out.t), 3), np.nan)
     for i, a in enumerate(("roll", "pitch", "yaw")):
         cols[a] = rpy[:, i]
     lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
@@ -221,6 +180,8 @@ def estimates_table(out, traj, imu_table=None):
         cols[f"{s}_rejected"] = out.rejected[s]
     cols.update(out.innovations)
     err, tr = errors_vs_truth(out, traj.truth)
+    cols.update(error_columns(out.t, err, rpy, tr,
+                              traj.truth["t"] if traj.is_reference else None))
     dof = 9 if has_att else 6
     cols["nees"] = nees(err, out.P, list(range(dof)))
     cols["nees_pos"] = nees(err, out.P, [0, 1, 2])
@@ -315,7 +276,8 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
                                                         **(selection or {})}.items()}}
         path = store.estimates_path(traj_id, seed, filter_id)
-        write_table(path, table_from_columns(cols, meta, float32=_float32(cols)))
+        write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
+                    plain=EVALUATED_COLUMNS)
         res.path = path
     if recorder is not None:
         recorder.finish(res)
@@ -347,7 +309,7 @@ def run_metrics(cols, err, tr, gps, truth, dof):
         for i, a in enumerate(("roll", "pitch", "yaw")):
             m[f"rmse_{a}_deg"] = float(np.degrees(_rms(d[:, i])))
     if gps is not None and len(gps["t"]):
-        g, _ = _truth_at(truth, gps["t"])
+        g, _ = truth_at(truth, gps["t"])
         e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
         m["rmse_gps_h"] = _rms(e)
         m["rmse_gps_d"] = _rms(gps["pos_d"] - g["pos_d"])

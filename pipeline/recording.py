@@ -191,7 +191,7 @@ def record_fusion(rec, res, traj, streams, particles_every=1):
 
 def record_run(rec, res, traj, streams, particles_every=1):
     """What is logged once a run is over: paths, GPS fixes, events, the PF cloud."""
-    from uavfusion.pipeline.fusion import _truth_at
+    from uavfusion.pipeline.errors import truth_at
 
     rr = rec.rr
     c, out = res.columns, res.output
@@ -206,7 +206,7 @@ def record_run(rec, res, traj, streams, particles_every=1):
     gps = streams.gps
     if gps is not None and len(gps["t"]):
         rec.points("world/gps", gps["t"], gps["pos"], radius=0.6, color=(255, 120, 0))
-        g, _ = _truth_at(truth, gps["t"])
+        g, _ = truth_at(truth, gps["t"])
         for i, a in enumerate("ned"):
             rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
     et, texts, levels = _events(res, streams)
@@ -218,14 +218,14 @@ def record_run(rec, res, traj, streams, particles_every=1):
 
 def record_steps(rec, c, out, traj, streams, first_step):
     """The per-step entities of the rows ``c`` (estimates columns) and ``out``."""
-    from uavfusion.pipeline.fusion import _truth_at
+    from uavfusion.pipeline.errors import truth_at
 
     t = c["t"]
     step = first_step + np.arange(len(t))
     truth = traj.truth
     tq = np.column_stack([truth[k] for k in ("q_x", "q_y", "q_z", "q_w")])
     label = "reference" if traj.is_reference else "truth"
-    tr, _ = _truth_at(truth, t)
+    tr, _ = truth_at(truth, t)
     pos_t = np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
     if np.all(np.isfinite(tq)):
         rec.poses(f"world/{label}/pose", t, pos_t,

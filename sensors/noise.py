@@ -4,7 +4,6 @@ Shapes: ``n`` samples of ``m`` axes give ``(n, m)`` arrays.
 """
 
 import numpy as np
-from scipy.signal import lfilter
 
 
 def white(rng, n, m, density, dt):
@@ -31,6 +30,9 @@ def gauss_markov(rng, n, m, sigma, tau, dt):
     """
     if sigma == 0:
         return np.zeros((n, m))
+    from scipy.signal import lfilter  # here: importing scipy.signal takes 0.65 s, and the
+    # fusion workers, which import the sensor configs but generate nothing, do not need it
+
     a = np.exp(-dt / tau)
     w = rng.standard_normal((n, m)) * (sigma * np.sqrt(1.0 - a * a))
     w[0] = rng.standard_normal(m) * sigma  # stationary start

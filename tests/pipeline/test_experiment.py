@@ -213,3 +213,33 @@ def test_evaluate_by_name_and_json_schema(small, capsys):
                 "evaluation", "versus"):
         assert key in out
     assert out["versus"] == "vs truth"
+
+
+def test_stored_errors_give_the_metrics_of_a_join_to_the_truth(small, tmp_path):
+    """Estimates written before the errors were stored are joined to the truth: the same
+    per-run metrics either way."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    exp, store, report, _, runs, _ = small
+    old = Store(tmp_path / "old")
+    shutil.copytree(store.root, old.root)
+    files = list((old.root / "estimates").rglob("estimates.parquet"))
+    assert len(files) == 8
+    for f in files:
+        t = pq.read_table(f)
+        assert "err_pos_n" in t.column_names
+        pq.write_table(t.drop([c for c in t.column_names if c.startswith("err_")]), f)
+    _, joined = evaluate(exp, old, report.traj_id, figures=False)
+    assert joined.height == runs.height == 8
+    # tolerances: the stored errors are float32 (2^-24 relative); the join takes velocity
+    # and Euler angles from their float32 columns (2^-24 of 70 m/s and of pi rad)
+    for c, rtol, atol in (("rmse_pos_h", 1e-7, 0), ("rmse_pos_3d", 1e-7, 0),
+                          ("rmse_vel_3d", 1e-7, 70 * 2**-24),
+                          ("rmse_yaw_deg", 1e-7, np.degrees(np.pi * 2**-24)),
+                          ("mean_nees", 1e-12, 0)):
+        a, b = runs[c].to_numpy(), joined[c].to_numpy()
+        assert np.array_equal(np.isfinite(a), np.isfinite(b)) and np.isfinite(b).sum() >= 4
+        np.testing.assert_allclose(a[np.isfinite(b)], b[np.isfinite(b)], rtol=rtol, atol=atol)
+    assert runs["samples"].to_list() == joined["samples"].to_list()

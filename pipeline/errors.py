@@ -1,0 +1,148 @@
+"""A run's errors against the truth (or an imported log's reference) and their NEES.
+
+The fusion computes them once, after the run, and stores them in the estimates table
+(:data:`ERROR_COLUMNS`, ``nees*``), so the evaluation scans one file per run and joins
+nothing.  Errors are estimate minus truth: position and velocity in NED (m, m/s); attitude
+as the small rotation ``theta`` with ``C_est = (I + [theta x]) C_true`` (rad, n frame) for
+the NEES, and as wrapped ZYX Euler differences for the RMSE tables.
+"""
+
+import numpy as np
+from numba import njit
+from scipy.spatial.transform import Rotation, Slerp
+
+from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast
+
+QUAT = ("q_x", "q_y", "q_z", "q_w")
+#: the errors (estimate - truth) the estimates table carries for the evaluation
+ERROR_COLUMNS = ("err_pos_n", "err_pos_e", "err_pos_d", "err_vel_n", "err_vel_e", "err_vel_d",
+                 "err_roll", "err_pitch", "err_yaw")
+#: the columns every evaluation scans (stored plain-encoded: datasets.store.write_table)
+EVALUATED_COLUMNS = ("t", *ERROR_COLUMNS, "pos_n_std", "pos_e_std", "pos_d_std", "pos_ne_cov",
+                     "nees", "gps_nis", "baro_nis", "mag_nis")
+#: an imported log's steps farther than this from a reference sample have no error (s)
+REFERENCE_TOLERANCE_S = 0.25
+
+
+def truth_at(truth, t):
+    """Truth rows at times ``t`` (n,): the nearest sample where every ``t`` is within
+    1 ms of one (simulated flights: the steps are truth samples), else linear interpolation
+    with the attitude slerped and the Euler angles taken from the slerped quaternion.
+
+    Returns the columns at ``t`` and the sample indices (None when interpolated).
+    """
+    tt = truth["t"]
+    j = np.clip(np.searchsorted(tt, t), 0, len(tt) - 1)
+    j0 = np.clip(j - 1, 0, len(tt) - 1)
+    j = np.where(np.abs(tt[j0] - t) < np.abs(tt[j] - t), j0, j)
+    if np.all(np.abs(tt[j] - t) < 1e-3):
+        return {k: v[j] for k, v in truth.items()}, j
+    angles = ("roll", "pitch", "yaw")
+    out = {k: np.interp(t, tt, v) for k, v in truth.items() if k not in QUAT + angles}
+    r = Slerp(tt, Rotation.from_quat(np.column_stack([truth[c] for c in QUAT])))
+    q = r(np.clip(t, tt[0], tt[-1])).as_quat()
+    out.update({c: q[:, i] for i, c in enumerate(QUAT)})
+    rpy = quat_to_euler_fast(np.ascontiguousarray(q))
+    out.update({a: rpy[:, i] for i, a in enumerate(angles) if a in truth})
+    return out, None
+
+
+def rotation_error(q_est, q_true):
+    """``theta`` (n, 3) (rad) with ``C_est = exp([theta x]) C_true``: the rotation vector of
+    ``q_est (x) q_true^-1`` (closed form, the shorter way round)."""
+    conj = q_true * np.array([-1.0, -1.0, -1.0, 1.0])
+    d = quat_multiply(q_est, conj)
+    d = d * np.where(d[:, 3:4] < 0, -1.0, 1.0)
+    s = np.linalg.norm(d[:, :3], axis=1)
+    angle = 2.0 * np.arctan2(s, d[:, 3])
+    scale = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+    return d[:, :3] * scale[:, None]
+
+
+def errors_vs_truth(out, truth):
+    """Errors ``[dp, dv, theta]`` (n, 9) of an :class:`~uavfusion.filters.base.Output`
+    against the truth columns, and the truth at the steps."""
+    tr, _ = truth_at(truth, out.t)
+    dp = out.pos_n - np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
+    dv = out.vel_n - np.column_stack([tr["vel_n"], tr["vel_e"], tr["vel_d"]])
+    if np.all(np.isfinite(out.q_nb)):
+        th = rotation_error(out.q_nb, np.column_stack([tr[c] for c in QUAT]))
+    else:
+        th = np.full_like(dp, np.nan)
+    return np.column_stack([dp, dv, th]), tr
+
+
+def error_columns(t, err, rpy, tr, reference_t=None):
+    """:data:`ERROR_COLUMNS`: position and velocity errors (m, m/s, NED) and Euler angle
+    errors (rad, wrapped into [-pi, pi)); against an imported log's reference (its sample
+    times ``reference_t``) NaN where none is within :data:`REFERENCE_TOLERANCE_S`."""
+    e = np.column_stack([err[:, :6], rpy - np.column_stack([tr["roll"], tr["pitch"],
+                                                            tr["yaw"]])])
+    e[:, 6:] = (e[:, 6:] + np.pi) % (2 * np.pi) - np.pi
+    if reference_t is not None:
+        tt = reference_t
+        j = np.clip(np.searchsorted(tt, t), 1, len(tt) - 1)
+        gap = np.minimum(np.abs(tt[j] - t), np.abs(t - tt[j - 1]))
+        e[gap > REFERENCE_TOLERANCE_S] = np.nan
+    return dict(zip(ERROR_COLUMNS, e.T, strict=True))
+
+
+def nees(err, P, idx):
+    """NEES ``e_i^T B^-1 e_i`` of the error components ``idx`` with the matching block ``B``
+    of each row's covariance ``P`` (n, 9, 9); NaN where either is not finite.  A singular
+    block (a collapsed covariance) takes its pseudo-inverse."""
+    return _nees(np.ascontiguousarray(err), np.ascontiguousarray(P),
+                 np.asarray(idx, dtype=np.int64))
+
+
+@njit(cache=True)
+def _nees(err, P, idx):
+    n, m = err.shape[0], idx.shape[0]
+    out = np.full(n, np.nan)
+    L = np.empty((m, m))
+    y = np.empty(m)
+    for r in range(n):
+        e = err[r]
+        finite = True
+        for a in range(m):
+            if not np.isfinite(e[idx[a]]):
+                finite = False
+            for b in range(m):
+                if not np.isfinite(P[r, idx[a], idx[b]]):
+                    finite = False
+        if not finite:
+            continue
+        # Cholesky B = L L^T, then |L^-1 e|^2
+        ok = True
+        for a in range(m):
+            for b in range(a + 1):
+                s = P[r, idx[a], idx[b]]
+                for k in range(b):
+                    s -= L[a, k] * L[b, k]
+                if a == b:
+                    if s <= 0.0:
+                        ok = False
+                        break
+                    L[a, a] = np.sqrt(s)
+                else:
+                    L[a, b] = s / L[b, b]
+            if not ok:
+                break
+        if ok:
+            q = 0.0
+            for a in range(m):
+                s = e[idx[a]]
+                for k in range(a):
+                    s -= L[a, k] * y[k]
+                y[a] = s / L[a, a]
+                q += y[a] * y[a]
+            out[r] = q
+        else:
+            B = np.empty((m, m))
+            v = np.empty(m)
+            for a in range(m):
+                v[a] = e[idx[a]]
+                for b in range(m):
+                    B[a, b] = P[r, idx[a], idx[b]]
+            out[r] = v @ (np.linalg.pinv(B) @ v)
+    return out
