@@ -60,6 +60,7 @@ def main():
             traj_id, _ = simulate_to_store(load_spec(SPEC), store)
             generate_seeds(store, traj_id, list(full.seeds), full.sensors, workers=2)
         times, steal, rounds = {1: 0.0, 2: 0.0}, {1: 0.0, 2: 0.0}, []
+        jobs = {1: [], 2: []}
         edges = [round(i * args.seeds / args.rounds) for i in range(args.rounds + 1)]
         for r in range(args.rounds):
             exp = experiment(d, edges[r], edges[r + 1] - 1)
@@ -71,6 +72,7 @@ def main():
                     wall = time.perf_counter() - t0
                 assert len(rep.done) == len(exp.seeds) and not rep.failed, rep.failed
                 times[workers] += wall
+                jobs[workers] += rep.job_seconds
                 steal[workers] += st.seconds or 0.0
                 row[f"wall_s_{workers}"] = round(wall, 2)
                 row[f"steal_s_{workers}"] = st.seconds
@@ -86,7 +88,14 @@ def main():
     print(json.dumps({
         "benchmark": "experiment", "spec": SPEC.name, "seeds": args.seeds, "filter": "ekf",
         "wall_s_1_worker": round(times[1], 2), "wall_s_2_workers": round(times[2], 2),
-        "speedup": round(times[1] / times[2], 3), "evaluation_s": round(t_eval, 3),
+        "speedup": round(times[1] / times[2], 3),
+        # a job's own time in its worker, alone and beside another: the ceiling of the
+        # speedup is 2 x their ratio; the rest of the wall is starting the workers
+        "job_s_1_worker": round(sum(jobs[1]) / len(jobs[1]), 3),
+        "job_s_2_workers": round(sum(jobs[2]) / len(jobs[2]), 3),
+        "job_speedup_ceiling": round(2 * sum(jobs[1]) / len(jobs[1]) * len(jobs[2])
+                                     / sum(jobs[2]), 3),
+        "evaluation_s": round(t_eval, 3),
         "evaluation_with_figures_s": round(t_fig, 3),
         "steal_s": {"1_worker": round(steal[1], 2), "2_workers": round(steal[2], 2),
                     "evaluation": st.seconds},

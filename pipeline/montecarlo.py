@@ -40,6 +40,7 @@ class RunReport:
     skipped: list = field(default_factory=list)
     failed: list = field(default_factory=list)  # (key, message)
     seconds: float = 0.0
+    job_seconds: list = field(default_factory=list)  # each job's time in its worker (s)
 
 
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -47,7 +48,7 @@ ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THRE
 
 
 def _job(root, traj_id, seed, table, selection, record):
-    """One fusion job in a worker process: returns (ok, message).
+    """One fusion job in a worker process: returns (ok, message, seconds in the worker).
 
     The worker is one of N parallel jobs: BLAS, pyarrow and polars get one thread each
     (their own pools made two workers barely faster than one: 1.10x measured)."""
@@ -60,13 +61,14 @@ def _job(root, traj_id, seed, table, selection, record):
     from uavfusion.pipeline.recording import make_recorder
 
     store = Store(root)
+    t0 = time.perf_counter()
     try:
         with threadpool_limits(1):
             rec = make_recorder(store) if record else None
             res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec)
-        return True, res.diverged
+        return True, res.diverged, time.perf_counter() - t0
     except Exception as exc:  # reported with the job's key; the others go on
-        return False, f"{type(exc).__name__}: {exc}"
+        return False, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
 
 
 def plan(exp, store, traj_id):
@@ -175,7 +177,8 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
             for f in as_completed(futs):
                 j = futs[f]
                 try:
-                    ok, msg = f.result()
+                    ok, msg, seconds = f.result()
+                    report.job_seconds.append(seconds)
                 except Exception as exc:  # a worker that died
                     ok, msg = False, f"{type(exc).__name__}: {exc}"
                 (report.done.append(j.key) if ok else report.failed.append((j.key, msg)))
