@@ -23,8 +23,16 @@ _GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
 
 @njit(cache=True)
 def gravity(lat, h):
+    """Normal gravity (m/s^2), as :func:`uavfusion.frames.earth.gravity`."""
     s2 = np.sin(lat) ** 2
-    g0 = _GEQ * (1.0 + _K * s2) / np.sqrt(1.0 - _E2 * s2)
+    return gravity_s2(s2, 1.0 / np.sqrt(1.0 - _E2 * s2), h)
+
+
+@njit(cache=True)
+def gravity_s2(s2, iw, h):
+    """:func:`gravity` from ``sin(lat)^2`` and ``1 / sqrt(1 - e^2 sin(lat)^2)``, for callers
+    that already have both (the radii need them too)."""
+    g0 = _GEQ * (1.0 + _K * s2) * iw
     return g0 * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h + 3.0 / _A**2 * h * h)
 
 

@@ -19,6 +19,7 @@ inherently sequential.
 import numpy as np
 from numba import njit
 
+from uavfusion.filters.ins import gravity_s2
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
 from uavfusion.pipeline.kinematics import geodetic_to_ned
@@ -30,7 +31,6 @@ TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
 FORCE_COLUMNS = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
-_GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
 
 
 @njit(cache=True)
@@ -67,9 +67,7 @@ def _rhs(x, Fx, Fy, Fz, Mx, My, Mz, im, inertia, flat, g_ref, dx):
         enn, ene, ened = ve * ire, -vn * irn, -ve * sl / cl * ire
         # Coriolis + centripetal of the frame: (2 w_ie + w_en) x v
         an, ae, ad = 2 * ien + enn, ene, 2 * ied + ened
-        # normal gravity (filters.ins.gravity, with the sine and root shared)
-        g = _GEQ * (1.0 + _K * s2) * iw * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h
-                                           + 3.0 / _A**2 * h * h)
+        g = gravity_s2(s2, iw, h)  # the sine and the root shared with the radii
         dx[0] = vn * irn
         dx[1] = ve * ire / cl
         dx[2] = -vd

@@ -21,12 +21,11 @@ large temporaries).  All angles in rad, SI units.
 import numpy as np
 from numba import njit
 
-from uavfusion.filters.ins import radii_h
+from uavfusion.filters.ins import gravity_s2, radii_h
 from uavfusion.frames import earth as E
 
 _OM = E.OMEGA_IE
 _A, _E2 = E.A, E.E2
-_GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M
 
 #: columns of the :func:`ramps` output
 RAMP_COLUMNS = ("V", "Vd", "gam", "gd", "gdd", "phi", "pd", "pdd", "alpha", "ad", "add",
@@ -262,14 +261,6 @@ def geodetic_to_ned(lat, lon, h, lat0, lon0, h0):
 
 
 @njit(cache=True)
-def _gravity(s2, iw, h):
-    """:func:`uavfusion.filters.ins.gravity` from ``sin(lat)^2`` and
-    ``1 / sqrt(1 - e^2 sin(lat)^2)``, already at hand."""
-    return _GEQ * (1.0 + _K * s2) * iw * (1.0 - 2.0 / _A * (1.0 + _F + _M - 2.0 * _F * s2) * h
-                                          + 3.0 / _A**2 * h * h)
-
-
-@njit(cache=True)
 def earth_terms(t, lat, h, v_n, a_n, q_nb, w_nb, dw_nb, flat, g_ref):
     """Specific force ``f_b`` and the inertial body rate ``omega_ib_b`` and derivative.
 
@@ -298,7 +289,7 @@ def earth_terms(t, lat, h, v_n, a_n, q_nb, w_nb, dw_nb, flat, g_ref):
             an, ae, ad = 2 * ien + enn, ene, 2 * ied + ened
             f_n[0] = a_n[i, 0] + (ae * vd - ad * ve)
             f_n[1] = a_n[i, 1] + (ad * vn - an * vd)
-            f_n[2] = a_n[i, 2] + (an * ve - ae * vn) - _gravity(s2, iw, h[i])
+            f_n[2] = a_n[i, 2] + (an * ve - ae * vn) - gravity_s2(s2, iw, h[i])
         q = q_nb[i]
         f_b[i, 0], f_b[i, 1], f_b[i, 2] = _rotate_T(q[0], q[1], q[2], q[3],
                                                     f_n[0], f_n[1], f_n[2])
