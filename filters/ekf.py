@@ -82,19 +82,29 @@ def _correct(x, dx, flat):
 
 
 @njit(cache=True)
-def fill_qd(dt, par, scale_q, Qd):
-    """Discrete process noise over dt (diagonal): white IMU noise per sample, bias random
-    walks, and the exact Gauss-Markov GPS error."""
+def fill_qd_diag(dt, par, scale_q, qd):
+    """Discrete process noise over dt, a diagonal (NS,): white IMU noise per sample, bias
+    random walks, and the exact Gauss-Markov GPS error."""
     ea = np.exp(-dt / par[TAU_G])
-    Qd[:, :] = 0.0
+    qd[:] = 0.0
     for i in range(3):
-        Qd[IV + i, IV + i] = (par[Q_A] * dt) ** 2 * scale_q
-        Qd[IA + i, IA + i] = (par[Q_G] * dt) ** 2 * scale_q
-        Qd[IBA + i, IBA + i] = par[Q_BA] * dt * scale_q
-        Qd[IBG + i, IBG + i] = par[Q_BG] * dt * scale_q
+        qd[IV + i] = (par[Q_A] * dt) ** 2 * scale_q
+        qd[IA + i] = (par[Q_G] * dt) ** 2 * scale_q
+        qd[IBA + i] = par[Q_BA] * dt * scale_q
+        qd[IBG + i] = par[Q_BG] * dt * scale_q
         g = par[GM_H] if i < 2 else par[GM_V]
-        Qd[IGE + i, IGE + i] = g * g * (1.0 - ea * ea)
-    Qd[IBB, IBB] = par[Q_BB] * dt * scale_q
+        qd[IGE + i] = g * g * (1.0 - ea * ea)
+    qd[IBB] = par[Q_BB] * dt * scale_q
+
+
+@njit(cache=True)
+def fill_qd(dt, par, scale_q, Qd):
+    """:func:`fill_qd_diag` as a matrix Qd (NS, NS)."""
+    qd = np.empty(NS)
+    fill_qd_diag(dt, par, scale_q, qd)
+    Qd[:, :] = 0.0
+    for i in range(NS):
+        Qd[i, i] = qd[i]
 
 
 PWS = 34 + WS  #: workspace size of :func:`propagate`
@@ -124,7 +134,8 @@ def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
             f1[i] -= x[XMA + 3 * i + j] * a1[j]
     xt = ws[24:34]
     ins_step(x[0:10], f0, f1, w0, w1, dt, flat, g_flat, xt, ws[34:])
-    x[0:10] = xt
+    for i in range(10):  # loops, not slice assignments: numba's shape-error code
+        x[i] = xt[i]  # for those costs seconds of compilation
     ea = np.exp(-dt / par[TAU_G])
     for i in range(3):
         x[XGE + i] *= ea  # the estimate of a Gauss-Markov error decays too
@@ -150,22 +161,169 @@ def _is_pd(P):
     return True
 
 
+ND = 9  #: error dynamics: only the rows of dp, dv and dtheta of F are not zero
+
+
+@njit(cache=True)
+def propagate_cov(P, F, dt, ea, qd, A):
+    """``P <- Phi P Phi^T + diag(qd)`` in place, ``Phi = I + F dt`` except for the
+    GPS-error diagonal ``ea``, for this filter's F: zero outside its first :data:`ND` rows.
+
+    The dense product costs 2 NS^3 = 110k multiply-adds a step; this one about 4k: below
+    ND, the rows of Phi are the identity or (ge) a scale, and F's rows are sparse.
+
+    Parameters
+    ----------
+    P : (NS, NS) symmetric covariance, updated in place.
+    F : (ND, NS) the first rows of the continuous error dynamics.
+    dt : step (s).  ea : exp(-dt / tau) of the GPS error.  qd : (NS,) process noise.
+    A : (ND, NS) scratch.
+    """
+    n = P.shape[0]  # a run-time trip count: LLVM vectorizes it (a constant one it unrolls)
+    # A = Phi[:ND] P
+    for r in range(ND):
+        for j in range(n):
+            A[r, j] = P[r, j]
+        for k in range(n):
+            f = F[r, k] * dt
+            if f != 0.0:
+                for j in range(n):
+                    A[r, j] += f * P[k, j]
+    # the top-left block A Phi[:ND]^T, symmetric
+    for i in range(ND):
+        for c in range(i + 1):
+            s = A[i, c]
+            for k in range(n):
+                f = F[c, k] * dt
+                if f != 0.0:
+                    s += f * A[i, k]
+            P[i, c] = s
+            P[c, i] = s
+    # the blocks beside it: A Phi[ND:]^T = A (the ge columns scaled below)
+    for i in range(ND):
+        for c in range(ND, n):
+            P[i, c] = A[i, c]
+            P[c, i] = A[i, c]
+    # the rest is P, but for the ge rows and columns
+    for g in range(IGE, IGE + 3):
+        for j in range(n):
+            P[g, j] *= ea
+        for j in range(n):
+            P[j, g] *= ea
+    for i in range(n):
+        P[i, i] += qd[i]
+
+
+@njit(cache=True)
+def _spd_inv(S, Si):
+    """Inverse of a small symmetric positive definite S (m, m) into Si by Cholesky;
+    returns False when S is not positive definite."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        s = S[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, m):
+            s = S[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    # Li = L^-1 (lower), then Si = Li^T Li
+    Li = np.zeros((m, m))
+    for j in range(m):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Li[k, j]
+            Li[i, j] = s / L[i, i]
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(i, m):
+                s += Li[k, i] * Li[k, j]
+            Si[i, j] = Si[j, i] = s
+    return True
+
+
 @njit(cache=True)
 def _update(x, P, y, H, R, gate, flat):
-    """Kalman update with NIS gate; returns (nis, accepted)."""
-    S = H @ P @ H.T + R
-    Si = np.linalg.inv(S)
-    nis = y @ Si @ y
+    """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
+
+    ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
+    ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
+    multiply-adds instead of 4 NS^3."""
+    m = y.shape[0]
+    PHt = np.zeros((NS, m))
+    for r in range(m):
+        for k in range(NS):
+            h = H[r, k]
+            if h != 0.0:
+                for i in range(NS):
+                    PHt[i, r] += P[i, k] * h
+    S = np.empty((m, m))
+    for r in range(m):
+        for c in range(m):
+            s = R[r, c]
+            for k in range(NS):
+                h = H[r, k]
+                if h != 0.0:
+                    s += h * PHt[k, c]
+            S[r, c] = s
+    Si = np.empty((m, m))
+    if not _spd_inv(S, Si):
+        return np.inf, False
+    nis = 0.0
+    for r in range(m):
+        for c in range(m):
+            nis += y[r] * Si[r, c] * y[c]
     if nis > gate:
         return nis, False
-    PHt = P @ H.T
-    K = PHt @ Si
-    dx = K @ y
-    A = np.eye(NS) - K @ H
-    Pn = A @ P @ A.T + K @ R @ K.T
+    K = np.zeros((NS, m))
     for i in range(NS):
-        for j in range(NS):
-            P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+        for c in range(m):
+            s = 0.0
+            for r in range(m):
+                s += PHt[i, r] * Si[r, c]
+            K[i, c] = s
+    dx = np.zeros(NS)
+    for i in range(NS):
+        for r in range(m):
+            dx[i] += K[i, r] * y[r]
+    # B = P - K (H P), with H P = PHt^T (P symmetric)
+    B = P.copy()
+    for i in range(NS):
+        for r in range(m):
+            kr = K[i, r]
+            for j in range(NS):
+                B[i, j] -= kr * PHt[j, r]
+    # D = B H^T - K R
+    D = np.zeros((NS, m))
+    for r in range(m):
+        for k in range(NS):
+            h = H[r, k]
+            if h != 0.0:
+                for i in range(NS):
+                    D[i, r] += B[i, k] * h
+    for i in range(NS):
+        for r in range(m):
+            s = 0.0
+            for c in range(m):
+                s += K[i, c] * R[c, r]
+            D[i, r] -= s
+    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T
+    for i in range(NS):
+        for j in range(i + 1):
+            a = B[i, j]
+            b = B[j, i]
+            for r in range(m):
+                a -= D[i, r] * K[j, r]
+                b -= D[j, r] * K[i, r]
+            P[i, j] = P[j, i] = 0.5 * (a + b)
     _correct(x, dx, flat)
     return nis, True
 
@@ -180,9 +338,10 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
     ig, ib, im = 0, 0, 0
     w_ie, w_en = np.empty(3), np.empty(3)
     C = np.empty((3, 3))
-    F = np.zeros((NS, NS))
-    Qd = np.zeros((NS, NS))
-    I = np.eye(NS)
+    F = np.zeros((ND, NS))  # every entry that is not zero is set at every step
+    qd = np.zeros(NS)
+    A = np.empty((ND, NS))
+    fn = np.empty(3)
     Hg = np.zeros((6, NS))
     for i in range(3):
         Hg[i, IP + i] = -1.0
@@ -210,8 +369,8 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             # continuous-time error dynamics at the new state
             rn, re = nav_rates(x[0], x[2], x[3], x[4], flat, w_ie, w_en)
             quat_to_dcm(x[6:10], C)
-            fn = C @ f1
-            F[:, :] = 0.0
+            for i in range(3):
+                fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
             for i in range(3):
                 F[IP + i, IV + i] = 1.0
             # dv' = -[f_n x] dtheta - C dba - [(2 w_ie + w_en) x] dv
@@ -247,12 +406,9 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
                     for m in range(3):
                         F[IA + i, ISG + 3 * j + m] = -C[i, j] * w1[m]
                         F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
-            Phi = I + F * dt
             ea = np.exp(-dt / par[TAU_G])
-            for i in range(3):
-                Phi[IGE + i, IGE + i] = ea
-            fill_qd(dt, par, scale_q, Qd)
-            P[:, :] = Phi @ P @ Phi.T + Qd
+            fill_qd_diag(dt, par, scale_q, qd)
+            propagate_cov(P, F, dt, ea, qd, A)
             for i in range(NX):
                 if not np.isfinite(x[i]):
                     return 1, k
@@ -316,8 +472,11 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             o_rej[k, 2] = not ok
             o_inn[k, 7] = yb[0]
             im += 1
-        o_x[k] = x
-        o_P[k] = P[0:9, 0:9]
+        for i in range(NX):
+            o_x[k, i] = x[i]
+        for i in range(9):
+            for j in range(9):
+                o_P[k, i, j] = P[i, j]
         for i in range(NS):
             o_d[k, i] = P[i, i]
         for i in range(NX):

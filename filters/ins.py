@@ -59,6 +59,15 @@ def quat_to_dcm(q, C):
 
 
 @njit(cache=True)
+def rotate(q, fx, fy, fz):
+    """``C(q) f`` for a unit quaternion q (scalar-last), as three scalars."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    return ((1 - 2 * (y * y + z * z)) * fx + 2 * (x * y - z * w) * fy + 2 * (x * z + y * w) * fz,
+            2 * (x * y + z * w) * fx + (1 - 2 * (x * x + z * z)) * fy + 2 * (y * z - x * w) * fz,
+            2 * (x * z - y * w) * fx + 2 * (y * z + x * w) * fy + (1 - 2 * (x * x + y * y)) * fz)
+
+
+@njit(cache=True)
 def quat_mul_rotvec(q, rx, ry, rz, out):
     """out = q (x) exp(r) for a rotation vector r (rad), scalar-last."""
     a = np.sqrt(rx * rx + ry * ry + rz * rz)
@@ -120,7 +129,6 @@ def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out, ws=None):
     if ws is None:
         ws = np.empty(WS)
     w_ie, w_en = ws[0:3], ws[3:6]
-    C = ws[6:15].reshape((3, 3))
     lat, h = x[0], x[2]
     vn, ve, vd = x[3], x[4], x[5]
     rn, re = nav_rates(lat, h, vn, ve, flat, w_ie, w_en)
@@ -135,11 +143,8 @@ def ins_step(x, f0, f1, w0, w1, dt, flat, g_flat, out, ws=None):
     rotvec_mul_quat(0.5 * ax, 0.5 * ay, 0.5 * az, qt, qm)
     quat_mul_rotvec(x[6:10], rx, ry, rz, qt)
     rotvec_mul_quat(ax, ay, az, qt, out[6:10])
-    quat_to_dcm(qm, C)
-    fx, fy, fz = 0.5 * (f0[0] + f1[0]), 0.5 * (f0[1] + f1[1]), 0.5 * (f0[2] + f1[2])
-    fn = C[0, 0] * fx + C[0, 1] * fy + C[0, 2] * fz
-    fe = C[1, 0] * fx + C[1, 1] * fy + C[1, 2] * fz
-    fd = C[2, 0] * fx + C[2, 1] * fy + C[2, 2] * fz
+    fn, fe, fd = rotate(qm, 0.5 * (f0[0] + f1[0]), 0.5 * (f0[1] + f1[1]),
+                        0.5 * (f0[2] + f1[2]))
     g = g_flat if flat else gravity(lat, h)
     an, ae, ad = 2 * w_ie[0] + w_en[0], 2 * w_ie[1] + w_en[1], 2 * w_ie[2] + w_en[2]
     # velocity at the mid interval for the Coriolis term (one predictor step)

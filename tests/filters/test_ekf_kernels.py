@@ -1,0 +1,70 @@
+"""The EKF's structured covariance kernels equal the textbook dense products."""
+
+import numpy as np
+import pytest
+
+from uavfusion.filters import ekf as K
+
+
+def _spd(rng, n):
+    M = rng.standard_normal((n, n))
+    return M @ M.T + n * np.eye(n)
+
+
+def _dynamics(rng):
+    """A random F with the filter's structure: only the first ND rows are not zero."""
+    F = np.zeros((K.ND, K.NS))
+    F[:] = rng.standard_normal((K.ND, K.NS)) * (rng.random((K.ND, K.NS)) < 0.4)
+    return F
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_propagate_cov_equals_phi_p_phi_t(seed):
+    rng = np.random.default_rng(seed)
+    P, F, qd = _spd(rng, K.NS), _dynamics(rng), rng.random(K.NS)
+    dt, ea = 0.01, 0.993
+    Phi = np.eye(K.NS)
+    Phi[:K.ND] += F * dt
+    for i in range(3):
+        Phi[K.IGE + i, K.IGE + i] = ea
+    want = Phi @ P @ Phi.T + np.diag(qd)
+    K.propagate_cov(P, F, dt, ea, qd, np.empty((K.ND, K.NS)))
+    assert np.max(np.abs(P - want)) < 1e-13 * np.max(np.abs(want))
+    assert np.array_equal(P, P.T)
+
+
+@pytest.mark.parametrize("m", [1, 6])
+def test_update_equals_the_joseph_form(m):
+    rng = np.random.default_rng(m)
+    P = _spd(rng, K.NS) * 1e-2
+    H = np.zeros((m, K.NS))
+    for r in range(m):
+        H[r, rng.choice(K.NS, 2, replace=False)] = rng.standard_normal(2)
+    R = np.diag(rng.random(m) + 0.5)
+    y = rng.standard_normal(m)
+    S = H @ P @ H.T + R
+    Kg = P @ H.T @ np.linalg.inv(S)
+    A = np.eye(K.NS) - Kg @ H
+    want = A @ P @ A.T + Kg @ R @ Kg.T
+    x = np.zeros(K.NX)
+    x[9] = 1.0
+    nis, ok = K._update(x, P, y, H, R, 1e9, True)
+    assert ok and nis == pytest.approx(y @ np.linalg.solve(S, y), rel=1e-12)
+    assert np.max(np.abs(P - 0.5 * (want + want.T))) < 1e-13 * np.max(np.abs(want))
+    assert np.array_equal(P, P.T)
+    # the correction went into the nominal position (flat): x -= K y
+    assert np.allclose(x[0:3], -(Kg @ y)[0:3], rtol=1e-12, atol=0)
+
+
+def test_update_gates_and_refuses_a_singular_innovation_covariance():
+    P = np.eye(K.NS)
+    H = np.zeros((1, K.NS))
+    H[0, 2] = 1.0
+    x = np.zeros(K.NX)
+    x[9] = 1.0
+    P0 = P.copy()
+    nis, ok = K._update(x, P, np.array([10.0]), H, np.array([[1.0]]), 9.0, True)
+    assert not ok and nis == pytest.approx(50.0) and np.array_equal(P, P0)
+    nis, ok = K._update(x, np.zeros((K.NS, K.NS)), np.array([1.0]), H, np.array([[0.0]]),
+                        9.0, True)
+    assert not ok and nis == np.inf
