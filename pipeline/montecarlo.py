@@ -113,7 +113,9 @@ def executor(kind="local", workers=None, scheduler=None):
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
 
         def close():
-            ex.shutdown(wait=True, cancel_futures=True)
+            # every result is in: the workers' exit (0.3 s of interpreter teardown with
+            # numba and polars loaded) need not hold up the evaluation
+            ex.shutdown(wait=False, cancel_futures=True)
             for k, v in old.items():
                 if v is None:
                     os.environ.pop(k, None)
