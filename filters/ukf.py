@@ -76,7 +76,8 @@ def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
     states = np.empty((m, K.NX))
     ws = np.empty(K.PWS)
     for i in range(m):
-        states[i] = x
+        for j in range(K.NX):  # loops, not slice assignments (see filters.ekf)
+            states[i, j] = x[j]
         K._correct(states[i], S[i], flat)  # the hypothesised truth: x ⊖ error
         K.propagate(states[i], fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
     K.propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
@@ -84,7 +85,8 @@ def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
     d = np.empty(K.NS)
     for i in range(m):
         _diff(x, states[i], flat, d)
-        out[i] = d
+        for j in range(K.NS):
+            out[i, j] = d[j]
     return out
 
 
@@ -114,6 +116,28 @@ def predict_numba(xe, P, x, Wm, Wc, scale, Q, fm0, fm1, wm0, wm1, dt, flat, g_fl
     Y = F - m
     Pn = (Y.T * Wc) @ Y + Q
     return m, 0.5 * (Pn + Pn.T)
+
+
+@njit(cache=True)
+def record(x, xe, P, flat, k, X, Pb, D):
+    """Row k of the outputs: the estimate (nominal x with the error xe folded in), the
+    (9, 9) block and the diagonal of P; returns False if x or P is not finite or P's
+    diagonal not positive (the filter diverged)."""
+    est = x.copy()
+    K._correct(est, xe, flat)
+    ok = True
+    for i in range(K.NX):
+        X[k, i] = est[i]
+        ok = ok and np.isfinite(est[i]) and np.isfinite(x[i])
+    for i in range(9):
+        for j in range(9):
+            Pb[k, i, j] = P[i, j]
+    for i in range(K.NS):
+        D[k, i] = P[i, i]
+        ok = ok and P[i, i] > 0.0
+        for j in range(K.NS):
+            ok = ok and np.isfinite(P[i, j])
+    return ok
 
 
 @njit(cache=True)
@@ -215,24 +239,19 @@ class UKF:
         D = np.full((n, K.NS), np.nan)
         nis, rej = np.full((n, 3), np.nan), np.zeros((n, 3), bool)
         inn = np.full((n, 8), np.nan)
-        Qd = np.zeros((K.NS, K.NS))
-        q_cache = {}
+        # the process noise of each distinct step (to 1 ns)
+        dts, step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
+        Qs = np.zeros((len(dts), K.NS, K.NS))
+        for i, dt in enumerate(dts):
+            K.fill_qd(dt, par, cfg.process_noise_scale, Qs[i])
         diverged, last = "", n
-        est = np.empty(K.NX)
         try:
             for k in range(n):
                 if k > 0:
-                    dt = t[k] - t[k - 1]
-                    key = round(dt, 9)
-                    if key not in q_cache:
-                        K.fill_qd(dt, par, cfg.process_noise_scale, Qd)
-                        q_cache[key] = Qd.copy()
-
                     ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, scale,
-                                                 q_cache[key], f_m[k - 1], f_m[k], w_m[k - 1],
-                                                 w_m[k], dt, flat, g, par)
-                    if not np.all(np.isfinite(x)) or not np.all(np.isfinite(ukf.P)):
-                        raise np.linalg.LinAlgError("non-finite state or covariance")
+                                                 Qs[step[k - 1]], f_m[k - 1], f_m[k],
+                                                 w_m[k - 1], w_m[k], t[k] - t[k - 1], flat, g,
+                                                 par)
                 for j, s in enumerate(("gps", "baro", "mag")):
                     a = aid[s]
                     while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:
@@ -253,10 +272,7 @@ class UKF:
                         ukf.P = 0.5 * (ukf.P + ukf.P.T)
                         K._correct(x, ukf.x, flat)  # fold the error into the nominal
                         ukf.x = np.zeros(K.NS)
-                est[:] = x
-                K._correct(est, ukf.x, flat)
-                X[k], Pb[k], D[k] = est, ukf.P[:9, :9], np.diag(ukf.P)
-                if not np.all(np.isfinite(est)) or not np.all(np.diag(ukf.P) > 0):
+                if not record(x, ukf.x, ukf.P, flat, k, X, Pb, D):
                     raise np.linalg.LinAlgError("non-finite state or covariance")
         except np.linalg.LinAlgError as exc:
             diverged = f"filter {cfg.filter_id} diverged at t = {t[k]:.3f} s: {exc}"
