@@ -119,12 +119,15 @@ class KF:
         n = len(times)
         X, P = np.empty((n, 10)), np.empty((n, 10, 10))
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
-        k, t_prev, j = -1, t0, 0
+        k, t_prev, j, trans = -1, t0, 0, {}
         for t in times:
             k += 1
             dt = t - t_prev
             if dt > 0:
-                F, Q = transition(dt, cfg, am)
+                key = round(dt, 9)  # a few distinct steps: F and Q once each (as the PF)
+                if key not in trans:
+                    trans[key] = transition(dt, cfg, am)
+                F, Q = trans[key]
                 kf.predict(F=F, Q=Q)
             t_prev = t
             while j < len(ev) and ev[j][0] == t:
