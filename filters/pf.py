@@ -21,6 +21,16 @@ cloud at every resampling.
 Every random draw comes from the Generator the run passes in (derived from trajectory,
 seed and filter id by the fusion pipeline).
 
+Known limit: the GPS position error is Gauss-Markov (60 s correlation time by default),
+but the PF has no states for it (``run`` says why): it takes that error as white, so it
+believes that 5 Hz fixes average it down, and its position covariance is far too small when
+the error is correlated (measured on the demo's racetrack, 50 Hz IMU, seed 1: horizontal
+RMSE 2.1 m against the KF's 1.5 m, position NEES 178 against 3, with 1000 or 2000
+particles alike).  Inflating the white variance by the correlation's factor
+(1 + rho) / (1 - rho) instead lets the cloud drift along the position (RMSE 3 to 18 m); a
+Rao-Blackwellized GPS-error state is the fix, not built yet.  On white GPS errors it is
+consistent (the contract battery).
+
 This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
 built yet).  The particle cloud and weights of every step are kept when ``keep_particles``
 is set on the filter (the pipeline does when the run is recorded; ~24 kB a step for 2,000
