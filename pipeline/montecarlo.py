@@ -93,7 +93,22 @@ def plan(exp, store, traj_id):
                         not job.record or _recording(store, traj_id, job).is_file()):
                     continue
             todo.append(job)
-    return jobs, todo
+    return jobs, _submission_order(todo)
+
+
+def _submission_order(todo):
+    """Each filter's first job first, then the rest filter by filter.
+
+    The first job of a filter in a fresh environment compiles its numba kernels (the EKF's
+    ~13 s, the UKF's ~10 s), and workers that all start on the same filter compile the same
+    kernels side by side; started on different filters they compile different ones, and
+    later jobs load them from numba's cache.  The rest stay grouped by filter, so the last
+    jobs are of one filter and the tail stays even."""
+    first, rest, seen = [], [], set()
+    for job in todo:
+        (rest if job.filter_id in seen else first).append(job)
+        seen.add(job.filter_id)
+    return first + rest
 
 
 def _recording(store, traj_id, job):
