@@ -143,22 +143,28 @@ def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
 
 
 @njit(cache=True)
-def _is_pd(P):
-    n = P.shape[0]
-    L = np.zeros((n, n))
+def _cholesky(A, L):
+    """The lower Cholesky factor of a symmetric A (n, n) into L (zeros above the diagonal
+    on entry); returns False, L unfinished, when A is not positive definite."""
+    n = A.shape[0]
     for j in range(n):
-        s = P[j, j]
+        s = A[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if not s > 0.0:
             return False
         L[j, j] = np.sqrt(s)
         for i in range(j + 1, n):
-            s = P[i, j]
+            s = A[i, j]
             for k in range(j):
                 s -= L[i, k] * L[j, k]
             L[i, j] = s / L[j, j]
     return True
+
+
+@njit(cache=True)
+def _is_pd(P):
+    return _cholesky(P, np.zeros(P.shape))
 
 
 ND = 9  #: error dynamics: only the rows of dp, dv and dtheta of F are not zero
@@ -220,18 +226,8 @@ def _spd_inv(S, Si):
     returns False when S is not positive definite."""
     m = S.shape[0]
     L = np.zeros((m, m))
-    for j in range(m):
-        s = S[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return False
-        L[j, j] = np.sqrt(s)
-        for i in range(j + 1, m):
-            s = S[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / L[j, j]
+    if not _cholesky(S, L):
+        return False
     # Li = L^-1 (lower), then Si = Li^T Li
     Li = np.zeros((m, m))
     for j in range(m):
