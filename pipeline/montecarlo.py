@@ -128,8 +128,9 @@ def executor(kind="local", workers=None, scheduler=None):
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
 
         def close():
-            # every result is in: the workers' exit (0.3 s of interpreter teardown with
-            # numba and polars loaded) need not hold up the evaluation
+            # the workers' exit (0.3 s of interpreter teardown with numba and polars
+            # loaded) need not hold up the evaluation; a job still running after an error
+            # finishes in its worker and writes atomically, as before
             ex.shutdown(wait=False, cancel_futures=True)
             for k, v in old.items():
                 if v is None:
