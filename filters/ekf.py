@@ -143,7 +143,7 @@ def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
 
 
 @njit(cache=True)
-def _cholesky(A, L):
+def cholesky(A, L):
     """The lower Cholesky factor of a symmetric A (n, n) into L (zeros above the diagonal
     on entry); returns False, L unfinished, when A is not positive definite."""
     n = A.shape[0]
@@ -164,7 +164,7 @@ def _cholesky(A, L):
 
 @njit(cache=True)
 def _is_pd(P):
-    return _cholesky(P, np.zeros(P.shape))
+    return cholesky(P, np.zeros(P.shape))
 
 
 ND = 9  #: error dynamics: only the rows of dp, dv and dtheta of F are not zero
@@ -226,7 +226,7 @@ def _spd_inv(S, Si):
     returns False when S is not positive definite."""
     m = S.shape[0]
     L = np.zeros((m, m))
-    if not _cholesky(S, L):
+    if not cholesky(S, L):
         return False
     # Li = L^-1 (lower), then Si = Li^T Li
     Li = np.zeros((m, m))
@@ -247,6 +247,21 @@ def _spd_inv(S, Si):
 
 
 @njit(cache=True)
+def _times_ht(M, H):
+    """``M H^T`` (n, m) for M (n, NS) and a sparse H (m, NS): only H's entries that are
+    not zero cost work."""
+    n, m = M.shape[0], H.shape[0]
+    out = np.zeros((n, m))
+    for r in range(m):
+        for k in range(NS):
+            h = H[r, k]
+            if h != 0.0:
+                for i in range(n):
+                    out[i, r] += M[i, k] * h
+    return out
+
+
+@njit(cache=True)
 def _update(x, P, y, H, R, gate, flat):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
@@ -254,13 +269,7 @@ def _update(x, P, y, H, R, gate, flat):
     ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
     multiply-adds instead of 4 NS^3."""
     m = y.shape[0]
-    PHt = np.zeros((NS, m))
-    for r in range(m):
-        for k in range(NS):
-            h = H[r, k]
-            if h != 0.0:
-                for i in range(NS):
-                    PHt[i, r] += P[i, k] * h
+    PHt = _times_ht(P, H)
     S = np.empty((m, m))
     for r in range(m):
         for c in range(m):
@@ -298,13 +307,7 @@ def _update(x, P, y, H, R, gate, flat):
             for j in range(NS):
                 B[i, j] -= kr * PHt[j, r]
     # D = B H^T - K R
-    D = np.zeros((NS, m))
-    for r in range(m):
-        for k in range(NS):
-            h = H[r, k]
-            if h != 0.0:
-                for i in range(NS):
-                    D[i, r] += B[i, k] * h
+    D = _times_ht(B, H)
     for i in range(NS):
         for r in range(m):
             s = 0.0
