@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
+from uavfusion.filters.ekf import cholesky
 from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast
 
 QUAT = ("q_x", "q_y", "q_z", "q_w")
@@ -99,7 +100,8 @@ def nees(err, P, idx):
 def _nees(err, P, idx):
     n, m = err.shape[0], idx.shape[0]
     out = np.full(n, np.nan)
-    L = np.empty((m, m))
+    B = np.empty((m, m))
+    L = np.empty((m, m))  # only its lower triangle is written and read
     y = np.empty(m)
     for r in range(n):
         e = err[r]
@@ -108,27 +110,12 @@ def _nees(err, P, idx):
             if not np.isfinite(e[idx[a]]):
                 finite = False
             for b in range(m):
-                if not np.isfinite(P[r, idx[a], idx[b]]):
+                B[a, b] = P[r, idx[a], idx[b]]
+                if not np.isfinite(B[a, b]):
                     finite = False
         if not finite:
             continue
-        # Cholesky B = L L^T, then |L^-1 e|^2
-        ok = True
-        for a in range(m):
-            for b in range(a + 1):
-                s = P[r, idx[a], idx[b]]
-                for k in range(b):
-                    s -= L[a, k] * L[b, k]
-                if a == b:
-                    if s <= 0.0:
-                        ok = False
-                        break
-                    L[a, a] = np.sqrt(s)
-                else:
-                    L[a, b] = s / L[b, b]
-            if not ok:
-                break
-        if ok:
+        if cholesky(B, L):  # B = L L^T, then |L^-1 e|^2
             q = 0.0
             for a in range(m):
                 s = e[idx[a]]
@@ -138,11 +125,8 @@ def _nees(err, P, idx):
                 q += y[a] * y[a]
             out[r] = q
         else:
-            B = np.empty((m, m))
             v = np.empty(m)
             for a in range(m):
                 v[a] = e[idx[a]]
-                for b in range(m):
-                    B[a, b] = P[r, idx[a], idx[b]]
             out[r] = v @ (np.linalg.pinv(B) @ v)
     return out
