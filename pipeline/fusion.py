@@ -139,7 +139,8 @@ def load_streams(store, traj, seed, sensors, selection=None):
 
 
 def estimates_table(out, traj, imu_table=None):
-    """Columns of the estimates table for an :class:`Output` (and NEES against the truth)."""
+    """Columns of the estimates table for an :class:`Output` (with the errors against the
+    truth and their NEES) and the NEES's degrees of freedom."""
     cols = {"t": out.t}
     for i, a in enumerate(("pos_n", "pos_e", "pos_d")):
         cols[a] = out.pos_n[:, i]
@@ -193,7 +194,7 @@ def estimates_table(out, traj, imu_table=None):
         for q in ("gyr_bias", "acc_bias"):
             for a in "xyz":
                 cols[f"true_{q}_{a}"] = np.asarray(imu_table[f"{q}_{a}"])[j]
-    return cols, dof, err, tr
+    return cols, dof
 
 
 @dataclass
@@ -256,16 +257,16 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
             if recorder.live and "on_chunk" in flt.run.__code__.co_varnames:
                 # a live viewer follows the run chunk by chunk
                 def on_chunk(part):
-                    cols, *_ = estimates_table(part, traj, tables["imu"])
+                    cols, _ = estimates_table(part, traj, tables["imu"])
                     recorder.chunk(cols, part)
                 kwargs["on_chunk"] = on_chunk
         t0 = time.perf_counter()
         out = flt.run(streams, **kwargs)
         seconds = time.perf_counter() - t0
-    cols, dof, err, tr = estimates_table(out, traj, tables["imu"])
+    cols, dof = estimates_table(out, traj, tables["imu"])
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out)
-    res.metrics = run_metrics(cols, err, tr, tables["gps"], traj.truth, dof)
+    res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
@@ -296,18 +297,19 @@ def _rms(x):
         x) else float("nan")
 
 
-def run_metrics(cols, err, tr, gps, truth, dof):
-    """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES."""
-    dp, dv, th = err[:, 0:3], err[:, 3:6], err[:, 6:9]
+def run_metrics(cols, gps, truth, dof):
+    """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES.
+
+    The errors are the table's own ``err_*`` columns, the ones the evaluation reads (an
+    imported log's steps far from its reference have none)."""
+    dp = np.column_stack([cols["err_pos_n"], cols["err_pos_e"], cols["err_pos_d"]])
+    dv = np.column_stack([cols["err_vel_n"], cols["err_vel_e"], cols["err_vel_d"]])
     m = {"rmse_pos_n": _rms(dp[:, 0]), "rmse_pos_e": _rms(dp[:, 1]),
          "rmse_pos_d": _rms(dp[:, 2]), "rmse_pos_h": _rms(dp[:, :2]), "rmse_pos_3d": _rms(dp),
          "rmse_vel_3d": _rms(dv)}
-    if np.all(np.isfinite(th)):
-        rpy_t = np.column_stack([tr["roll"], tr["pitch"], tr["yaw"]])
-        rpy_e = np.column_stack([cols["roll"], cols["pitch"], cols["yaw"]])
-        d = (rpy_e - rpy_t + np.pi) % (2 * np.pi) - np.pi
-        for i, a in enumerate(("roll", "pitch", "yaw")):
-            m[f"rmse_{a}_deg"] = float(np.degrees(_rms(d[:, i])))
+    if np.any(np.isfinite(cols["err_roll"])):
+        for a in ("roll", "pitch", "yaw"):
+            m[f"rmse_{a}_deg"] = float(np.degrees(_rms(cols[f"err_{a}"])))
     if gps is not None and len(gps["t"]):
         g, _ = truth_at(truth, gps["t"])
         e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
