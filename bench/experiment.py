@@ -10,7 +10,11 @@ so every run reports the seconds stolen during it, and ``--repeats R`` runs the 
 times in the order 1-2, 2-1, 1-2, ... (drift cancels); the walls are summed per worker
 count.  Beside the walls: each job's own time in its worker (alone, and beside another),
 and what is left of the wall (starting the workers, their first imports and kernel loads,
-the last job's imbalance).  The generation is not timed.
+the last job's imbalance).  ``speedup_steal_corrected`` takes the stolen seconds out of the
+walls (all of them with one worker, half with two: one share per busy vCPU).  Before each
+run, a host control: the same fixed compute in two processes against one
+(``machine.host_pair_ratio``); 2 over its mean is the speedup the host allowed at the time,
+whatever the code.  The generation is not timed.
 """
 
 import argparse
@@ -20,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from machine import Steal
+from machine import Steal, host_pair_ratio
 
 from uavfusion.datasets.store import Store
 from uavfusion.pipeline.evaluate import evaluate
@@ -67,6 +71,7 @@ def main():
         for r in range(args.repeats):
             for workers in ((1, 2) if r % 2 == 0 else (2, 1)):
                 shutil.rmtree(store.root / "estimates", ignore_errors=True)
+                host = host_pair_ratio()
                 with Steal() as st:
                     t0 = time.perf_counter()
                     rep = run_experiment(full, store, workers=workers, progress=False)
@@ -78,7 +83,7 @@ def main():
                 runs.append({"workers": workers, "wall_s": round(wall, 2),
                              "job_s": round(sum(rep.job_seconds) / len(rep.job_seconds), 3),
                              "rest_s": round(wall - sum(rep.job_seconds) / workers, 2),
-                             "steal_s": st.seconds})
+                             "steal_s": st.seconds, "host_pair_ratio": host})
         with Steal() as st:
             t0 = time.perf_counter()
             evaluate(full, store, traj_id, figures=False)
@@ -90,12 +95,18 @@ def main():
         "benchmark": "experiment", "spec": SPEC.name, "seeds": args.seeds, "filter": "ekf",
         "wall_s_1_worker": round(times[1], 2), "wall_s_2_workers": round(times[2], 2),
         "speedup": round(times[1] / times[2], 3),
+        # the walls less the CPU stolen from the busy vCPUs: one worker loses its steal
+        # (the idle vCPU is halted and accrues none), two workers half of both vCPUs' each
+        "speedup_steal_corrected": round((times[1] - steal[1]) / (times[2] - steal[2] / 2), 3),
         # a job's own time in its worker, alone and beside another: without the rest of
         # the wall (rest_s) the speedup would be 2 x their ratio
         "job_s_1_worker": round(sum(jobs[1]) / len(jobs[1]), 3),
         "job_s_2_workers": round(sum(jobs[2]) / len(jobs[2]), 3),
         "job_speedup_ceiling": round(2 * sum(jobs[1]) / len(jobs[1]) * len(jobs[2])
                                      / sum(jobs[2]), 3),
+        # the same fixed compute in two processes against one, just before each run: 2 /
+        # its mean is what the host let two cores give at the time
+        "host_ceiling": round(2 * len(runs) / sum(r["host_pair_ratio"] for r in runs), 3),
         "evaluation_s": round(t_eval, 3),
         "evaluation_with_figures_s": round(t_fig, 3),
         "steal_s": {"1_worker": round(steal[1], 2), "2_workers": round(steal[2], 2),
