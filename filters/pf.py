@@ -1,43 +1,40 @@
-"""Particle filter on GPS + baro with a kinematic (constant-velocity) model.
+"""Rao-Blackwellized particle filter on GPS + baro with a kinematic (constant-velocity) model.
 
-Particles carry the KF's 10 states (tangent-plane position and velocity, GPS Gauss-Markov
-error, baro bias).  Proposal:
+The state is the KF's 10: tangent-plane position and velocity, the GPS Gauss-Markov
+position error and the baro bias.  Particles sample the velocity (3); the other 7 states
+are linear given a particle's velocity path, so each particle carries them as a Kalman
+filter (the marginalized particle filter of Schon, Gustafsson and Nordlund 2005).  The
+models are shared, so one covariance serves every particle and only the means differ:
+a particle is one row of 10 numbers, as before.  Sampling the position instead fails
+here: GPS (position + error) and baro (bias - down) cannot tell a vertical offset of
+the position from their errors, so it stays fixed along each particle's path and is lost a
+little at every resampling (measured on racetrack_landing with 2,000 particles: vertical
+spread 0.5 m against the KF's 1.3 m, position NEES 20 against 3; before that, with the
+error taken as white, NEES 178).  With the velocity sampled, the 4 racetrack seeds of the
+tests give NEES 4.7 (the KF 4.8, dof 6) and the KF's RMSE.
 
-* ``"optimal"`` (default): the optimal importance density for linear-Gaussian measurements
-  (Doucet, Godsill and Andrieu 2000): each particle is drawn from ``p(x_k | x_k-1, z_k)`` and
-  weighted by ``p(z_k | x_k-1) = N(z; H F x, H Q H^T + R)``;
-* ``"bootstrap"``: propagate with the process noise, weight by the likelihood.  Degenerate
-  here: GPS velocity (0.1 m/s) is far narrower than the particles' spread after 0.2 s
-  (measured on racetrack_landing: horizontal RMSE 4.0 m and NEES 1459 against 1.3 m and
-  about 6 with the optimal proposal).
+Proposal:
 
-When the effective sample size
-falls below ``resample_threshold * particles`` they are resampled (systematic by default,
-the algorithms of filterpy.monte_carlo on the run's own Generator) and roughened with the
-Liu-West shrinkage kernel ``a x + (1 - a) mean + h L eps`` (``L`` the Cholesky factor of the
-particles' covariance, ``a = sqrt(1 - h^2)``), which keeps their mean and covariance; a
-per-state jitter (Gordon's) would break the position / bias correlations and inflate the
-cloud at every resampling.
-Every random draw comes from the Generator the run passes in (derived from trajectory,
-seed and filter id by the fusion pipeline).
+* ``"optimal"`` (default): each particle's joint (velocity, linear states) prediction is
+  Gaussian, so it is weighted by ``p(z_k | its past) = N(z; H m, H S H^T + R)`` and its
+  velocity drawn from the joint posterior given ``z_k`` (Doucet, Godsill and Andrieu 2000),
+  the linear states conditioned on the draw;
+* ``"bootstrap"``: the velocity drawn from the prediction, weighted by
+  ``p(z_k | velocity, past)`` with the linear states marginalized, then their Kalman update.
 
-Known limit: the GPS position error is Gauss-Markov (60 s correlation time by default),
-but the PF has no states for it (``run`` says why): it takes that error as white, so it
-believes that 5 Hz fixes average it down, and its position covariance is far too small when
-the error is correlated (measured on the demo's racetrack, 50 Hz IMU, seed 1: horizontal
-RMSE 2.1 m against the KF's 1.5 m, position NEES 178 against 3, with 1000 or 2000
-particles alike).  Inflating the white variance by the correlation's factor
-(1 + rho) / (1 - rho) instead lets the cloud drift along the position (RMSE 3 to 18 m); a
-Rao-Blackwellized GPS-error state is the fix, not built yet.  On white GPS errors it is
-consistent (the contract battery).
+When the effective sample size falls below ``resample_threshold * particles`` they are
+resampled (systematic by default, the algorithms of filterpy.monte_carlo on the run's own
+Generator), roughened with the Liu-West shrinkage kernel and mapped to the weighted cloud's
+mean and covariance (:func:`_resample` says why).  Every random draw comes from the
+Generator the run passes in (derived from trajectory, seed and filter id by the fusion
+pipeline).
 
 This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
-built yet).  The particle cloud and weights of every step are kept when ``keep_particles``
-is set on the filter (the pipeline does when the run is recorded; ~24 kB a step for 2,000
-particles).
+built yet).  The particle cloud (each particle's position mean) and weights of every step
+are kept when ``keep_particles`` is set on the filter (the pipeline does when the run is
+recorded; ~24 kB a step for 2,000 particles).
 """
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,9 +68,75 @@ class PfConfig(KfConfig):
                 "must be optimal or bootstrap")
 
 
+#: the filter's state order: the sampled velocity (3), then the linear states each particle
+#: carries as a Kalman filter: position (3), GPS Gauss-Markov error (3), baro bias (1)
+ORDER = np.array([3, 4, 5, 0, 1, 2, 6, 7, 8, 9])
+BACK = np.argsort(ORDER)  #: back to the KF's order (position, velocity, GPS error, baro)
+NS = 3
+
+
+def _draw(M, S, eps):
+    """Particles from per-particle Gaussians over (sampled, linear) states with means
+    ``M`` (N, 10) and one shared covariance ``S`` (10, 10): rows ``Z`` (N, 10) of the
+    sampled states drawn from their marginal with the standard normals ``eps`` (N, NS)
+    and the linear states' means conditioned on the draw, and the linear states'
+    covariance (7, 7) (shared, as ``S`` is)."""
+    Sss, Ssl = S[:NS, :NS], S[:NS, NS:]
+    d = eps @ np.linalg.cholesky(Sss).T  # the draw's offset from the sampled mean
+    G = np.linalg.solve(Sss, Ssl)  # (NS, 7): E[l | x] = mean_l + (x - mean_x) G
+    Z = M + d @ np.hstack([np.eye(NS), G])
+    Pl = S[NS:, NS:] - Ssl.T @ G
+    return Z, 0.5 * (Pl + Pl.T)
+
+
+def _weigh(logw, r, S):
+    """``logw`` less half each row's Mahalanobis norm of the residuals ``r`` (N, m)."""
+    return logw - 0.5 * np.sum((r @ np.linalg.inv(S)) * r, axis=1)
+
+
+def _sqrt(C, inverse=False):
+    """Symmetric square root of a covariance (or its pseudo-inverse), eigenvalues below
+    1e-12 of the largest taken as zero."""
+    s, U = np.linalg.eigh(0.5 * (C + C.T))
+    keep = s > 1e-12 * max(s.max(), 0.0)
+    r = np.zeros_like(s)
+    r[keep] = 1.0 / np.sqrt(s[keep]) if inverse else np.sqrt(s[keep])
+    return (U * r) @ U.T
+
+
+def _resample(Z, w, resampler, h, rng):
+    """Resample the particles ``Z`` (N, 10) by their weights ``w``, roughen them and match
+    the weighted cloud's mean and covariance.
+
+    The roughening is the Liu-West shrinkage kernel on the rows jointly,
+    ``Z <- a Z + (1 - a) mean + h L eps`` with ``a = sqrt(1 - h^2)``: it gives duplicates
+    room and keeps the velocity / linear-state correlations.  Plain roughening inflates the
+    cloud at every resampling (measured on the linear benchmark: NEES 198 with K = 0.2,
+    collapse; drift to 14 m RMSE with K = 1).  The kernel keeps the moments only in
+    expectation, and the ~2,500 resamplings of a racetrack flight lose some of the spread:
+    with the kernel alone, 4 seeds gave vertical RMSE 1.53 m and NEES 5.4 (the KF: 1.39 m,
+    4.8).  A last affine map therefore sets the cloud's sample mean and covariance to the
+    weighted cloud's (unbiased) ones: 1.27 m and NEES 4.7.
+    """
+    N = len(w)
+    m = w @ Z
+    D = Z - m
+    C = (D * w[:, None]).T @ D / (1.0 - w @ w)  # unbiased: the mean is estimated too
+    Z = Z[resampler(w, rng)]
+    if h:
+        a = np.sqrt(1.0 - h * h)
+        Z = a * Z + (1.0 - a) * m + h * rng.standard_normal(Z.shape) @ _sqrt(C)
+    mz = Z.mean(axis=0)
+    D = Z - mz
+    # symmetric square roots: the map is the identity when the moments already agree;
+    # directions without spread (l-means that are exact functions of x) stay without
+    Z = m + D @ (_sqrt(D.T @ D / N, inverse=True) @ _sqrt(C))
+    return Z
+
+
 @register("pf", PfConfig)
 class PF:
-    """Bootstrap particle filter (see the module docstring)."""
+    """Rao-Blackwellized particle filter (see the module docstring)."""
 
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
@@ -81,22 +144,19 @@ class PF:
         self.keep_particles = False  #: set by the pipeline when the run is recorded
 
     def run(self, streams):
-        cfg, rng = self.config, self.rng
-        # No Gauss-Markov GPS-error states: only p + e is measured, and particles
-        # random-walk along that ridge (measured: a 5 m error estimate against its 1.5 m
-        # prior).  The correlated error is taken as white with its whole variance instead.
-        am = dataclasses.replace(
-            self.assumed, gps_pos_white_h=float(np.hypot(self.assumed.gps_pos_white_h,
-                                                         self.assumed.gps_gm_h)),
-            gps_pos_white_v=float(np.hypot(self.assumed.gps_pos_white_v,
-                                           self.assumed.gps_gm_v)), gps_gm_h=0.0, gps_gm_v=0.0)
+        cfg, am, rng = self.config, self.assumed, self.rng
         if streams.gps is None or "gps" not in cfg.sensors:
             raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
         N = cfg.particles
         x0, P0, t0 = initial(streams, am, cfg)
-        X = rng.multivariate_normal(x0, P0, size=N, method="cholesky")
+        # particles: rows of Z (N, 10), the sampled velocity and the means of the linear
+        # states; Pl (7, 7) the linear states' covariance, the same for every particle
+        # (the models are linear and shared: only the means depend on a particle's path)
+        Z, Pl = _draw(x0[ORDER][None, :], P0[np.ix_(ORDER, ORDER)],
+                      rng.standard_normal((N, NS)))
         w = np.full(N, 1.0 / N)
-        models = measurement_models(am, cfg)
+        (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
+        models = ((Hg[:, ORDER], Rg), (Hb[:, ORDER], Rb))
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         resampler = resample.METHODS[cfg.resample]
@@ -107,7 +167,7 @@ class PF:
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
         ess = np.empty(n)
         clouds = []
-        k, t_prev, j, cache, trans = -1, t0, 0, {}, {}
+        k, t_prev, j, trans = -1, t0, 0, {}
         logw = np.log(w)
         for t in times:
             k += 1
@@ -116,20 +176,23 @@ class PF:
             key_t = round(dt, 9)
             if key_t not in trans:
                 F_, Q_ = transition(dt, cfg, am) if dt > 0 else (np.eye(10), np.zeros((10, 10)))
-                Q_ = Q_ + np.eye(10) * 1e-10  # the dead GPS-error states have no process noise
-                trans[key_t] = (F_, Q_, np.linalg.cholesky(Q_))
-            F, Q, LQ = trans[key_t]
-            Xp = X @ F.T  # noise-free prediction of every particle
-            # gate each measurement of this time against the predicted particle cloud
+                Q_ = Q_ + np.eye(10) * 1e-10  # the sampled block is PD at dt = 0 too
+                trans[key_t] = (F_[np.ix_(ORDER, ORDER)], Q_[np.ix_(ORDER, ORDER)])
+            F, Q = trans[key_t]
+            # each particle's joint (x, l) prediction: its own mean, one shared covariance
+            M = Z @ F.T
+            Fl = F[:, NS:]
+            Sig = Fl @ Pl @ Fl.T + Q
+            # gate each measurement of this time against the predicted mixture
             Hs, zs, Rs = [], [], []
-            if j < len(ev) and ev[j][0] == t:  # the predicted cloud, once per time step
-                mean = w @ Xp
-                D = Xp - mean
-                Pp = (D * w[:, None]).T @ D + Q
+            if j < len(ev) and ev[j][0] == t:
+                mean = w @ M
+                D = M - mean
+                Pp = (D * w[:, None]).T @ D + Sig
             while j < len(ev) and ev[j][0] == t:
                 _, which, i = ev[j]
                 j += 1
-                z, H, R = measurement(streams, which, i, vel_t, mean[:3], models)
+                z, H, R = measurement(streams, which, i, vel_t, mean[NS:NS + 3], models)
                 y = z - H @ mean
                 d2 = float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
                 nis[k, which] = d2
@@ -137,7 +200,10 @@ class PF:
                     rej[k, which] = True
                     continue
                 Hs.append(H), zs.append(z), Rs.append(R)
-            if Hs:
+            eps = rng.standard_normal((N, NS))
+            if not Hs:
+                Z, Pl = _draw(M, Sig, eps)
+            else:
                 H = np.vstack(Hs)
                 z = np.concatenate(zs)
                 R = np.zeros((len(z), len(z)))
@@ -146,25 +212,25 @@ class PF:
                     R[o:o + len(Ri), o:o + len(Ri)] = Ri
                     o += len(Ri)
                 if cfg.proposal == "optimal":
-                    key = (round(dt, 9), len(z))
-                    if key not in cache:
-                        Qi = np.linalg.inv(Q)
-                        Ri_ = np.linalg.inv(R)
-                        Sig = np.linalg.inv(Qi + H.T @ Ri_ @ H)
-                        S = H @ Q @ H.T + R
-                        cache[key] = (Sig, Sig @ Qi, Sig @ H.T @ Ri_,
-                                      np.linalg.cholesky(0.5 * (Sig + Sig.T)),
-                                      np.linalg.inv(S))
-                    Sig, A, B, L, Si = cache[key]
-                    r = z[None, :] - Xp @ H.T
-                    logw = logw - 0.5 * np.einsum("ni,ij,nj->n", r, Si, r)
-                    X = Xp @ A.T + (B @ z)[None, :] + rng.standard_normal((N, 10)) @ L.T
+                    # weight by p(z | the particle's past), draw from its joint posterior
+                    S = H @ Sig @ H.T + R
+                    K = np.linalg.solve(S, H @ Sig).T
+                    r = z[None, :] - M @ H.T
+                    logw = _weigh(logw, r, S)
+                    Sp = Sig - K @ S @ K.T
+                    Z, Pl = _draw(M + r @ K.T, 0.5 * (Sp + Sp.T), eps)
                 else:
-                    X = Xp + rng.standard_normal((N, 10)) @ LQ.T
-                    r = z[None, :] - X @ H.T
-                    logw = logw - 0.5 * np.einsum("ni,ij,nj->n", r, np.linalg.inv(R), r)
-            else:
-                X = Xp + rng.standard_normal((N, 10)) @ LQ.T
+                    # draw from the prior, weight by p(z | x, the past) with the linear
+                    # states marginalized, then their Kalman update
+                    Z, Pl = _draw(M, Sig, eps)
+                    Hl = H[:, NS:]
+                    S = Hl @ Pl @ Hl.T + R
+                    K = np.linalg.solve(S, Hl @ Pl).T
+                    r = z[None, :] - Z @ H.T
+                    logw = _weigh(logw, r, S)
+                    Z[:, NS:] += r @ K.T
+                    Pl = Pl - K @ S @ K.T
+                    Pl = 0.5 * (Pl + Pl.T)
             logw -= logw.max()
             w = np.exp(logw)
             w /= w.sum()
@@ -172,27 +238,16 @@ class PF:
                 logw = np.log(w)
             ess[k] = 1.0 / np.sum(w * w)
             if ess[k] < cfg.resample_threshold * N:
-                X = X[resampler(w, rng)]
+                Z = _resample(Z, w, resampler, cfg.roughening, rng)
                 w = np.full(N, 1.0 / N)
                 logw = np.log(w)
-                if cfg.roughening:
-                    # Liu-West shrinkage kernel: x <- a x + (1 - a) mean + h L eps with
-                    # a = sqrt(1 - h^2) keeps the cloud's mean and covariance while giving
-                    # duplicates room.  Plain roughening inflates the cloud every resample
-                    # (measured on the linear benchmark: NEES 198 with K = 0.2, collapse;
-                    # drift to 14 m RMSE with K = 1).
-                    h = cfg.roughening
-                    m = X.mean(axis=0)
-                    D = X - m
-                    C = D.T @ D / N
-                    L = np.linalg.cholesky(C + np.eye(10) * 1e-12 * np.trace(C))
-                    a = np.sqrt(1.0 - h * h)
-                    X = a * X + (1.0 - a) * m + h * rng.standard_normal((N, 10)) @ L.T
-            mean = w @ X
-            D = X - mean
-            Xm[k], Pm[k] = mean, (D * w[:, None]).T @ D
-            if self.keep_particles:
-                clouds.append((X[:, :3].astype(np.float32), w.astype(np.float32)))
+            mean = w @ Z
+            D = Z - mean
+            C = (D * w[:, None]).T @ D
+            C[NS:, NS:] += Pl
+            Xm[k], Pm[k] = mean[BACK], C[np.ix_(BACK, BACK)]
+            if self.keep_particles:  # each particle's position (the mean it carries)
+                clouds.append((Z[:, NS:NS + 3].astype(np.float32), w.astype(np.float32)))
         out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej)
         out.extras["ess"] = ess
         if self.keep_particles:

@@ -90,6 +90,22 @@ def test_pf_within_2x_of_ekf(race):
     assert pf <= 2.0 * ekf, (pf, ekf)
 
 
+def test_pf_is_consistent_with_correlated_gps_errors_and_tracks_the_kf(race):
+    # the GPS error is Gauss-Markov (60 s): a PF that sampled the position would carry
+    # the vertical offset GPS and baro cannot see along each particle's path and lose its
+    # spread to resampling (measured: 0.5 m against the KF's 1.3 m, NEES 20); the linear
+    # states are Kalman-filtered per particle, so the PF of this linear model is the KF's
+    pf, kf = race("pf", FEW), race("kf", FEW)
+    lo, hi = _bounds(len(pf), 6)
+    assert lo < _anees(pf) < hi, (_anees(pf), lo, hi)
+    for p, k in zip(pf, kf, strict=True):
+        late = p.columns["t"] > 60.0
+        j = np.searchsorted(k.columns["t"], p.columns["t"][late])
+        for c in ("pos_d_std", "pos_n_std"):
+            ratio = np.median(p.columns[c][late] / k.columns[c][j])
+            assert 0.8 < ratio < 1.25, (p.seed, c, ratio)
+
+
 def test_kf_baseline_no_worse_than_raw_gps(race):
     for r in race("kf"):
         assert r.metrics["rmse_pos_h"] <= r.metrics["rmse_gps_h"]
