@@ -38,6 +38,7 @@ recorded; ~24 kB a step for 2,000 particles).
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from uavfusion.filters import resample
 from uavfusion.filters.base import chi2_gate, register
@@ -75,23 +76,106 @@ BACK = np.argsort(ORDER)  #: back to the KF's order (position, velocity, GPS err
 NS = 3
 
 
-def _draw(M, S, eps):
-    """Particles from per-particle Gaussians over (sampled, linear) states with means
-    ``M`` (N, 10) and one shared covariance ``S`` (10, 10): rows ``Z`` (N, 10) of the
-    sampled states drawn from their marginal with the standard normals ``eps`` (N, NS)
-    and the linear states' means conditioned on the draw, and the linear states'
-    covariance (7, 7) (shared, as ``S`` is)."""
+def _split(S):
+    """Split a covariance (10, 10) over (sampled, linear) states for drawing: the Cholesky
+    factor of the sampled block (NS, NS), the gain ``G`` (NS, 7) with
+    ``E[l | x] = mean_l + (x - mean_x) G`` and the linear states' conditional covariance
+    (7, 7)."""
     Sss, Ssl = S[:NS, :NS], S[:NS, NS:]
-    d = eps @ np.linalg.cholesky(Sss).T  # the draw's offset from the sampled mean
-    G = np.linalg.solve(Sss, Ssl)  # (NS, 7): E[l | x] = mean_l + (x - mean_x) G
-    Z = M + d @ np.hstack([np.eye(NS), G])
+    G = np.linalg.solve(Sss, Ssl)
     Pl = S[NS:, NS:] - Ssl.T @ G
-    return Z, 0.5 * (Pl + Pl.T)
+    return np.linalg.cholesky(Sss), G, 0.5 * (Pl + Pl.T)
 
 
-def _weigh(logw, r, S):
-    """``logw`` less half each row's Mahalanobis norm of the residuals ``r`` (N, m)."""
-    return logw - 0.5 * np.sum((r @ np.linalg.inv(S)) * r, axis=1)
+NONE, OPTIMAL, BOOTSTRAP = 0, 1, 2  #: what :func:`_propagate` does with a measurement
+
+
+@njit(cache=True)
+def _propagate(Z, F, eps, L, G, H, z, Si, K, logw, mode):
+    """One step of every particle, in place: the particles are the columns of ``Z``
+    (10, N), so every loop below runs over the particles and vectorizes, and the sparse
+    F and H cost only their non-zero entries.
+
+    Predict ``F z``; with ``mode`` OPTIMAL first weigh by the innovation
+    ``r = z - H F z`` (``logw -= r^T Si r / 2``) and move to the posterior mean
+    ``+ K r`` (K (10, m)); draw the sampled states ``+ L eps`` (eps (NS, N)) and condition
+    the linear states' means on the draw (``+ G^T L eps``); with BOOTSTRAP weigh the drawn
+    particle and update its linear states only (K (7, m)).  NONE: predict and draw.
+    """
+    n, N = Z.shape
+    m = z.shape[0]
+    Y = _times(F, Z)
+    R = np.empty((m, N))
+    if mode == OPTIMAL:
+        _weigh(Y, H, z, Si, R, logw)
+        _add_times(Y, 0, K, R)
+    D = _times(L, eps)
+    for a in range(NS):
+        for p in range(N):
+            Z[a, p] = Y[a, p] + D[a, p]
+    for a in range(n - NS):
+        for p in range(N):
+            Z[NS + a, p] = Y[NS + a, p]
+    _add_times(Z, NS, G.T.copy(), D)
+    if mode == BOOTSTRAP:
+        _weigh(Z, H, z, Si, R, logw)
+        _add_times(Z, NS, K, R)
+
+
+@njit(cache=True)
+def _times(A, X):
+    """``A X`` for a small, maybe sparse ``A`` (r, c) and a wide ``X`` (c, N)."""
+    r, c = A.shape
+    N = X.shape[1]
+    out = np.zeros((r, N))
+    for a in range(r):
+        for b in range(c):
+            f = A[a, b]
+            if f != 0.0:
+                for p in range(N):
+                    out[a, p] += f * X[b, p]
+    return out
+
+
+@njit(cache=True)
+def _add_times(Y, row, A, X):
+    """``Y[row:row + r] += A X`` for ``A`` (r, c), ``X`` (c, N)."""
+    r, c = A.shape
+    N = X.shape[1]
+    for a in range(r):
+        for b in range(c):
+            f = A[a, b]
+            if f != 0.0:
+                for p in range(N):
+                    Y[row + a, p] += f * X[b, p]
+
+
+@njit(cache=True)
+def _weigh(Y, H, z, Si, R, logw):
+    """Innovations ``R = z - H Y`` (m, N) of every particle and ``logw -= r^T Si r / 2``."""
+    m, n = H.shape
+    N = Y.shape[1]
+    for a in range(m):
+        for p in range(N):
+            R[a, p] = z[a]
+        for b in range(n):
+            f = H[a, b]
+            if f != 0.0:
+                for p in range(N):
+                    R[a, p] -= f * Y[b, p]
+    for a in range(m):
+        for b in range(m):
+            f = 0.5 * Si[a, b]
+            for p in range(N):
+                logw[p] -= f * R[a, p] * R[b, p]
+
+
+def _moments(Z, w):
+    """Weighted mean (10,) and covariance (10, 10) of the particles (columns of ``Z``,
+    weights summing to 1)."""
+    mean = Z @ w
+    D = Z - mean[:, None]
+    return mean, (D * w) @ D.T
 
 
 def _sqrt(C, inverse=False):
@@ -105,8 +189,8 @@ def _sqrt(C, inverse=False):
 
 
 def _resample(Z, w, resampler, h, rng):
-    """Resample the particles ``Z`` (N, 10) by their weights ``w``, roughen them and match
-    the weighted cloud's mean and covariance.
+    """Resample the particles (the columns of ``Z`` (10, N)) by their weights ``w``,
+    roughen them and match the weighted cloud's mean and covariance.
 
     The roughening is the Liu-West shrinkage kernel on the rows jointly,
     ``Z <- a Z + (1 - a) mean + h L eps`` with ``a = sqrt(1 - h^2)``: it gives duplicates
@@ -119,19 +203,18 @@ def _resample(Z, w, resampler, h, rng):
     weighted cloud's (unbiased) ones: 1.27 m and NEES 4.7.
     """
     N = len(w)
-    m = w @ Z
-    D = Z - m
-    C = (D * w[:, None]).T @ D / (1.0 - w @ w)  # unbiased: the mean is estimated too
-    Z = Z[resampler(w, rng)]
+    m, C = _moments(Z, w)
+    C /= 1.0 - w @ w  # unbiased: the mean is estimated too
+    Z = Z[:, resampler(w, rng)]
+    root = _sqrt(C)
     if h:
         a = np.sqrt(1.0 - h * h)
-        Z = a * Z + (1.0 - a) * m + h * rng.standard_normal(Z.shape) @ _sqrt(C)
-    mz = Z.mean(axis=0)
-    D = Z - mz
+        Z = a * Z + ((1.0 - a) * m)[:, None] + h * (root @ rng.standard_normal(Z.shape))
+    mz, Cz = _moments(Z, np.full(N, 1.0 / N))
     # symmetric square roots: the map is the identity when the moments already agree;
     # directions without spread (l-means that are exact functions of x) stay without
-    Z = m + D @ (_sqrt(D.T @ D / N, inverse=True) @ _sqrt(C))
-    return Z
+    return np.ascontiguousarray(m[:, None] + (root @ _sqrt(Cz, inverse=True))
+                                @ (Z - mz[:, None]))
 
 
 @register("pf", PfConfig)
@@ -149,12 +232,17 @@ class PF:
             raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
         N = cfg.particles
         x0, P0, t0 = initial(streams, am, cfg)
-        # particles: rows of Z (N, 10), the sampled velocity and the means of the linear
-        # states; Pl (7, 7) the linear states' covariance, the same for every particle
-        # (the models are linear and shared: only the means depend on a particle's path)
-        Z, Pl = _draw(x0[ORDER][None, :], P0[np.ix_(ORDER, ORDER)],
-                      rng.standard_normal((N, NS)))
+        # particles: columns of Z (10, N), the sampled velocity and the means of the
+        # linear states; Pl (7, 7) the linear states' covariance, the same for every
+        # particle (the models are linear and shared: only the means depend on its path)
+        Z = np.tile(x0[ORDER][:, None], (1, N))
+        L, G, Pl = _split(P0[np.ix_(ORDER, ORDER)])
+        logw = np.full(N, -np.log(N))
+        none1, none2 = np.zeros(0), np.zeros((0, 10))
+        _propagate(Z, np.eye(10), rng.standard_normal((NS, N)), L, G, none2, none1, none2,
+                   none2, logw, NONE)
         w = np.full(N, 1.0 / N)
+        mean_z, C_z = _moments(Z, w)
         (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
         models = ((Hg[:, ORDER], Rg), (Hb[:, ORDER], Rb))
         vel_t = tangent_velocity(streams)
@@ -168,7 +256,6 @@ class PF:
         ess = np.empty(n)
         clouds = []
         k, t_prev, j, trans = -1, t0, 0, {}
-        logw = np.log(w)
         for t in times:
             k += 1
             dt = t - t_prev
@@ -179,16 +266,15 @@ class PF:
                 Q_ = Q_ + np.eye(10) * 1e-10  # the sampled block is PD at dt = 0 too
                 trans[key_t] = (F_[np.ix_(ORDER, ORDER)], Q_[np.ix_(ORDER, ORDER)])
             F, Q = trans[key_t]
-            # each particle's joint (x, l) prediction: its own mean, one shared covariance
-            M = Z @ F.T
+            # each particle's joint (x, l) prediction: its own mean F z, one shared
+            # covariance Sig; the mixture's moments follow from the cloud's
             Fl = F[:, NS:]
             Sig = Fl @ Pl @ Fl.T + Q
             # gate each measurement of this time against the predicted mixture
             Hs, zs, Rs = [], [], []
             if j < len(ev) and ev[j][0] == t:
-                mean = w @ M
-                D = M - mean
-                Pp = (D * w[:, None]).T @ D + Sig
+                mean = F @ mean_z
+                Pp = F @ C_z @ F.T + Sig
             while j < len(ev) and ev[j][0] == t:
                 _, which, i = ev[j]
                 j += 1
@@ -200,9 +286,10 @@ class PF:
                     rej[k, which] = True
                     continue
                 Hs.append(H), zs.append(z), Rs.append(R)
-            eps = rng.standard_normal((N, NS))
+            eps = rng.standard_normal((NS, N))
             if not Hs:
-                Z, Pl = _draw(M, Sig, eps)
+                L, G, Pl = _split(Sig)
+                _propagate(Z, F, eps, L, G, none2, none1, none2, none2, logw, NONE)
             else:
                 H = np.vstack(Hs)
                 z = np.concatenate(zs)
@@ -215,39 +302,35 @@ class PF:
                     # weight by p(z | the particle's past), draw from its joint posterior
                     S = H @ Sig @ H.T + R
                     K = np.linalg.solve(S, H @ Sig).T
-                    r = z[None, :] - M @ H.T
-                    logw = _weigh(logw, r, S)
                     Sp = Sig - K @ S @ K.T
-                    Z, Pl = _draw(M + r @ K.T, 0.5 * (Sp + Sp.T), eps)
+                    L, G, Pl = _split(0.5 * (Sp + Sp.T))
+                    _propagate(Z, F, eps, L, G, H, z, np.linalg.inv(S), K, logw, OPTIMAL)
                 else:
-                    # draw from the prior, weight by p(z | x, the past) with the linear
-                    # states marginalized, then their Kalman update
-                    Z, Pl = _draw(M, Sig, eps)
+                    # draw from the prediction, weight by p(z | x, the past) with the
+                    # linear states marginalized, then their Kalman update
+                    L, G, Pl = _split(Sig)
                     Hl = H[:, NS:]
                     S = Hl @ Pl @ Hl.T + R
                     K = np.linalg.solve(S, Hl @ Pl).T
-                    r = z[None, :] - Z @ H.T
-                    logw = _weigh(logw, r, S)
-                    Z[:, NS:] += r @ K.T
                     Pl = Pl - K @ S @ K.T
                     Pl = 0.5 * (Pl + Pl.T)
+                    _propagate(Z, F, eps, L, G, H, z, np.linalg.inv(S), K, logw, BOOTSTRAP)
             logw -= logw.max()
             w = np.exp(logw)
-            w /= w.sum()
-            with np.errstate(divide="ignore"):
-                logw = np.log(w)
+            total = w.sum()
+            w /= total
+            logw -= np.log(total)
             ess[k] = 1.0 / np.sum(w * w)
             if ess[k] < cfg.resample_threshold * N:
                 Z = _resample(Z, w, resampler, cfg.roughening, rng)
                 w = np.full(N, 1.0 / N)
                 logw = np.log(w)
-            mean = w @ Z
-            D = Z - mean
-            C = (D * w[:, None]).T @ D
-            C[NS:, NS:] += Pl
-            Xm[k], Pm[k] = mean[BACK], C[np.ix_(BACK, BACK)]
+            mean_z, C_z = _moments(Z, w)
+            Xm[k], Pm[k] = mean_z, C_z
+            Pm[k, NS:, NS:] += Pl
             if self.keep_particles:  # each particle's position (the mean it carries)
-                clouds.append((Z[:, NS:NS + 3].astype(np.float32), w.astype(np.float32)))
+                clouds.append((Z[NS:NS + 3].T.astype(np.float32), w.astype(np.float32)))
+        Xm, Pm = Xm[:, BACK], Pm[:, BACK][:, :, BACK]  # to the KF's order
         out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej)
         out.extras["ess"] = ess
         if self.keep_particles:
