@@ -4,14 +4,17 @@ The state is the KF's 10: tangent-plane position and velocity, the GPS Gauss-Mar
 position error and the baro bias.  Particles sample the velocity (3); the other 7 states
 are linear given a particle's velocity path, so each particle carries them as a Kalman
 filter (the marginalized particle filter of Schon, Gustafsson and Nordlund 2005).  The
-models are shared, so one covariance serves every particle and only the means differ:
-a particle is one row of 10 numbers, as before.  Sampling the position instead fails
-here: GPS (position + error) and baro (bias - down) cannot tell a vertical offset of
-the position from their errors, so it stays fixed along each particle's path and is lost a
-little at every resampling (measured on racetrack_landing with 2,000 particles: vertical
-spread 0.5 m against the KF's 1.3 m, position NEES 20 against 3; before that, with the
-error taken as white, NEES 178).  With the velocity sampled, the 4 racetrack seeds of the
-tests give NEES 4.7 (the KF 4.8, dof 6) and the KF's RMSE.
+models are shared, so one covariance serves every particle and only the means differ: a
+particle is 10 numbers, a column of ``Z`` (10, N), and the step runs in numba along the
+particles (62 us an IMU step on the 100 Hz racetrack, bench/fusion.py).
+
+Sampling the position instead fails here: GPS (position + error) and baro (bias - down)
+cannot tell a vertical offset of the position from their errors, so it stays fixed along
+each particle's path and is lost a little at every resampling (measured on
+racetrack_landing with 2,000 particles: vertical spread 0.5 m against the KF's 1.3 m,
+position NEES 20 against 3; before that, with the error taken as white, NEES 178).  With
+the velocity sampled, 8 racetrack seeds give NEES 5.1 (the KF 4.7, dof 6) and horizontal
+RMSE 1.46 m (the KF 1.29 m: the Monte Carlo error of 2,000 particles).
 
 Proposal:
 
@@ -21,6 +24,8 @@ Proposal:
   the linear states conditioned on the draw;
 * ``"bootstrap"``: the velocity drawn from the prediction, weighted by
   ``p(z_k | velocity, past)`` with the linear states marginalized, then their Kalman update.
+  Degenerate here: GPS velocity (0.1 m/s) is far narrower than the drawn velocities'
+  spread (4 racetrack seeds: horizontal RMSE 2.2 m and NEES 11.5 against 1.5 m and 5.1).
 
 When the effective sample size falls below ``resample_threshold * particles`` they are
 resampled (systematic by default, the algorithms of filterpy.monte_carlo on the run's own
@@ -125,15 +130,8 @@ def _propagate(Z, F, eps, L, G, H, z, Si, K, logw, mode):
 @njit(cache=True)
 def _times(A, X):
     """``A X`` for a small, maybe sparse ``A`` (r, c) and a wide ``X`` (c, N)."""
-    r, c = A.shape
-    N = X.shape[1]
-    out = np.zeros((r, N))
-    for a in range(r):
-        for b in range(c):
-            f = A[a, b]
-            if f != 0.0:
-                for p in range(N):
-                    out[a, p] += f * X[b, p]
+    out = np.zeros((A.shape[0], X.shape[1]))
+    _add_times(out, 0, A, X)
     return out
 
 

@@ -136,3 +136,16 @@ def test_bad_config_names_the_key(kind):
         make_filter({"type": kind, "proces_noise_scale": 2.0})
     with pytest.raises(UavfusionError, match="`gate_prob`"):
         make_filter({"type": kind, "gate_prob": 2.0})
+
+
+def test_pf_bootstrap_proposal_is_consistent_on_the_linear_benchmark(bench):
+    # the other proposal of the PF: drawn from the prediction, weighted with the linear
+    # states marginalized (on the racetrack it degenerates: filters/pf.py)
+    store, traj_id = bench
+    table = {"type": "pf", **BENCH_CONFIG["pf"], "proposal": "bootstrap"}
+    res = [run_fusion(store, traj_id, s, table, write=False) for s in range(RUNS)]
+    k = res[0].columns["t"] >= SKIP_S
+    anees = np.mean([r.columns["nees"][k] for r in res])
+    lo, hi = chi2.ppf([0.025, 0.975], RUNS * 6) / RUNS
+    assert lo < anees < hi, (anees, lo, hi)
+    assert np.mean([r.metrics["rmse_pos_h"] for r in res]) < 0.5

@@ -1,7 +1,7 @@
 """Accuracy and consistency on racetrack_landing: consumer IMU 100 Hz, GPS 5 Hz, baro 10 Hz.
 
 Twenty fixed seeds for the EKF, the mistuned EKF and the KF; four for the UKF and the PF,
-whose runs take 10-15 s each (bench/fusion.py runs them over the whole set).
+whose runs take 4-8 s each (bench/fusion.py runs them over the whole set).
 """
 
 import numpy as np
