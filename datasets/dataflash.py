@@ -85,7 +85,8 @@ def read_dataflash(path, instance=0):
         log.meta["vehicle"] = fw[0].split()[0]
     log.meta["parameters"] = {k: float(v) for k, v in params.items()
                               if k.startswith(("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE",
-                                               "FRAME_CLASS", "COMPASS_DEC"))}
+                                               "GPS_DELAY", "GPS1_DELAY", "FRAME_CLASS",
+                                               "COMPASS_DEC"))}
     if "COMPASS_DEC" in params:  # radians, set by the autopilot from its field tables
         log.meta["declination_deg"] = float(np.degrees(params["COMPASS_DEC"]))
     P = log.problems

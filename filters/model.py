@@ -13,6 +13,8 @@ filter can be studied.  Conversions from the sensor parameters:
 * GPS: white position and velocity noise in R, the Gauss-Markov part as states.
 * baro: white noise plus quantization ``q^2 / 12`` in R; bias initial variance
   ``bias_m^2 + bias_sigma^2 + drift_sigma^2``, drift as a random walk ``2 sigma_d^2 / tau``.
+* latency: each sensor's ``latency_s``; the pipeline fuses every measurement at its time
+  of validity, the stamp less the latency (``pipeline.fusion.load_streams``).
 """
 
 from dataclasses import dataclass
@@ -43,6 +45,10 @@ class AssumedModel:
     baro_bias_psd: float  #: m^2/s
     mag_heading_sigma: float  #: rad
     mag_heading_bias_init: float  #: rad
+    imu_latency: float = 0.0  #: s, from the stamp back to the time of validity
+    gps_latency: float = 0.0  #: s
+    baro_latency: float = 0.0  #: s
+    mag_latency: float = 0.0  #: s
 
 
 def assumed_from_params(imu, gps, baro, mag, dense_dt):
@@ -95,4 +101,6 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt):
                           h, 1e-3), 2 * mag.soft_iron_sigma) + 1e-3))
     else:
         kw.update(mag_heading_sigma=np.radians(2.0), mag_heading_bias_init=np.radians(3.0))
+    for name, p in (("imu", imu), ("gps", gps), ("baro", baro), ("mag", mag)):
+        kw[f"{name}_latency"] = float(p.latency_s) if p is not None else 0.0
     return AssumedModel(**kw)

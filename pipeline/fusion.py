@@ -113,6 +113,15 @@ def load_streams(store, traj, seed, sensors, selection=None):
     if missing:
         raise UavfusionError(f"seed {seed} of {traj.traj_id} has no {', '.join(missing)} "
                              f"measurements (has {', '.join(have)})")
+    dense_dt = dense_dt or (float(np.median(np.diff(traj.truth["t"]))))
+    assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
+                                  dense_dt)
+    for name in ("imu", "gps", "baro", "mag"):
+        # every measurement is fused at its time of validity, the stamp less the sensor's
+        # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon
+        lag = getattr(assumed, f"{name}_latency")
+        if tables[name] is not None and lag:
+            tables[name] = {**tables[name], "t": np.asarray(tables[name]["t"]) - lag}
     imu = tables["imu"]
     gps = tables["gps"]
     streams = base.Streams(
@@ -132,9 +141,6 @@ def load_streams(store, traj, seed, sensors, selection=None):
         mag_field_n=None if params["mag"] is None else params["mag"].field_n())
     if imu is None and gps is not None:
         streams.step_times = gps["t"]
-    dense_dt = dense_dt or (float(np.median(np.diff(traj.truth["t"]))))
-    assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
-                                  dense_dt)
     return streams, assumed, tables
 
 

@@ -44,8 +44,22 @@ def read_log(path, instance=0):
     return read_ulog(path, instance)
 
 
+def _latencies(log):
+    """Latencies (s) the autopilot was configured with, from the stamp back to the time of
+    validity: PX4's ``EKF2_GPS_DELAY``, ``EKF2_BARO_DELAY``, ``EKF2_MAG_DELAY``, ArduPilot's
+    ``GPS_DELAY_MS`` (``GPS1_DELAY_MS`` from 4.5), all in ms; 0 where the log does not say
+    (ArduPilot's 0, "the driver's default", included)."""
+    p = log.meta.get("parameters", {})
+    gps_ms = next((p[k] for k in ("EKF2_GPS_DELAY", "GPS_DELAY_MS", "GPS1_DELAY_MS")
+                   if k in p), 0.0)
+    ms = {"gps": gps_ms, "baro": p.get("EKF2_BARO_DELAY", 0.0),
+          "mag": p.get("EKF2_MAG_DELAY", 0.0)}
+    return {k: max(float(v), 0.0) / 1000.0 for k, v in ms.items()}
+
+
 def _assumed_params(log):
     """Sensor params for the filters' default assumed model of a real log."""
+    lag = _latencies(log)
     g = log.tables.get("gps")
     eph = float(np.median(g["eph"])) if g is not None and len(g["t"]) else 2.5
     epv = float(np.median(g["epv"])) if g is not None and len(g["t"]) else 4.0
@@ -53,11 +67,13 @@ def _assumed_params(log):
     return {
         "imu": imu.ImuParams(**imu.PRESETS["consumer"]),
         "gps": gps.GpsParams(pos_sigma_h_m=0.0, pos_sigma_v_m=0.0, pos_white_h_m=max(eph, 0.5),
-                             pos_white_v_m=max(epv, 0.8), vel_sigma_mps=max(sv, 0.1)),
+                             pos_white_v_m=max(epv, 0.8), vel_sigma_mps=max(sv, 0.1),
+                             latency_s=lag["gps"]),
         "baro": baro.BaroParams(noise_sigma_m=0.5, bias_m=0.0, bias_sigma_m=30.0,
-                                drift_sigma_m=2.0, drift_tau_s=300.0),
+                                drift_sigma_m=2.0, drift_tau_s=300.0, latency_s=lag["baro"]),
         "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05,
-                             declination_deg=log.meta.get("declination_deg", 0.0)),
+                             declination_deg=log.meta.get("declination_deg", 0.0),
+                             latency_s=lag["mag"]),
     }
 
 

@@ -92,3 +92,37 @@ def test_divergence_is_reported_and_the_estimates_kept(turn, capsys):
     assert exc.value.code == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "ekf-" in err[0] and "t = 30.0" in err[0]
+
+
+def test_gps_latency_is_fused_at_the_time_of_validity(tmp_path):
+    # GPS fixes stamped 0.3 s after the instant they measure, on a turn at 30 m/s: fused
+    # at their stamps they would lie ~9 m behind; the pipeline re-stamps them (and the
+    # same for every sensor) to stamp - latency, as a delayed-horizon filter fuses them
+    from uavfusion.datasets.store import Store
+    from uavfusion.pipeline import fusion as F
+    from uavfusion.pipeline.errors import errors_vs_truth
+    from uavfusion.sensors.config import sensors_from_dict
+
+    runs = {}
+    for lag in (0.0, 0.3):
+        store = Store(tmp_path / f"lag{lag}")
+        traj_id, _ = simulate_to_store(simulated("turn")[0], store)
+        generate_seeds(store, traj_id, [0], sensors_from_dict(
+            {"imu": {}, "gps": {"latency_s": lag}, "baro": {}, "mag": {}}, "test"))
+        cfg, cls = F.make_filter({"type": "ekf"})
+        traj = F.load_trajectory(store, traj_id)
+        streams, assumed, _ = F.load_streams(store, traj, 0, cfg.sensors)
+        stamps = read_columns(store.measurement_path(traj_id, 0, "gps"))["t"]
+        np.testing.assert_allclose(streams.gps["t"], stamps[::int(round(
+            len(stamps) / len(streams.gps["t"])))][:len(streams.gps["t"])] - lag, atol=1e-9)
+        assert assumed.gps_latency == lag
+        runs[lag] = run_fusion(store, traj_id, 0, {"type": "ekf"}, write=False)
+        if lag:
+            streams.gps["t"] = streams.gps["t"] + lag  # what fusing at the stamps would do
+            out = cls(cfg, assumed).run(streams)
+            err, _ = errors_vs_truth(out, traj.truth)
+            k = out.t > 10.0
+            stamped = float(np.sqrt(np.mean(np.sum(err[k, :2] ** 2, axis=1))))
+    aligned, ideal = runs[0.3].metrics["rmse_pos_h"], runs[0.0].metrics["rmse_pos_h"]
+    assert aligned == pytest.approx(ideal, rel=0.1), (aligned, ideal)
+    assert stamped > 2 * ideal, (stamped, ideal)
