@@ -39,7 +39,7 @@ from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.init import initial_state, leveling_jacobian
 from uavfusion.filters.ins import WS, ins_step, nav_rates, quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.frames import earth as E
-from uavfusion.frames.config import positive
+from uavfusion.frames.config import non_negative, positive
 
 NS = 38
 IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 37
@@ -328,11 +328,41 @@ def _update(x, P, y, H, R, gate, flat):
 
 
 @njit(cache=True)
+def reset_to_gps(x, P, y, R, flat):
+    """Reset position and velocity to a GPS fix whose innovation ``y`` (6,) against ``x``
+    (position less the GPS-error estimate, velocity) the gate rejected, after too long
+    without an accepted one (``gps_reset_s``), as PX4's EKF2 does after a GPS fusion
+    timeout: a filter locked out by its own gate never recovers otherwise.
+
+    The position then carries the fix's errors, ``dp = w - de`` (w the white noise of R,
+    de the GPS-error estimate's error), so its covariance is ``R_p + P_ee`` and its
+    correlation with every other state that of ``-de``; the velocity's is R_v, correlated
+    with nothing."""
+    dx = np.zeros(NS)
+    for i in range(3):
+        dx[IP + i] = -y[i]
+        dx[IV + i] = -y[3 + i]
+    _correct(x, dx, flat)
+    for i in range(3):
+        for j in range(NS):
+            P[IV + i, j] = P[j, IV + i] = 0.0
+    for i in range(3):
+        for j in range(NS):
+            if j < IP + 3 or j >= IV + 3:  # not position or velocity
+                P[IP + i, j] = P[j, IP + i] = -P[IGE + i, j]
+        for k in range(3):
+            P[IP + i, IP + k] = P[IGE + i, IGE + k] + R[i, k]
+        P[IV + i, IV + i] = R[3 + i, 3 + i]
+
+
+@njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z, mag_t, mag_m,
-            mag_dec, flat, g_flat, origin_h, gates, scale_q, scale_r,
+            mag_dec, flat, g_flat, origin_h, gates, scale_q, scale_r, reset_s, t_ok,
             o_x, o_P, o_d, o_nis, o_rej, o_inn):
     """Run the filter over all IMU steps.  Returns (status, step): 0 ok, 1 non-finite state,
-    2 covariance not positive definite."""
+    2 covariance not positive definite.  ``t_ok`` (1,) holds the time of the last accepted
+    GPS fix (carried from chunk to chunk); a fix rejected more than ``reset_s`` after it
+    resets position and velocity (:func:`reset_to_gps`; 0: never)."""
     n = imu_t.shape[0]
     ig, ib, im = 0, 0, 0
     w_ie, w_en = np.empty(3), np.empty(3)
@@ -435,6 +465,11 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat)
             o_nis[k, 0] = nis
             o_rej[k, 0] = not ok
+            if ok:
+                t_ok[0] = t
+            elif reset_s > 0.0 and t - t_ok[0] > reset_s:
+                reset_to_gps(x, P, yg, Rg, flat)
+                t_ok[0] = t
             for i in range(6):
                 o_inn[k, i] = yg[i]
             ig += 1
@@ -496,11 +531,15 @@ class EkfConfig(FilterConfig):
     accel_bias_noise_scale: float = 1.0
     estimate_scale_factor: bool = True  #: IMU scale-factor and misalignment states
     init_level_sigma_deg: float = 0.5  #: leveling error beyond accelerometer errors
+    #: a GPS fix rejected this long (s) after the last accepted one resets position and
+    #: velocity to it (0: never)
+    gps_reset_s: float = 5.0
 
     def __post_init__(self):
         super().__post_init__()
         positive(self.gyro_bias_noise_scale, "gyro_bias_noise_scale")
         positive(self.accel_bias_noise_scale, "accel_bias_noise_scale")
+        non_negative(self.gps_reset_s, "gps_reset_s")
 
 
 def _params(assumed, cfg):
@@ -629,6 +668,7 @@ class EKF:
         # chunk starts one sample early so its first prediction starts where the last ended
         step = n if on_chunk is None else max(2, int(round(chunk_s / np.median(np.diff(t)))))
         a, status, k = 0, 0, n
+        t_ok = np.array([t[0]])  # the last accepted GPS fix (the start counts as one)
         while a < n:
             b = min(n, a + step)
             s0 = max(a - 1, 0)
@@ -646,7 +686,8 @@ class EKF:
             status, kk = ekf_run(t[sl], f_m[sl], w_m[sl], x, P, par, gt, gp, gv, bt, bz, mt,
                                  mm, mag_dec, streams.flat, streams.g_flat, streams.origin[2],
                                  gates, cfg.process_noise_scale, cfg.measurement_noise_scale,
-                                 o_x[sl], o_P[sl], o_d[sl], o_nis[sl], o_rej[sl], o_inn[sl])
+                                 cfg.gps_reset_s, t_ok, o_x[sl], o_P[sl], o_d[sl], o_nis[sl],
+                                 o_rej[sl], o_inn[sl])
             if a > 0:  # the overlap row was the last chunk's: keep its update records
                 o_nis[s0], o_rej[s0], o_inn[s0] = keep
             if status:

@@ -245,6 +245,7 @@ class UKF:
         for i, dt in enumerate(dts):
             K.fill_qd(dt, par, cfg.process_noise_scale, Qs[i])
         diverged, last = "", n
+        t_ok = t[0]  # the last accepted GPS fix (the start counts as one)
         try:
             for k in range(n):
                 if k > 0:
@@ -267,7 +268,17 @@ class UKF:
                         inn[k, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
                         if d2 > gates[j]:
                             rej[k, j] = True
+                            if s == "gps" and cfg.gps_reset_s and t[k] - t_ok > cfg.gps_reset_s:
+                                # locked out by the gate: reset to the fix (filters.ekf)
+                                K._correct(x, ukf.x, flat)
+                                ukf.x = np.zeros(K.NS)
+                                z, _, _ = self._measurement(s, a, i, x, streams, Rg, Rb, Rm,
+                                                            mag_dec)
+                                K.reset_to_gps(x, ukf.P, z, R, flat)
+                                t_ok = t[k]
                             continue
+                        if s == "gps":
+                            t_ok = t[k]
                         ukf.update_with(z, R, zs, zp, S)
                         ukf.P = 0.5 * (ukf.P + ukf.P.T)
                         K._correct(x, ukf.x, flat)  # fold the error into the nominal

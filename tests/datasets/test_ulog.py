@@ -88,6 +88,23 @@ def test_ekf_with_magnetometer_tracks_onboard_on_the_sitl_flight(store):
     assert m["rmse_pos_h"] < 5.0 and m["rmse_roll_deg"] < 5.0 and m["rmse_pitch_deg"] < 5.0, m
 
 
+@needs(SITL)
+def test_gps_delay_and_gate_reset_keep_the_ins_filters_on_the_sitl_flight(store):
+    # EKF2_GPS_DELAY (110 ms) becomes the GPS latency, so fixes are fused when they were
+    # valid; fused at their stamps, the EKF lagged in the accelerations, its gate rejected
+    # every fix from 45 s on and it drifted 25 m (horizontal RMSE 7.7 m).  The reset after
+    # 5 s without an accepted fix ends the lockout that is left (0.61 -> 0.30 m)
+    from uavfusion.pipeline import fusion as F
+
+    traj_id, _ = import_log(SITL, store)
+    traj = F.load_trajectory(store, traj_id)
+    _, assumed, _ = F.load_streams(store, traj, 0, ("imu", "gps", "baro"))
+    assert assumed.gps_latency == pytest.approx(0.110)
+    for kind in ("ekf", "ukf"):
+        m = run_fusion(store, traj_id, 0, {"type": kind}, write=False).metrics
+        assert m["rmse_pos_h"] < 1.0, (kind, m)
+
+
 @needs(CORRUPT)
 def test_corrupted_log_imports_what_it_can_and_reports_the_rest(store, capsys):
     main(["--store", str(store.root), "import", str(CORRUPT), "--json"])

@@ -68,3 +68,29 @@ def test_update_gates_and_refuses_a_singular_innovation_covariance():
     nis, ok = K._update(x, np.zeros((K.NS, K.NS)), np.array([1.0]), H, np.array([[0.0]]),
                         9.0, True)
     assert not ok and nis == np.inf
+
+
+def test_reset_to_gps_takes_the_fix_and_its_covariance():
+    # after a reset the fix's innovation is zero, position and velocity carry the fix's
+    # errors (dp = w - de: covariance R_p + P_ee, correlated as -de) and P stays PSD
+    rng = np.random.default_rng(5)
+    P = _spd(rng, K.NS) * 1e-2
+    x = np.zeros(K.NX)
+    x[9] = 1.0
+    x[K.XGE:K.XGE + 3] = [0.5, -0.2, 1.0]
+    gps_p, gps_v = np.array([30.0, -12.0, -100.0]), np.array([25.0, 3.0, -1.0])
+    R = np.diag([1.5**2, 1.5**2, 3.0**2, 0.1**2, 0.1**2, 0.1**2])
+    y = np.concatenate([gps_p - x[0:3] - x[K.XGE:K.XGE + 3], gps_v - x[3:6]])
+    before = P.copy()
+    K.reset_to_gps(x, P, y, R, True)
+    np.testing.assert_allclose(x[0:3] + x[K.XGE:K.XGE + 3], gps_p, atol=1e-12)
+    np.testing.assert_allclose(x[3:6], gps_v, atol=1e-12)
+    p, v, e = slice(K.IP, K.IP + 3), slice(K.IV, K.IV + 3), slice(K.IGE, K.IGE + 3)
+    np.testing.assert_allclose(P[p, p], before[e, e] + R[:3, :3], rtol=1e-12)
+    np.testing.assert_allclose(P[p, e], -before[e, e], rtol=1e-12)
+    np.testing.assert_allclose(P[v, v], R[3:, 3:], rtol=1e-12)
+    others = np.r_[K.IV + 3:K.NS]
+    np.testing.assert_allclose(P[p][:, others], -before[e][:, others], rtol=1e-12)
+    assert np.all(P[v][:, others] == 0.0)
+    assert np.array_equal(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > -1e-12

@@ -130,3 +130,19 @@ def test_gps_outage_error_and_covariance_grow_together(race):
         drift.append(np.hypot(*(r.output.pos_n[i1, :2] - b.output.pos_n[i1, :2])))
     assert np.mean(drift) > 0.5  # the unaided run drifted away from the aided one
     assert np.mean(inside) >= 0.95, np.mean(inside)
+
+
+def test_an_overconfident_ekf_locked_out_by_its_gate_resets_to_gps(race):
+    # process noise 1/100 and a 60 s outage: the first fixes after it fall outside the
+    # gate; without the reset (gps_reset_s = 0) it rejects fix after fix (measured: 258,
+    # RMSE 21 m after the outage), with it one fix is rejected, then it tracks again
+    sel = {"gps": Selection(rate_hz=5.0, outages=((300.0, 360.0),))}
+    after = {}
+    for reset in (0.0, 5.0):
+        c = race("ekf", SEEDS[:1], process_noise_scale=0.01, gps_reset_s=reset,
+                 selection=sel)[0].columns
+        k = c["t"] > 360.0
+        after[reset] = (int(np.sum(c["gps_rejected"][k])),
+                        float(np.sqrt(np.mean(c["err_pos_n"][k] ** 2 + c["err_pos_e"][k] ** 2))))
+    assert after[0.0][0] > 50 and after[0.0][1] > 10.0, after
+    assert after[5.0][0] <= 3 and after[5.0][1] < 3.0, after
