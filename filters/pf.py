@@ -30,9 +30,11 @@ Proposal:
 When the effective sample size falls below ``resample_threshold * particles`` they are
 resampled (systematic by default, the algorithms of filterpy.monte_carlo on the run's own
 Generator), roughened with the Liu-West shrinkage kernel and mapped to the weighted cloud's
-mean and covariance (:func:`_resample` says why).  Every random draw comes from the
-Generator the run passes in (derived from trajectory, seed and filter id by the fusion
-pipeline).
+mean and covariance (:func:`_resample` says why).  Without the kernel (``roughening = 0``)
+the PF is 20 % faster and a little worse, the velocity drawn anew at every step parting the
+duplicates (the demo's 20 seeds: 1.53 m against 1.46 m; 8 racetrack seeds 1.50 against
+1.45 m).  Every random draw comes from the Generator the run passes in (derived from
+trajectory, seed and filter id by the fusion pipeline).
 
 This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
 built yet).  The particle cloud (each particle's position mean) and weights of every step
