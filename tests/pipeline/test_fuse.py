@@ -126,3 +126,20 @@ def test_gps_latency_is_fused_at_the_time_of_validity(tmp_path):
     aligned, ideal = runs[0.3].metrics["rmse_pos_h"], runs[0.0].metrics["rmse_pos_h"]
     assert aligned == pytest.approx(ideal, rel=0.1), (aligned, ideal)
     assert stamped > 2 * ideal, (stamped, ideal)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_a_filter_locked_out_by_its_gate_resets_to_gps(turn, kind):
+    # R / 20 and Q / 100: the gate rejects nearly every fix from the start; without the
+    # reset the INS drifts away unaided (measured: 146 m RMSE), with it every 5 s without
+    # an accepted fix puts position and velocity back on the fix (measured: 5.4-5.7 m)
+    store, traj_id = turn
+    rmse = {}
+    for reset in (0.0, 5.0):
+        table = {"type": kind, "gps_reset_s": reset, "measurement_noise_scale": 0.05,
+                 "process_noise_scale": 0.01}
+        c = run_fusion(store, traj_id, 0, table, write=False).columns
+        k = c["t"] > 10.0
+        assert np.mean(c["gps_rejected"][np.isfinite(c["gps_nis"]) & k]) > 0.9
+        rmse[reset] = float(np.sqrt(np.mean(c["err_pos_n"][k] ** 2 + c["err_pos_e"][k] ** 2)))
+    assert rmse[0.0] > 50.0 and rmse[5.0] < 10.0, rmse
