@@ -301,20 +301,22 @@ class PF:
                 if cfg.proposal == "optimal":
                     # weight by p(z | the particle's past), draw from its joint posterior
                     S = H @ Sig @ H.T + R
-                    K = np.linalg.solve(S, H @ Sig).T
+                    Si = np.linalg.inv(S)
+                    K = Sig @ H.T @ Si
                     Sp = Sig - K @ S @ K.T
                     L, G, Pl = _split(0.5 * (Sp + Sp.T))
-                    _propagate(Z, F, eps, L, G, H, z, np.linalg.inv(S), K, logw, OPTIMAL)
+                    _propagate(Z, F, eps, L, G, H, z, Si, K, logw, OPTIMAL)
                 else:
                     # draw from the prediction, weight by p(z | x, the past) with the
                     # linear states marginalized, then their Kalman update
                     L, G, Pl = _split(Sig)
                     Hl = H[:, NS:]
                     S = Hl @ Pl @ Hl.T + R
-                    K = np.linalg.solve(S, Hl @ Pl).T
+                    Si = np.linalg.inv(S)
+                    K = Pl @ Hl.T @ Si
                     Pl = Pl - K @ S @ K.T
                     Pl = 0.5 * (Pl + Pl.T)
-                    _propagate(Z, F, eps, L, G, H, z, np.linalg.inv(S), K, logw, BOOTSTRAP)
+                    _propagate(Z, F, eps, L, G, H, z, Si, K, logw, BOOTSTRAP)
             logw -= logw.max()
             w = np.exp(logw)
             total = w.sum()

@@ -112,9 +112,13 @@ def test_gps_latency_is_fused_at_the_time_of_validity(tmp_path):
         cfg, cls = F.make_filter({"type": "ekf"})
         traj = F.load_trajectory(store, traj_id)
         streams, assumed, _ = F.load_streams(store, traj, 0, cfg.sensors)
-        stamps = read_columns(store.measurement_path(traj_id, 0, "gps"))["t"]
-        np.testing.assert_allclose(streams.gps["t"], stamps[::int(round(
-            len(stamps) / len(streams.gps["t"])))][:len(streams.gps["t"])] - lag, atol=1e-9)
+        stored = read_columns(store.measurement_path(traj_id, 0, "gps"))
+        # every fix the filter sees is a stored fix (the same position), moved back by
+        # the latency
+        seen = streams.gps["t"] + lag
+        j = np.clip(np.searchsorted(stored["t"], seen - 1e-9), 0, len(stored["t"]) - 1)
+        np.testing.assert_allclose(stored["t"][j], seen, atol=1e-9)
+        np.testing.assert_array_equal(stored["pos_n"][j], streams.gps["pos"][:, 0])
         assert assumed.gps_latency == lag
         runs[lag] = run_fusion(store, traj_id, 0, {"type": "ekf"}, write=False)
         if lag:
