@@ -16,10 +16,9 @@ def _t_range(path):
 def describe(store, traj_id, detail=False):
     """A dict describing one trajectory: kind, duration, samples, rate, size, seeds."""
     truth = store.truth_path(traj_id)
-    kind = "simulated"
+    kind = "log" if store.is_log(traj_id) else "simulated"
     if not truth.is_file():
         truth = store.reference_path(traj_id)
-        kind = "log"
     t0, t1, n = _t_range(truth) if truth.is_file() else (0.0, 0.0, 0)
     meta = read_metadata(truth) if truth.is_file() else {}
     size = sum(file_size(store.root / sub / f"trajectory={traj_id}") for sub in (

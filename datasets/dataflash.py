@@ -3,18 +3,19 @@
 IMU, GPS, BARO and MAG (first instance by default, ``instance`` chooses: the ``I`` column
 from ArduPilot 4.1, the ``IMU2``/``GPS2``/``BAR2``/``MAG2`` message names before it); the
 onboard estimate from ``POS`` (position) and ``ATT`` (attitude, degrees), with the
-velocity of ``XKF1``/``NKF1``/``EKF1`` (core ``C`` 0).  Units: ``TimeUS`` (or the 3.2-era
-``TimeMS``) microseconds since boot, MAG milligauss, GPS ``Alt`` AMSL, ``BARO.Alt`` metres
-above the ground calibration (stored relative to the first fix's altitude, or
-``AltAMSL`` where the log has it).  GPS velocity from ground speed, course and ``VZ``
-(down); GPS accuracy from HDOP (``eph = 2 m x HDOP``, ``epv = 1.5 eph``) unless a ``GPA``
-message gives it.
+velocity of ``XKF1``/``NKF1``/``EKF1`` (core ``C`` 0); in SITL logs the simulator's true
+state from ``SIM`` (attitude, position) and ``SIM2`` (velocity), on ``SIM``'s times.
+Units: ``TimeUS`` (or the 3.2-era ``TimeMS``) microseconds since boot, MAG milligauss,
+GPS ``Alt`` AMSL, ``BARO.Alt`` metres above the ground calibration (stored relative to the
+first fix's altitude, or ``AltAMSL`` where the log has it).  GPS velocity from ground speed,
+course and ``VZ`` (down); GPS accuracy from HDOP (``eph = 2 m x HDOP``, ``epv = 1.5 eph``)
+unless a ``GPA`` message gives it.
 """
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers
+from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers, simulator_truth
 from uavfusion.frames import UavfusionError
 
 SENSOR_TYPES = {"imu": ("IMU", "IMU2", "IMU3"), "gps": ("GPS", "GPS2"),
@@ -36,8 +37,9 @@ def read_dataflash(path, instance=0):
     except Exception as exc:
         raise UavfusionError(f"{path}: not a readable DataFlash log ({exc})") from None
     types = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + [
-        "ATT", "POS", "GPA", "VER", "MSG", "PARM"]
-    rows = {k: [] for k in ("imu", "gps", "baro", "mag", "att", "pos", "ekf", "gpa")}
+        "ATT", "POS", "GPA", "VER", "MSG", "PARM", "SIM", "SIM2"]
+    rows = {k: [] for k in ("imu", "gps", "baro", "mag", "att", "pos", "ekf", "gpa", "sim",
+                            "sim2")}
     log = LogData(str(path), "dataflash")
     msgs, params = [], {}
     n = 0
@@ -74,6 +76,8 @@ def read_dataflash(path, instance=0):
                     rows["pos"].append(d)
                 elif t == "GPA" and d.get("I", 0) == instance:
                     rows["gpa"].append(d)
+                elif t in ("SIM", "SIM2"):
+                    rows[t.lower()].append(d)
     except Exception as exc:  # a truncated or damaged tail: keep what was read
         log.problems.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
     if n == 0:
@@ -95,6 +99,7 @@ def read_dataflash(path, instance=0):
             P.append(f"no {sensor.upper()} messages (instance {instance})")
     log.tables.update(_sensors(rows, P, instance))
     log.reference = _reference(rows, P)
+    log.truth = _truth(rows, P)
     return finish(log)
 
 
@@ -184,3 +189,28 @@ def _reference(rows, P):
         ref[f"gyr_{a}"] = np.full(len(t), np.nan)
     keep = gps_outliers(ref, P, tag="reference")
     return {k: v[keep] for k, v in ref.items()}
+
+
+def _truth(rows, P):
+    """The simulator's true state (SITL logs only), or None."""
+    sim, sim2 = rows["sim"], rows["sim2"]
+    if not sim or not sim2:
+        return None
+    t = np.array([_t(x) for x in sim], np.int64)
+    i = clean_time("truth", t, P)
+    t2 = np.array([_t(x) for x in sim2], np.int64)
+    i2 = clean_time("truth velocity", t2, P)
+    i = i[(t[i] >= t2[i2][0]) & (t[i] <= t2[i2][-1])]
+    if len(i) < 2:
+        P.append("truth: the simulator's SIM and SIM2 do not overlap in time")
+        return None
+    if "Q1" in sim[0]:  # [w, x, y, z]
+        q = np.column_stack([_col(sim, f"Q{k}")[i] for k in (2, 3, 4, 1)])
+    else:
+        rpy = np.radians(np.column_stack([_col(sim, k)[i] for k in ("Roll", "Pitch", "Yaw")]))
+        q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
+    tf = t[i].astype(float)
+    v = np.column_stack([np.interp(tf, t2[i2].astype(float), _col(sim2, k)[i2])
+                         for k in ("VN", "VE", "VD")])
+    return simulator_truth(t[i], _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i],
+                           v, q)

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import tempfile
+import tomllib
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -177,6 +178,12 @@ class Store:
             raise UavfusionError(f"no trajectory `{name}` in the store {self.root} "
                                  f"(have: {', '.join(ids) or 'none'})")
         raise UavfusionError(f"`{name}` is ambiguous in {self.root}: {', '.join(matches)}")
+
+    def is_log(self, traj_id):
+        """Whether the trajectory is an imported log (its measurements are seed 0, its
+        truth, where it has one, a simulator's; nothing can be generated from it)."""
+        p = self.spec_path(traj_id)
+        return p.is_file() and tomllib.loads(p.read_text()).get("kind") == "log"
 
     def seeds(self, traj_id):
         d = self.root / "measurements" / f"trajectory={traj_id}"

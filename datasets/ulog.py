@@ -5,20 +5,25 @@ field layouts (integer ``lat``/``lon`` 1e-7 deg and ``alt`` mm in PX4 <= 1.13, f
 ``latitude_deg``/``longitude_deg``/``altitude_*_m`` from 1.14); baro from ``vehicle_air_data``
 (or the old ``sensor_combined`` baro fields); magnetometer from ``vehicle_magnetometer``
 (gauss -> tesla); the onboard EKF2 estimate from ``vehicle_attitude`` (q is [w, x, y, z]),
-``vehicle_local_position`` and ``vehicle_global_position``.  ``timestamp_sample`` is used
-where present.  Heights are ellipsoidal where the log has them (``alt_ellipsoid``); the
-reference's AMSL altitude is shifted by the GPS's own ellipsoid - AMSL offset.
+``vehicle_local_position`` and ``vehicle_global_position``; in SITL logs the simulator's
+true state from ``vehicle_attitude_groundtruth`` (attitude, body rates) and
+``vehicle_global_position_groundtruth`` (position, velocity, or the velocity of
+``vehicle_local_position_groundtruth``), on the attitude's times.  ``timestamp_sample`` is
+used where present.  Heights are ellipsoidal where the log has them (``alt_ellipsoid``); an
+AMSL altitude (reference, truth) is shifted by the GPS's own ellipsoid - AMSL offset.
 """
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers
+from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers, simulator_truth
 from uavfusion.frames import UavfusionError
 
 TOPICS = ["sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_air_data",
           "vehicle_magnetometer", "vehicle_attitude", "vehicle_local_position",
-          "vehicle_global_position", "estimator_states", "estimator_status"]
+          "vehicle_global_position", "estimator_states", "estimator_status",
+          "vehicle_attitude_groundtruth", "vehicle_global_position_groundtruth",
+          "vehicle_local_position_groundtruth"]
 
 
 def _get(ulog, name, instance=0):
@@ -136,6 +141,7 @@ def read_ulog(path, instance=0):
         P.append("topic vehicle_magnetometer missing: no magnetometer")
 
     log.reference = _reference(ulog, log, P)
+    log.truth = _truth(ulog, log, P)
     return finish(log)
 
 
@@ -199,3 +205,40 @@ def _reference(ulog, log, P):
         keep = gps_outliers(ref, P, tag="reference")  # scrubbed or bit-rotten positions
         ref = {k: v[keep] for k, v in ref.items()}
     return ref
+
+
+def _truth(ulog, log, P):
+    """The simulator's true state (SITL logs only), or None."""
+    att = _get(ulog, "vehicle_attitude_groundtruth")
+    gp = _get(ulog, "vehicle_global_position_groundtruth")
+    if att is None or gp is None:
+        return None
+    ia = clean_time("truth attitude", att["timestamp"], P)
+    ig = clean_time("truth position", gp["timestamp"], P)
+    tg = gp["timestamp"][ig].astype(float)
+    ia = ia[(att["timestamp"][ia] >= tg[0]) & (att["timestamp"][ia] <= tg[-1])]
+    if len(ia) < 2:
+        P.append("truth: the simulator's attitude and position do not overlap in time")
+        return None
+    t = att["timestamp"][ia]
+
+    def at(d, k, td=tg, i=ig):  # a position-rate column on the attitude's times
+        return np.interp(t.astype(float), td, d[k][i].astype(float))
+
+    if "alt_ellipsoid" in gp and np.any(gp["alt_ellipsoid"]):
+        alt = at(gp, "alt_ellipsoid")
+    else:  # AMSL, moved onto the GPS's ellipsoidal heights as the reference is
+        alt = at(gp, "alt") + log.meta.get("geoid_offset_m", 0.0)
+    if "vel_n" in gp:
+        v = np.column_stack([at(gp, k) for k in ("vel_n", "vel_e", "vel_d")])
+    else:
+        lp = _get(ulog, "vehicle_local_position_groundtruth")
+        if lp is None:
+            P.append("truth: the simulator logged no velocity")
+            return None
+        tl, il = lp["timestamp"].astype(float), slice(None)
+        v = np.column_stack([at(lp, k, tl, il) for k in ("vx", "vy", "vz")])
+    q = np.column_stack([att[f"q[{k}]"][ia] for k in (1, 2, 3, 0)]).astype(float)  # xyzw
+    w = np.column_stack([att[k][ia] for k in ("rollspeed", "pitchspeed", "yawspeed")]) \
+        if "rollspeed" in att else None
+    return simulator_truth(t, at(gp, "lat"), at(gp, "lon"), alt, v, q, w)

@@ -317,10 +317,16 @@ def cmd_import(args):
     for p in log.problems:
         print(f"uavfusion: warning: {args.log}: {p}", file=sys.stderr)
     counts = {k: len(v["t"]) for k, v in log.tables.items()}
+    onboard = None
+    if log.truth is not None:
+        from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
+
+        onboard = onboard_metrics(store, load_trajectory(store, traj_id))
     if args.json:
         _print_json({"trajectory": traj_id, "samples": counts, "problems": log.problems,
                      "reference": None if log.reference is None else len(log.reference["t"]),
-                     "origin": log.origin})
+                     "truth": None if log.truth is None else len(log.truth["t"]),
+                     "onboard_vs_truth": onboard, "origin": log.origin})
     else:
         print(traj_id)
 

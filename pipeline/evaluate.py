@@ -56,7 +56,7 @@ def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
     The fusion stores each step's errors against the truth (or an imported log's
     reference) beside the estimate, so no join is needed; estimates written before that
     are joined to the truth here."""
-    simulated = store.truth_path(traj_id).is_file()
+    simulated = not store.is_log(traj_id)  # its truth samples the steps
     truth = None
     parts = []
     for name, fid in filter_ids:
@@ -90,7 +90,7 @@ def _join_truth(lf, truth, simulated):
     lf = lf.with_columns(_key())
     if simulated:  # the steps are truth samples
         lf = lf.join(truth, on="tk", how="left")
-    else:  # an imported log: the onboard estimate nearest in time (within 0.25 s)
+    else:  # an imported log: its truth or onboard estimate nearest in time (within 0.25 s)
         ref = truth.with_columns((pl.col("tk") / 1e6).alias("t_ref")).drop("tk")
         lf = (lf.join_asof(ref.sort("t_ref"), left_on="t", right_on="t_ref",
                            strategy="nearest", tolerance=0.25)
@@ -250,7 +250,9 @@ def evaluate(exp, store, traj_id, *, figures=True):
     exp_dir.mkdir(parents=True, exist_ok=True)
     meta_ref = read_metadata(store.truth_path(traj_id) if store.truth_path(traj_id).is_file()
                              else store.reference_path(traj_id))
-    versus = "vs onboard estimator" if meta_ref.get("kind") == "reference" else "vs truth"
+    versus = {"reference": "vs onboard estimator"}.get(meta_ref.get("kind"), "vs truth")
+    if meta_ref.get("truth") == "simulator":
+        versus = "vs simulator truth"
     table = runs.with_columns(pl.lit(exp.exp_id).alias("experiment"),
                               pl.lit(traj_id).alias("trajectory"), pl.lit(versus).alias("versus"))
     write_atomic(exp_dir / "metrics.parquet", lambda tmp: table.write_parquet(tmp))

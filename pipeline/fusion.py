@@ -24,6 +24,7 @@ from uavfusion.pipeline.errors import (
     error_columns,
     errors_vs_truth,
     nees,
+    rotation_error,
     truth_at,
 )
 from uavfusion.pipeline.generate import rng_for
@@ -58,8 +59,9 @@ class Trajectory:
     truth: dict
     origin: tuple  # lat, lon (rad), h (m)
     flat: bool
-    is_reference: bool = False
+    is_reference: bool = False  # the truth is the log's onboard estimate
     meta: dict = field(default_factory=dict)
+    is_log: bool = False  # an imported log (its truth, if any, a simulator's, sampled sparsely)
 
 
 def load_trajectory(store, traj_id):
@@ -74,7 +76,7 @@ def load_trajectory(store, traj_id):
         lat, lon, h = (spec["start"][k] for k in ("lat_deg", "lon_deg", "alt_m"))
     flat = meta.get("earth", "wgs84") == "flat"
     return Trajectory(traj_id, truth, (np.radians(lat), np.radians(lon), float(h)), flat,
-                      is_ref, meta)
+                      is_ref, meta, store.is_log(traj_id))
 
 
 def _sensor_params(meta, name):
@@ -86,7 +88,7 @@ def _sensor_params(meta, name):
 def load_streams(store, traj, seed, sensors, selection=None):
     """Selected measurement streams of one seed and the generation's true params.  An
     imported log's streams are taken whole unless a selection asks otherwise."""
-    default = {k: Selection() for k in DEFAULT_SELECTION} if traj.is_reference \
+    default = {k: Selection() for k in DEFAULT_SELECTION} if traj.is_log \
         else DEFAULT_SELECTION
     selection = {**default, **(selection or {})}
     have = store.sensors(traj.traj_id, seed)
@@ -188,7 +190,7 @@ def estimates_table(out, traj, imu_table=None):
     cols.update(out.innovations)
     err, tr = errors_vs_truth(out, traj.truth)
     cols.update(error_columns(out.t, err, rpy, tr,
-                              traj.truth["t"] if traj.is_reference else None))
+                              traj.truth["t"] if traj.is_log else None))
     dof = 9 if has_att else 6
     cols["nees"] = nees(err, out.P, list(range(dof)))
     cols["nees_pos"] = nees(err, out.P, [0, 1, 2])
@@ -217,6 +219,7 @@ class FusionResult:
     path: object = None
     output: object = None
     metrics: dict = field(default_factory=dict)
+    onboard: dict | None = None  # the autopilot's estimate against a simulator log's truth
 
 
 def generation_key(store, traj_id, seed):
@@ -273,6 +276,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out)
     res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof)
+    res.onboard = onboard_metrics(store, traj)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
@@ -303,11 +307,9 @@ def _rms(x):
         x) else float("nan")
 
 
-def run_metrics(cols, gps, truth, dof):
-    """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES.
-
-    The errors are the table's own ``err_*`` columns, the ones the evaluation reads (an
-    imported log's steps far from its reference have none)."""
+def error_metrics(cols):
+    """RMSE of the ``err_*`` columns (NaN rows left out): position N, E, D, horizontal, 3D
+    (m), velocity 3D (m/s), roll, pitch, yaw (deg) where the attitude was estimated."""
     dp = np.column_stack([cols["err_pos_n"], cols["err_pos_e"], cols["err_pos_d"]])
     dv = np.column_stack([cols["err_vel_n"], cols["err_vel_e"], cols["err_vel_d"]])
     m = {"rmse_pos_n": _rms(dp[:, 0]), "rmse_pos_e": _rms(dp[:, 1]),
@@ -316,6 +318,15 @@ def run_metrics(cols, gps, truth, dof):
     if np.any(np.isfinite(cols["err_roll"])):
         for a in ("roll", "pitch", "yaw"):
             m[f"rmse_{a}_deg"] = float(np.degrees(_rms(cols[f"err_{a}"])))
+    return m
+
+
+def run_metrics(cols, gps, truth, dof):
+    """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES.
+
+    The errors are the table's own ``err_*`` columns, the ones the evaluation reads (an
+    imported log's steps far from its reference have none)."""
+    m = error_metrics(cols)
     if gps is not None and len(gps["t"]):
         g, _ = truth_at(truth, gps["t"])
         e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
@@ -328,6 +339,24 @@ def run_metrics(cols, gps, truth, dof):
     m["mean_nees"] = float(np.nanmean(cols["nees"]))
     m["nees_dof"] = dof
     return m
+
+
+def onboard_metrics(store, traj):
+    """:func:`error_metrics` of an imported simulator log's onboard estimate against the
+    simulator's truth (the autopilot's filter scored as ours are), or None unless the log has
+    both."""
+    path = store.reference_path(traj.traj_id)
+    if not traj.is_log or traj.is_reference or not path.is_file():
+        return None
+    ref = read_columns(path)
+    tr, _ = truth_at(traj.truth, ref["t"])
+    q = np.column_stack([ref[c] for c in ("q_x", "q_y", "q_z", "q_w")])
+    err = np.column_stack([
+        np.column_stack([ref[c] - tr[c] for c in ("pos_n", "pos_e", "pos_d")]),
+        np.column_stack([ref[c] - tr[c] for c in ("vel_n", "vel_e", "vel_d")]),
+        rotation_error(q, np.column_stack([tr[c] for c in ("q_x", "q_y", "q_z", "q_w")]))])
+    rpy = np.column_stack([ref["roll"], ref["pitch"], ref["yaw"]])
+    return error_metrics(error_columns(ref["t"], err, rpy, tr, traj.truth["t"]))
 
 
 def format_summary(res):
@@ -353,6 +382,13 @@ def format_summary(res):
     if nis:
         lines.append(f"  mean NIS       {nis}")
     lines.append(f"  mean NEES      {m['mean_nees']:.2f} (dof {m['nees_dof']})")
+    if res.onboard:
+        o = res.onboard
+        att = (f", roll {o['rmse_roll_deg']:.3f}  pitch {o['rmse_pitch_deg']:.3f}  yaw "
+               f"{o['rmse_yaw_deg']:.3f} deg") if "rmse_roll_deg" in o else ""
+        lines.append(f"  onboard RMSE   horizontal {o['rmse_pos_h']:.2f}  D "
+                     f"{o['rmse_pos_d']:.2f} m, velocity {o['rmse_vel_3d']:.3f} m/s{att} "
+                     "(the autopilot's estimate, against the same simulator truth)")
     if res.path is not None:
         lines.append(f"  estimates      {res.path}")
     return "\n".join(lines)

@@ -97,6 +97,9 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
     """
     if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
         raise UavfusionError(f"no truth for trajectory {traj_id} in {store.root}")
+    if store.is_log(traj_id):
+        raise UavfusionError(f"{traj_id} is an imported log: its measurements are the log's "
+                             "(seed 0); sensor data are generated for simulated trajectories")
     truth = load_truth(store, traj_id)
     dense = 1.0 / float(np.median(np.diff(truth["t"])))
     for spec in config.sensors:

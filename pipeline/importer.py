@@ -1,11 +1,15 @@
 """``uavfusion import``: a real flight log into the store as a trajectory ``log-<name>-<hash>``.
 
 Its measurements go under seed 0 (with the assumed sensor parameters a filter should start
-from in their metadata: the consumer IMU preset, the receiver's median reported accuracy
-for GPS, a loose baro bias), and the autopilot's own estimate goes in ``reference/`` with
-the truth table's columns, marked ``kind = "reference"``.  Nothing is written unless the
-log has the minimum for fusion (an IMU, and GPS or baro), or ``--allow-partial``; the files
-are written atomically and the trajectory's TOML last, so a failed import leaves nothing.
+from in their metadata: an IMU preset (:func:`imu_preset`), the receiver's median reported
+accuracy for GPS, a loose baro bias), and the autopilot's own estimate goes in
+``reference/`` with the truth table's columns, marked ``kind = "reference"``.  A simulator's
+log (PX4 or ArduPilot SITL) that holds the simulated vehicle's true state also gets a
+``truth/`` table (``truth = "simulator"``): the filters are then scored against the truth,
+and so is the onboard estimate (``pipeline.fusion.onboard_metrics``).  Nothing is written
+unless the log has the minimum for fusion (an IMU, and GPS or baro), or ``--allow-partial``;
+the files are written atomically and the trajectory's TOML last, so a failed import leaves
+nothing.
 """
 
 import hashlib
@@ -13,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uavfusion.datasets.schema import TRUTH
 from uavfusion.datasets.store import table_from_columns, write_table, write_text
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import dump_toml, to_dict
@@ -57,6 +62,15 @@ def _latencies(log):
     return {k: max(float(v), 0.0) / 1000.0 for k, v in ms.items()}
 
 
+def imu_preset(log):
+    """The IMU preset a filter should assume for the log: PX4's SITL (``ver_hw =
+    PX4_SITL``) simulates the Gazebo IMU plugin's defaults, the ``industrial`` preset
+    (measured on ``sitl_quad_position.ulg``: noise 3.0e-3 m/s^2/sqrt(Hz) and 2.4e-4
+    rad/s/sqrt(Hz), turn-on biases 0.13-0.21 m/s^2 and 6e-3 rad/s); real hardware gets
+    ``consumer`` (MPU-6000 class)."""
+    return "industrial" if log.meta.get("ver_hw") == "PX4_SITL" else "consumer"
+
+
 def _assumed_params(log):
     """Sensor params for the filters' default assumed model of a real log."""
     lag = _latencies(log)
@@ -65,7 +79,7 @@ def _assumed_params(log):
     epv = float(np.median(g["epv"])) if g is not None and len(g["t"]) else 4.0
     sv = float(np.median(g["speed_sigma"])) if g is not None and len(g["t"]) else 0.3
     return {
-        "imu": imu.ImuParams(**imu.PRESETS["consumer"]),
+        "imu": imu.ImuParams(**imu.PRESETS[imu_preset(log)]),
         "gps": gps.GpsParams(pos_sigma_h_m=0.0, pos_sigma_v_m=0.0, pos_white_h_m=max(eph, 0.5),
                              pos_white_v_m=max(epv, 0.8), vel_sigma_mps=max(sv, 0.1),
                              latency_s=lag["gps"]),
@@ -100,20 +114,22 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0):
         if not len(cols["t"]):
             continue
         spec = params[sensor]
-        toml = dump_toml({"sensor": sensor, "preset": "", "params": to_dict(spec)})
+        preset = imu_preset(log) if sensor == "imu" else ""
+        toml = dump_toml({"sensor": sensor, "preset": preset, "params": to_dict(spec)})
         meta = {**base, "kind": "measurements", "seed": 0, "sensor": sensor,
                 "config": toml, "config_hash": hashlib.sha256(toml.encode()).hexdigest()[:12],
-                "preset": ""}
+                "preset": preset}
         if sensor == "gps":
             cols = {k: v for k, v in cols.items() if k != "speed_sigma"}
         write_table(store.measurement_path(traj_id, 0, sensor), table_from_columns(cols, meta))
     if log.reference is not None:
-        ref = log.reference
-        order = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z",
-                 "q_w", "roll", "pitch", "yaw", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y",
-                 "gyr_z", "lat", "lon", "alt"]
         write_table(store.reference_path(traj_id), table_from_columns(
-            {k: ref[k] for k in order}, {**base, "kind": "reference", "earth": "wgs84"}))
+            {k: log.reference[k] for k in TRUTH}, {**base, "kind": "reference",
+                                                   "earth": "wgs84"}))
+    if log.truth is not None and len(log.truth["t"]) >= 2:
+        write_table(store.truth_path(traj_id), table_from_columns(
+            {k: log.truth[k] for k in TRUTH}, {**base, "kind": "truth", "truth": "simulator",
+                                               "earth": "wgs84"}))
     write_text(store.spec_path(traj_id), dump_toml({
         "name": label, "kind": "log", "source": str(path.name), "format": log.format,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "origin": list(log.origin),

@@ -180,7 +180,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
         raise UavfusionError(f"no truth for {traj_id}")
-    if store.truth_path(traj_id).is_file():
+    if not store.is_log(traj_id):
         generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
                        progress=progress)
     jobs, todo = plan(exp, store, traj_id)

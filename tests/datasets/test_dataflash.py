@@ -50,3 +50,19 @@ def test_truncated_modern_log_imports_with_instance_columns(store):
     imu = read_columns(store.measurement_path(traj_id, 0, "imu"))
     assert len(imu["t"]) > 5
     assert read_metadata(store.reference_path(traj_id))["firmware"].startswith("ArduCopter V4.6")
+
+
+def test_sitl_log_brings_the_simulator_truth(store):
+    # SIM (attitude as [w, x, y, z], position) and SIM2 (velocity): ArduPilot's EKF3 in
+    # SITL is within 0.03 m and 0.13 deg of it in roll (measured); a wrong quaternion order
+    # or frame would show as tens of degrees
+    from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
+
+    traj_id, log = import_log(HOVER, store)
+    meta = read_metadata(store.truth_path(traj_id))
+    assert meta["truth"] == "simulator" and len(log.truth["t"]) > 400
+    o = onboard_metrics(store, load_trajectory(store, traj_id))
+    assert o["rmse_pos_h"] < 0.2 and o["rmse_pos_d"] < 0.3, o
+    assert max(o["rmse_roll_deg"], o["rmse_pitch_deg"]) < 0.5 and o["rmse_yaw_deg"] < 5, o
+    m = run_fusion(store, traj_id, 0, {"type": "kf"}, write=False).metrics
+    assert m["rmse_pos_h"] < 0.2 and m["rmse_pos_d"] < 0.2, m  # GPS, baro and SIM agree

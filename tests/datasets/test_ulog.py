@@ -81,6 +81,50 @@ def test_kf_tracks_the_onboard_estimate_on_the_mission(store):
 
 
 @needs(SITL)
+def test_sitl_log_brings_the_simulator_truth_and_scores_the_onboard_estimate(store, capsys):
+    from uavfusion.datasets.catalog import describe
+    from uavfusion.frames import UavfusionError
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.sensors.config import default_config
+
+    main(["--store", str(store.root), "import", str(SITL), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    traj_id = out["trajectory"]
+    assert out["truth"] > 4000  # vehicle_attitude_groundtruth at 83 Hz over 61 s
+    meta = read_metadata(store.truth_path(traj_id))
+    assert meta["kind"] == "truth" and meta["truth"] == "simulator"
+    truth = read_columns(store.truth_path(traj_id))
+    gps = read_columns(store.measurement_path(traj_id, 0, "gps"))
+    # the simulated receiver is within centimetres of the truth (so the frames agree)
+    e = np.column_stack([np.interp(gps["t"] - 0.110, truth["t"], truth[c]) - gps[c]
+                         for c in ("pos_n", "pos_e", "pos_d")])
+    assert np.sqrt(np.mean(e[10:] ** 2, axis=0)).max() < 0.2
+    # EKF2 against the simulator: measured 0.11 m, 1.0 deg roll / 1.2 pitch / 1.0 yaw (the
+    # Gazebo IMU's turn-on accelerometer bias, 0.2 m/s^2, tilts it in the hover)
+    o = out["onboard_vs_truth"]
+    assert o["rmse_pos_h"] < 0.3 and max(o["rmse_roll_deg"], o["rmse_pitch_deg"]) < 2.0, o
+    assert describe(store, traj_id)["kind"] == "log"
+    with pytest.raises(UavfusionError, match="imported log"):
+        generate_seeds(store, traj_id, [1], default_config())
+    assert store.seeds(traj_id) == [0]
+
+
+@needs(SITL)
+def test_sitl_imu_preset_makes_the_ekf_consistent_against_the_truth(store):
+    # PX4's SITL simulates the Gazebo IMU plugin (the industrial preset: accel bias random
+    # walk 6e-3 m/s^3/sqrt(Hz), turn-on 20 mg).  Assuming the consumer MPU-6000 instead,
+    # the EKF gave NEES 399 (dof 9), 0.88 m vertical and 0.26 m/s against the truth; with
+    # the simulator's model: NEES 5.5, 0.03 m, 0.06 m/s (EKF2 on board: 0.15 m, 0.13 m/s)
+    traj_id, _ = import_log(SITL, store)
+    res = run_fusion(store, traj_id, 0, {"type": "ekf"}, write=False)
+    m = res.metrics
+    assert m["mean_nees"] < 2 * m["nees_dof"] and m["rmse_pos_d"] < 0.2, m
+    assert m["rmse_vel_3d"] < res.onboard["rmse_vel_3d"], (m, res.onboard)
+    meta = read_metadata(store.measurement_path(traj_id, 0, "imu"))
+    assert meta["preset"] == "industrial"
+
+
+@needs(SITL)
 def test_ekf_with_magnetometer_tracks_onboard_on_the_sitl_flight(store):
     traj_id, _ = import_log(SITL, store)
     m = run_fusion(store, traj_id, 0, {"type": "ekf", "sensors": ["imu", "gps", "baro", "mag"]},
