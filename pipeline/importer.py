@@ -71,6 +71,25 @@ def imu_preset(log):
     return "industrial" if log.meta.get("ver_hw") == "PX4_SITL" else "consumer"
 
 
+def _declination_deg(log):
+    """The declination the autopilot used: ArduPilot's ``COMPASS_DEC`` (read as
+    ``declination_deg``), PX4's ``EKF2_MAG_DECL`` (deg); 0 where the log has neither."""
+    p = log.meta.get("parameters", {})
+    return float(log.meta.get("declination_deg", p.get("EKF2_MAG_DECL", 0.0)))
+
+
+def _mag_noise_ut(m, default=0.3):
+    """White noise of a logged magnetometer (uT a sample): the robust spread of successive
+    differences over sqrt 2, the median over the axes; an upper bound where the vehicle
+    turns between samples (a slow log), ``default`` where there is no magnetometer.  On
+    ``sitl_quad_position.ulg``: 1.0 uT, as the simulator's truth attitude shows."""
+    if m is None or len(m["t"]) < 20:
+        return default
+    d = np.diff(np.column_stack([m[f"mag_{a}"] for a in "xyz"]), axis=0) * 1e6
+    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0)
+    return float(max(np.median(1.4826 * mad) / np.sqrt(2.0), 0.05))
+
+
 def _assumed_params(log):
     """Sensor params for the filters' default assumed model of a real log."""
     lag = _latencies(log)
@@ -86,7 +105,8 @@ def _assumed_params(log):
         "baro": baro.BaroParams(noise_sigma_m=0.5, bias_m=0.0, bias_sigma_m=30.0,
                                 drift_sigma_m=2.0, drift_tau_s=300.0, latency_s=lag["baro"]),
         "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05,
-                             declination_deg=log.meta.get("declination_deg", 0.0),
+                             declination_deg=_declination_deg(log),
+                             noise_sigma_ut=_mag_noise_ut(log.tables.get("mag")),
                              latency_s=lag["mag"]),
     }
 

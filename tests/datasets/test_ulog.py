@@ -125,11 +125,23 @@ def test_sitl_imu_preset_makes_the_ekf_consistent_against_the_truth(store):
 
 
 @needs(SITL)
-def test_ekf_with_magnetometer_tracks_onboard_on_the_sitl_flight(store):
-    traj_id, _ = import_log(SITL, store)
-    m = run_fusion(store, traj_id, 0, {"type": "ekf", "sensors": ["imu", "gps", "baro", "mag"]},
-                   write=False).metrics
-    assert m["rmse_pos_h"] < 5.0 and m["rmse_roll_deg"] < 5.0 and m["rmse_pitch_deg"] < 5.0, m
+def test_ekf_with_magnetometer_against_the_simulator_truth(store):
+    # the assumed magnetometer: noise from the log's own successive differences (1.0 uT,
+    # what the truth attitude shows), EKF2_MAG_DECL as declination (2.56 deg, the
+    # simulator's), hard iron in R.  Measured: yaw 0.69 deg (EKF2 on board 0.98), NEES 7.3;
+    # with a 0.3 uT noise and no declination, 2535 of 6100 headings were rejected
+    from uavfusion.pipeline.importer import _assumed_params
+
+    traj_id, log = import_log(SITL, store)
+    p = _assumed_params(log)["mag"]
+    assert p.noise_sigma_ut == pytest.approx(1.0, abs=0.2)
+    assert p.declination_deg == pytest.approx(2.56, abs=0.01)
+    res = run_fusion(store, traj_id, 0, {"type": "ekf", "sensors": ["imu", "gps", "baro",
+                                                                     "mag"]}, write=False)
+    m = res.metrics
+    assert m["rejected_mag"] < 60 and m["mean_nees"] < 2 * m["nees_dof"], m
+    assert m["rmse_yaw_deg"] < 1.5 * res.onboard["rmse_yaw_deg"], (m, res.onboard)
+    assert m["rmse_pos_h"] < 0.3 and m["rmse_roll_deg"] < 2.0 and m["rmse_pitch_deg"] < 2.0, m
 
 
 @needs(SITL)

@@ -48,6 +48,23 @@ def test_cli_fuse_writes_estimates_and_prints_a_summary(turn, capsys):
     assert "estimates/trajectory=" in path and "/seed=1/filter=" in path
 
 
+@pytest.mark.parametrize("kind", ["ekf", "ukf"])
+def test_magnetometer_heading_error_model_covers_the_iron(turn, kind):
+    # The heading from a magnetometer with 1 uT of hard iron (default sensors) is off by up
+    # to 3 deg, varying with the heading, on a 26 uT horizontal field.  With only the
+    # 0.3 uT noise in R (0.67 deg) the gate rejected ~330 of the 695 headings, yaw was
+    # 9.9 deg and the NEES 1075 (dof 9); with the iron in R: 1.7-2.2 deg, NEES 21-33.  Still
+    # overconfident in attitude (NEES 15-22, dof 3): a white R and a constant bias only
+    # bound an error that follows the heading
+    store, traj_id = turn
+    for seed in (0, 1):
+        m = run_fusion(store, traj_id, seed, {"type": kind,
+                                              "sensors": ["imu", "gps", "baro", "mag"]},
+                       write=False).metrics
+        assert m["rejected_mag"] <= 5 and m["rmse_yaw_deg"] < 3.0, m
+        assert m["mean_nees"] < 50, m
+
+
 def test_filter_config_file_and_selection(turn, tmp_path, capsys):
     store, traj_id = turn
     cfg = tmp_path / "kf.toml"
