@@ -23,7 +23,9 @@ idx   name         model
 24-32 Ma           accelerometer scale factors and misalignment, as M for the gyro
 33    bb           baro bias, random walk
 34-36 ge           GPS position error, first-order Gauss-Markov
-37    mb           magnetometer heading bias, random constant
+37    mb           magnetometer heading bias, a random walk in the heading: it gains
+                   ``mag_heading_bias_per_rad`` of variance per radian turned (the
+                   iron's heading error follows the heading)
 ====  ===========  =================================================
 
 Updates: GPS position + velocity (6), baro altitude (1), magnetometer heading (1); Joseph
@@ -48,7 +50,8 @@ IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 
 NX = 39
 XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
 # parameter vector layout
-(Q_G, Q_A, Q_BG, Q_BA, R_GWH, R_GWV, GM_H, GM_V, TAU_G, R_GV, R_B, Q_BB, R_M, N_PAR) = range(14)
+(Q_G, Q_A, Q_BG, Q_BA, R_GWH, R_GWV, GM_H, GM_V, TAU_G, R_GV, R_B, Q_BB, R_M, Q_MB,
+ N_PAR) = range(15)
 
 _A = E.A
 
@@ -95,6 +98,13 @@ def fill_qd_diag(dt, par, scale_q, qd):
         g = par[GM_H] if i < 2 else par[GM_V]
         qd[IGE + i] = g * g * (1.0 - ea * ea)
     qd[IBB] = par[Q_BB] * dt * scale_q
+
+
+@njit(cache=True)
+def heading_rate(C, w_b):
+    """The rate (rad/s) of the heading: the body rate ``w_b`` (3,) about the local
+    vertical, through the attitude ``C`` (C_nb)."""
+    return C[2, 0] * w_b[0] + C[2, 1] * w_b[1] + C[2, 2] * w_b[2]
 
 
 @njit(cache=True)
@@ -437,6 +447,7 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
                         F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
             ea = np.exp(-dt / par[TAU_G])
             fill_qd_diag(dt, par, scale_q, qd)
+            qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
             propagate_cov(P, F, dt, ea, qd, A)
             for i in range(NX):
                 if not np.isfinite(x[i]):
@@ -554,6 +565,7 @@ def _params(assumed, cfg):
     par[R_B] = max(assumed.baro_sigma, 1e-3)
     par[Q_BB] = assumed.baro_bias_psd
     par[R_M] = max(assumed.mag_heading_sigma, 1e-4)
+    par[Q_MB] = assumed.mag_heading_bias_per_rad
     return par
 
 

@@ -43,10 +43,11 @@ class AssumedModel:
     baro_sigma: float  #: m
     baro_bias_init: float  #: m
     baro_bias_psd: float  #: m^2/s
-    #: rad, one heading: the noise and the iron (hard, soft) over the horizontal field; the
-    #: iron's error follows the heading, so it is in R and not only in the constant bias
-    mag_heading_sigma: float
+    mag_heading_sigma: float  #: rad, one heading: the noise over the horizontal field
     mag_heading_bias_init: float  #: rad
+    #: rad^2 per rad of heading change: the iron's heading error follows the heading, so
+    #: the heading bias walks as the vehicle turns (and stays while it does not)
+    mag_heading_bias_per_rad: float = 0.0
     imu_latency: float = 0.0  #: s, from the stamp back to the time of validity
     gps_latency: float = 0.0  #: s
     baro_latency: float = 0.0  #: s
@@ -98,9 +99,8 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt):
     if mag is not None:
         h = mag.intensity_ut * np.cos(np.radians(mag.inclination_deg))  # horizontal field
         iron = np.hypot(mag.hard_iron_sigma_ut, np.linalg.norm(mag.hard_iron_ut)) / max(h, 1e-3)
-        kw.update(mag_heading_sigma=float(max(np.sqrt((mag.noise_sigma_ut / max(h, 1e-3)) ** 2
-                                                      + iron**2 + (2 * mag.soft_iron_sigma) ** 2),
-                                              1e-3)),
+        kw.update(mag_heading_sigma=float(max(mag.noise_sigma_ut / max(h, 1e-3), 1e-3)),
+                  mag_heading_bias_per_rad=float(iron**2 + (2 * mag.soft_iron_sigma) ** 2),
                   mag_heading_bias_init=float(np.hypot(
                       np.hypot(mag.hard_iron_sigma_ut, np.linalg.norm(mag.hard_iron_ut)) / max(
                           h, 1e-3), 2 * mag.soft_iron_sigma) + 1e-3))

@@ -253,6 +253,12 @@ class UKF:
                                                  Qs[step[k - 1]], f_m[k - 1], f_m[k],
                                                  w_m[k - 1], w_m[k], t[k] - t[k - 1], flat, g,
                                                  par)
+                    if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
+                        qx, qy, qz, qw = x[6:10]
+                        c2 = np.array([2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx),
+                                       1 - 2 * (qx * qx + qy * qy)])
+                        ukf.P[K.IMB, K.IMB] += (par[K.Q_MB] * abs(c2 @ w_m[k]) * (t[k] - t[k - 1])
+                                                * cfg.process_noise_scale)
                 for j, s in enumerate(("gps", "baro", "mag")):
                     a = aid[s]
                     while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:

@@ -128,8 +128,8 @@ def test_sitl_imu_preset_makes_the_ekf_consistent_against_the_truth(store):
 def test_ekf_with_magnetometer_against_the_simulator_truth(store):
     # the assumed magnetometer: noise from the log's own successive differences (1.0 uT,
     # what the truth attitude shows), EKF2_MAG_DECL as declination (2.56 deg, the
-    # simulator's), hard iron in R.  Measured: yaw 0.69 deg (EKF2 on board 0.98), NEES 7.3;
-    # with a 0.3 uT noise and no declination, 2535 of 6100 headings were rejected
+    # simulator's).  Measured: yaw 0.59 deg (EKF2 on board 0.98), NEES 5.6 (dof 9); with a
+    # 0.3 uT noise and no declination, 2535 of 6100 headings were rejected
     from uavfusion.pipeline.importer import _assumed_params
 
     traj_id, log = import_log(SITL, store)

@@ -51,18 +51,20 @@ def test_cli_fuse_writes_estimates_and_prints_a_summary(turn, capsys):
 @pytest.mark.parametrize("kind", ["ekf", "ukf"])
 def test_magnetometer_heading_error_model_covers_the_iron(turn, kind):
     # The heading from a magnetometer with 1 uT of hard iron (default sensors) is off by up
-    # to 3 deg, varying with the heading, on a 26 uT horizontal field.  With only the
-    # 0.3 uT noise in R (0.67 deg) the gate rejected ~330 of the 695 headings, yaw was
-    # 9.9 deg and the NEES 1075 (dof 9); with the iron in R: 1.7-2.2 deg, NEES 21-33.  Still
-    # overconfident in attitude (NEES 15-22, dof 3): a white R and a constant bias only
-    # bound an error that follows the heading
+    # to 3 deg, varying with the heading, on a 26 uT horizontal field.  With a constant
+    # heading bias the gate rejected ~330 of the 695 headings, yaw was 9.9 deg and the NEES
+    # 1075 (dof 9); the iron in R as white noise: 1.7-2.2 deg, NEES 21-33 (attitude 15-22,
+    # dof 3).  The bias walking with the heading turned: 0.57-1.36 deg, NEES 4.8-6.6,
+    # attitude 1.4-2.5
     store, traj_id = turn
     for seed in (0, 1):
-        m = run_fusion(store, traj_id, seed, {"type": kind,
-                                              "sensors": ["imu", "gps", "baro", "mag"]},
-                       write=False).metrics
+        res = run_fusion(store, traj_id, seed, {"type": kind,
+                                                "sensors": ["imu", "gps", "baro", "mag"]},
+                         write=False)
+        m = res.metrics
         assert m["rejected_mag"] <= 5 and m["rmse_yaw_deg"] < 3.0, m
-        assert m["mean_nees"] < 50, m
+        assert m["mean_nees"] < 2 * m["nees_dof"], m
+        assert np.nanmean(res.columns["nees_att"]) < 6.0, m
 
 
 def test_filter_config_file_and_selection(turn, tmp_path, capsys):
