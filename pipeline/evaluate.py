@@ -12,6 +12,15 @@ Integrity: protection levels from each step's covariance for the integrity risk 
 ``exp(-k^2 / 2)``) and ``VPL = z(IR / 2) sigma_down``.  A step is *available* when the PL is
 within the alert limit AL; *misleading information* (MI) when error > PL <= AL >= error, and
 *hazardously misleading* (HMI) when error > AL >= PL (the regions of a Stanford diagram).
+
+``summary.json`` (and ``uavfusion evaluate --json``) holds ``experiment``, ``trajectory``,
+``versus`` ("vs truth", "vs simulator truth" for a SITL log, "vs onboard estimator"),
+``seeds``, ``seed_root``, ``filters`` (per filter the means over runs of every ``rmse_*``,
+``mean_*`` and ``availability_*`` metric, and the ``mi_*``/``hmi_*`` counts),
+``consistency`` (ANEES and ANIS with their bounds), ``ttests`` (``a``, ``b``, ``metric``,
+``test``, ``n``, ``mean_diff``, ``ci95_low``, ``ci95_high``, ``t``, ``p_value``),
+``evaluation`` (the settings), ``metrics_parquet``, ``onboard`` (a SITL log's onboard
+estimate against the same truth: its ``rmse_*``, or null), ``figures`` and ``report``.
 """
 
 import itertools
@@ -227,7 +236,8 @@ def consistency(runs, store, traj_id, filter_ids, seeds):
                "nees_low": float(lo), "nees_high": float(hi)}
         row["nees_consistent"] = bool(lo <= row["anees"] <= hi)
         for s, d in DOFS.items():
-            if f"mean_nis_{s}" in r.columns:
+            # a filter that does not fuse the sensor has no NIS of it (null beside others')
+            if f"mean_nis_{s}" in r.columns and r[f"mean_nis_{s}"].null_count() < n:
                 lo, hi = stats.chi2.ppf([0.025, 0.975], n * d) / n
                 row[f"anis_{s}"] = float(r[f"mean_nis_{s}"].mean())
                 row[f"nis_{s}_bounds"] = [float(lo), float(hi)]
@@ -245,6 +255,11 @@ def evaluate(exp, store, traj_id, *, figures=True):
         filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
     parts = scan_runs(store, traj_id, filter_ids, exp.seeds, exp.evaluation.skip_s)
     runs = per_run(parts, exp.evaluation)
+    empty = runs["filter_name"].null_count()
+    if empty:  # a run with no step after skip_s aggregates to a row of nulls
+        raise UavfusionError(f"{empty} of {runs.height} runs of {exp.exp_id} have no estimate "
+                             f"after `skip_s` = {exp.evaluation.skip_s:g} s ([evaluation] of "
+                             f"{exp.source}): the flight is shorter; lower it")
     lf = combined(parts)
     exp_dir = store.root / "experiments" / exp.exp_id
     exp_dir.mkdir(parents=True, exist_ok=True)
@@ -273,7 +288,13 @@ def evaluate(exp, store, traj_id, *, figures=True):
                        "integrity_risk": exp.evaluation.integrity_risk,
                        "skip_s": exp.evaluation.skip_s},
         "metrics_parquet": str(exp_dir / "metrics.parquet"),
+        "onboard": None,
     }
+    if versus == "vs simulator truth":  # the autopilot's own estimate, scored the same way
+        from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
+
+        summary["onboard"] = onboard_metrics(store, load_trajectory(store, traj_id),
+                                             exp.evaluation.skip_s)
     if figures:
         from uavfusion.pipeline.figures import make_figures, write_report
 
@@ -304,6 +325,11 @@ def format_table(summary):
                      f"{f['rmse_pos_3d']:7.2f} {f['rmse_vel_3d']:7.3f} "
                      f"{f.get('rmse_yaw_deg', float('nan')):8.2f} {c.get('anees', np.nan):8.2f} "
                      f"{b:>13} {f['availability_h']:8.3f} {f['hmi_h'] + f['hmi_v']:4d}")
+    o = summary.get("onboard")
+    if o:
+        lines.append(f"{'onboard':14} {'':>4} {o['rmse_pos_h']:7.2f} {o['rmse_pos_3d']:7.2f} "
+                     f"{o['rmse_vel_3d']:7.3f} {o.get('rmse_yaw_deg', float('nan')):8.2f}"
+                     "   (the autopilot's own estimate, same truth)")
     lines.append("paired t-tests on horizontal RMSE (a - b, 95 % CI, p):")
     for t in summary["ttests"]:
         if t["metric"] == "rmse_pos_h":

@@ -22,7 +22,7 @@ stored with the experiment.  Everything is validated before any job runs.
 """
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from uavfusion.frames import UavfusionError
@@ -86,6 +86,36 @@ class Experiment:
     text: str  # canonical TOML (the source of the id)
     resolved: str = ""  # the file with the trajectory id and the seed list written out
     traj_id: str = ""
+    sensor_keys: dict = field(default_factory=dict)  # sensor -> the keys its table gave
+
+    def check_trajectory(self, store, traj_id):
+        """What can only be checked against the stored trajectory, before any job runs: an
+        imported log has seed 0 and its own sensors (a ``[sensors]`` table may only select
+        from them: rates, loss, outages)."""
+        if store.is_log(traj_id):
+            for name, keys in self.sensor_keys.items():
+                extra = sorted(keys - SELECT_KEYS)
+                if extra:
+                    raise UavfusionError(
+                        f"[sensors.{name}] in {self.source}: `{extra[0]}` models a sensor, "
+                        f"but {traj_id} is an imported log (its measurements are the log's; "
+                        f"only {', '.join(sorted(SELECT_KEYS))} apply)")
+            if tuple(self.seeds) != (0,):
+                raise UavfusionError(f"`seeds` in {self.source}: {traj_id} is an imported log, "
+                                     "which has seed 0 only (seeds = [0])")
+            have = set(store.sensors(traj_id, 0))
+        else:
+            have = {s.name for s in self.sensors.sensors}
+        for i, table in enumerate(self.filters):
+            from uavfusion.pipeline.fusion import make_filter
+
+            cfg, _ = make_filter(table, self.source, where=f"[[filter]] {i}")
+            missing = [s for s in cfg.sensors if s not in have]
+            if missing:
+                what = "the log does not have" if store.is_log(traj_id) else \
+                    "[sensors] does not generate"
+                raise UavfusionError(f"[[filter]] {i} ({cfg.name or cfg.type}) of "
+                                     f"{self.source} fuses {', '.join(missing)}, which {what}")
 
     @property
     def exp_id(self):
@@ -129,6 +159,9 @@ def experiment_from_dict(data, source, base_dir):
     seeds, root = _seeds(data["seeds"], source)
     sensor_specs, selection = [], {}
     raw_sensors = data.get("sensors", {"imu": {}, "gps": {}, "baro": {}})
+    # a stored trajectory may be an imported log, with its own sensors: checked against the
+    # store (Experiment.check_trajectory), before any job runs
+    deferred = not str(data["trajectory"]).endswith(".toml")
     for name, table in raw_sensors.items():
         spec = sensor_from_table(name, table, source, where=f"[sensors.{name}]")
         sensor_specs.append(spec)
@@ -140,7 +173,7 @@ def experiment_from_dict(data, source, base_dir):
     for i, table in enumerate(data["filter"]):
         cfg, _ = make_filter(table, source, where=f"[[filter]] {i}")
         missing = [s for s in cfg.sensors if s not in raw_sensors]
-        if missing:
+        if missing and not deferred:
             raise UavfusionError(f"[[filter]] {i} ({cfg.name or cfg.type}) of {source} fuses "
                                  f"{', '.join(missing)}, which [sensors] does not generate")
         label = cfg.name or cfg.type
@@ -177,7 +210,8 @@ def experiment_from_dict(data, source, base_dir):
     return Experiment(name=str(data["name"]), source=source, trajectory=traj, seeds=seeds,
                       seed_root=root, sensors=SensorsConfig(tuple(sensor_specs)),
                       selection=selection, filters=tuple(filters), evaluation=ev, record=rec,
-                      text=canonical, resolved=dump_toml(resolved), traj_id=traj_id)
+                      text=canonical, resolved=dump_toml(resolved), traj_id=traj_id,
+                      sensor_keys={n: set(t) for n, t in data.get("sensors", {}).items()})
 
 
 def load_experiment(path):

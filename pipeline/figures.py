@@ -51,11 +51,12 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     out["trajectory_3d"] = "figures/" + _save(fig, d / "trajectory_3d.png")
 
     bp = store.measurement_path(traj_id, seed, "baro")
-    if bp.is_file() and not store.truth_path(traj_id).is_file():
-        # an imported log: the measurement beside the reference
+    if bp.is_file() and store.is_log(traj_id):
+        # an imported log: the measurement beside the simulator's truth or the reference
         b = read_columns(bp, ["t", "alt"])
         fig, ax = plt.subplots(figsize=(8, 4))
-        ax.plot(truth["t"], truth["alt"], "k-", lw=2, label="onboard estimate")
+        ax.plot(truth["t"], truth["alt"], "k-", lw=2, label="simulator truth" if
+                truth_path.is_file() else "onboard estimate")
         ax.plot(b["t"], b["alt"], ".", ms=2, label="baro measurement")
         ax.set_xlabel("t (s)")
         ax.set_ylabel("altitude (m)")
@@ -202,6 +203,11 @@ def write_report(exp_dir, summary, runs):
     figs = "".join(f'<figure><img src="{html.escape(p)}" alt="{html.escape(k)}">'
                    f"<figcaption>{html.escape(k)}</figcaption></figure>"
                    for k, p in summary.get("figures", {}).items())
+    o = summary.get("onboard")
+    onboard = "" if not o else (
+        f"<tr><td>onboard (the autopilot's estimate)</td><td></td><td>{o['rmse_pos_h']:.3f}"
+        f"</td><td>{o['rmse_pos_3d']:.3f}</td><td>{o['rmse_vel_3d']:.3f}</td><td></td><td></td>"
+        "</tr>")
     page = f"""<!doctype html><html><head><meta charset="utf-8">
 <title>{html.escape(summary['experiment'])}</title>
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse;font-size:12px}}
@@ -210,7 +216,7 @@ td,th{{border:1px solid #ccc;padding:2px 6px}}img{{max-width:900px}}</style></he
 <p>trajectory {html.escape(summary['trajectory'])}, {len(summary['seeds'])} seeds, errors
 {html.escape(summary['versus'])}</p>
 <h2>Filters</h2><table><tr><th>filter</th><th>runs</th><th>RMSE h (m)</th><th>RMSE 3D (m)</th>
-<th>RMSE vel (m/s)</th><th>availability h</th><th>HMI</th></tr>{filt}</table>
+<th>RMSE vel (m/s)</th><th>availability h</th><th>HMI</th></tr>{filt}{onboard}</table>
 <h2>Consistency</h2><table><tr><th>filter</th><th>ANEES</th><th>95 % bounds</th>
 <th>consistent</th></tr>{cons}</table>
 <h2>t-tests</h2><table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95 % CI</th>

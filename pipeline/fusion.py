@@ -341,14 +341,16 @@ def run_metrics(cols, gps, truth, dof):
     return m
 
 
-def onboard_metrics(store, traj):
+def onboard_metrics(store, traj, skip_s=0.0):
     """:func:`error_metrics` of an imported simulator log's onboard estimate against the
-    simulator's truth (the autopilot's filter scored as ours are), or None unless the log has
-    both."""
+    simulator's truth (the autopilot's filter scored as ours are), over ``t >= skip_s``, or
+    None unless the log has both."""
     path = store.reference_path(traj.traj_id)
     if not traj.is_log or traj.is_reference or not path.is_file():
         return None
     ref = read_columns(path)
+    keep = ref["t"] >= skip_s
+    ref = {k: v[keep] for k, v in ref.items()}
     tr, _ = truth_at(traj.truth, ref["t"])
     q = np.column_stack([ref[c] for c in ("q_x", "q_y", "q_z", "q_w")])
     err = np.column_stack([

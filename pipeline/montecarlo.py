@@ -176,10 +176,11 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
         traj_id, _ = simulate_to_store(load_spec(exp.trajectory), store)
     else:
         traj_id = store.resolve(exp.trajectory)
-    exp_dir = store.root / "experiments" / exp.exp_id
-    write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
         raise UavfusionError(f"no truth for {traj_id}")
+    exp.check_trajectory(store, traj_id)
+    exp_dir = store.root / "experiments" / exp.exp_id
+    write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     if not store.is_log(traj_id):
         generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
                        progress=progress)

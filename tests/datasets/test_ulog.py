@@ -239,3 +239,23 @@ def test_experiment_on_an_imported_log_compares_with_the_onboard_estimator(store
     summary, runs = evaluate(exp, store, traj_id, figures=False)
     assert summary["versus"] == "vs onboard estimator"
     assert runs["rmse_pos_h"].is_finite().all() and (runs["rmse_pos_h"] < 3.0).all()
+
+
+@needs(SITL)
+def test_experiment_on_the_sitl_log_scores_the_onboard_estimate_too(store, tmp_path):
+    from uavfusion.pipeline.evaluate import evaluate, format_table
+    from uavfusion.pipeline.experiment import load_experiment
+    from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
+    from uavfusion.pipeline.montecarlo import run_experiment
+
+    traj_id, _ = import_log(SITL, store)
+    f = tmp_path / "sitl.toml"
+    f.write_text(f'name = "sitl"\ntrajectory = "{traj_id}"\nseeds = [0]\n[evaluation]\n'
+                 'skip_s = 5\n[[filter]]\nname = "kf"\ntype = "kf"\n')
+    exp = load_experiment(f)
+    assert not run_experiment(exp, store, workers=1, progress=False).failed
+    summary, _ = evaluate(exp, store, traj_id, figures=False)
+    assert summary["versus"] == "vs simulator truth"
+    o = onboard_metrics(store, load_trajectory(store, traj_id), 5.0)
+    assert summary["onboard"] == o and o["rmse_pos_h"] < 0.3
+    assert "onboard" in format_table(summary)

@@ -243,3 +243,58 @@ def test_stored_errors_give_the_metrics_of_a_join_to_the_truth(small, tmp_path):
         assert np.array_equal(np.isfinite(a), np.isfinite(b)) and np.isfinite(b).sum() >= 4
         np.testing.assert_allclose(a[np.isfinite(b)], b[np.isfinite(b)], rtol=rtol, atol=atol)
     assert runs["samples"].to_list() == joined["samples"].to_list()
+
+
+LOG_EXPERIMENT = """
+name = "on_a_log"
+trajectory = "{traj}"
+seeds = [0]
+[evaluation]
+skip_s = 1
+[[filter]]
+name = "ekf"
+type = "ekf"
+[[filter]]
+name = "ekf_mag"
+type = "ekf"
+sensors = ["imu", "gps", "baro", "mag"]
+[[filter]]
+name = "kf"
+type = "kf"
+"""
+
+
+def test_experiment_on_an_imported_log(tmp_path, capsys):
+    # a log's measurements are its own: no [sensors] needed, seed 0 only; filters with and
+    # without the magnetometer side by side (the one without has no mag NIS)
+    from conftest import ROOT
+
+    from uavfusion.frames import UavfusionError
+    from uavfusion.pipeline.importer import import_log
+
+    store = Store(tmp_path / "s")
+    traj_id, _ = import_log(ROOT / "tests" / "data" / "real_vtol_ground_sample_small.ulg",
+                            store)
+    f = tmp_path / "log.toml"
+    f.write_text(LOG_EXPERIMENT.format(traj=traj_id))
+    rep = run_experiment(load_experiment(f), store, workers=1, progress=False)
+    assert len(rep.done) == 3 and not rep.failed
+    summary, runs = evaluate(load_experiment(f), store, traj_id, figures=False)
+    assert summary["versus"] == "vs onboard estimator" and summary["onboard"] is None
+    cons = {c["filter"]: c for c in summary["consistency"]}
+    assert "anis_mag" in cons["ekf_mag"] and "anis_mag" not in cons["ekf"]
+    long_skip = tmp_path / "skip.toml"  # the log holds 6.5 s of flight
+    long_skip.write_text(LOG_EXPERIMENT.format(traj=traj_id).replace("skip_s = 1", "skip_s = 10"))
+    with pytest.raises(UavfusionError, match="`skip_s` = 10 s"):
+        evaluate(load_experiment(long_skip), store, traj_id, figures=False)
+    for bad, expect in (("seeds = [0]", "seeds = [1]"), "seed 0 only"), (
+            ("[[filter]]\nname = \"ekf\"\n", "[sensors]\nimu = { preset = \"consumer\" }\n"
+             "[[filter]]\nname = \"ekf\"\n"), "`preset` models a sensor"):
+        g = tmp_path / "bad.toml"
+        g.write_text(LOG_EXPERIMENT.format(traj=traj_id).replace(*bad))
+        before = sorted((store.root / "experiments").iterdir())
+        with pytest.raises(SystemExit):
+            main(["--store", str(store.root), "run", str(g)])
+        err = capsys.readouterr().err.strip()
+        assert expect in err and "bad.toml" in err and "\n" not in err
+        assert sorted((store.root / "experiments").iterdir()) == before
