@@ -49,6 +49,26 @@ def read_log(path, instance=0):
     return read_ulog(path, instance)
 
 
+#: below this IMU rate (Hz) a strapdown INS cannot follow a multirotor's motion
+MIN_INS_RATE_HZ = 50.0
+
+
+def _check_imu_rate(log):
+    """A problem line when the log's IMU is too slow for the INS filters: loggers often keep
+    a sample of the sensor every few tens of ms (PX4's default profile, ArduPilot's IMU
+    message at 25 Hz), not the integrated stream (on ``real_quad_mission_esc_status.ulg``,
+    9.6 Hz: EKF 57 m against the KF's 0.19 m)."""
+    imu_t = log.tables.get("imu", {}).get("t")
+    if imu_t is None or len(imu_t) < 3:
+        return
+    rate = 1.0 / float(np.median(np.diff(imu_t)))
+    if rate < MIN_INS_RATE_HZ:
+        log.problems.append(
+            f"imu: logged at {rate:.1f} Hz, below the {MIN_INS_RATE_HZ:g} Hz an INS needs: the "
+            "ekf and ukf will drift on it; the kf and pf use no IMU (log the IMU faster: PX4 "
+            "SDLOG_PROFILE high rate, ArduPilot INS_LOG_BAT_MASK)")
+
+
 def _latencies(log):
     """Latencies (s) the autopilot was configured with, from the stamp back to the time of
     validity: PX4's ``EKF2_GPS_DELAY``, ``EKF2_BARO_DELAY``, ``EKF2_MAG_DELAY``, ArduPilot's
@@ -116,6 +136,7 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0):
     log = read_log(path, instance)
     path = Path(path)
     have = {k for k, v in log.tables.items() if len(v["t"])}
+    _check_imu_rate(log)
     if not allow_partial and ("imu" not in have or not ({"gps", "baro"} & have)):
         has = ", ".join(sorted(have)) or "nothing"
         raise UavfusionError(f"{path}: not enough for fusion (has {has}; needs an IMU and GPS "
