@@ -6,6 +6,8 @@ the errors' NEES to the table.  Every filter step is one row of
 ``estimates/trajectory=<id>/seed=<n>/filter=<filter_id>/estimates.parquet``.
 """
 
+import functools
+import hashlib
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -222,6 +224,27 @@ class FusionResult:
     onboard: dict | None = None  # the autopilot's estimate against a simulator log's truth
 
 
+#: the modules whose code makes a run's numbers: the filters, what they are fed, the errors
+CODE_MODULES = ("filters", "pipeline/fusion.py", "pipeline/errors.py", "sensors/select.py",
+                "sensors/config.py", "frames")
+
+
+@functools.cache
+def code_key():
+    """A hash of the source of :data:`CODE_MODULES`: stored runs made by other code are
+    stale (a resumed experiment re-runs them rather than mixing two versions' numbers)."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for name in CODE_MODULES:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def generation_key(store, traj_id, seed):
     """The sensor-config hashes of a seed's generation (a job's estimates are stale once
     the measurements are regenerated from another config)."""
@@ -283,7 +306,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                 "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
                 "diverged": out.diverged or "", "nees_dof": dof,
                 "reference": traj.is_reference,
-                "generation": generation_key(store, traj_id, seed),
+                "generation": generation_key(store, traj_id, seed), "code": code_key(),
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
                                                         **(selection or {})}.items()}}
         path = store.estimates_path(traj_id, seed, filter_id)

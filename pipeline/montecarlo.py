@@ -1,7 +1,8 @@
 """Monte Carlo runs of an experiment on an executor: local processes or Dask distributed.
 
 Jobs are keyed by content: (trajectory, seed, sensor generation, filter config and what it
-sees) name the estimates file and its metadata, so a re-run skips what is done, an
+sees) name the estimates file and its metadata, with the hash of the code that made it
+(``pipeline.fusion.code_key``), so a re-run skips what is done, an
 interrupted experiment resumes where it stopped (writes are atomic: a killed job leaves no
 partial file), and adding a filter runs only the new jobs.  Both executors are
 ``concurrent.futures`` executors (``Client.get_executor()`` for Dask), so the same code runs
@@ -73,7 +74,7 @@ def _job(root, traj_id, seed, table, selection, record):
 
 def plan(exp, store, traj_id):
     """All jobs of the experiment and whether each is already done."""
-    from uavfusion.pipeline.fusion import generation_key, make_filter, run_id
+    from uavfusion.pipeline.fusion import code_key, generation_key, make_filter, run_id
 
     jobs, todo = [], []
     first = exp.seeds[0]
@@ -89,7 +90,8 @@ def plan(exp, store, traj_id):
             if path.is_file():
                 if seed not in gens:
                     gens[seed] = generation_key(store, traj_id, seed)
-                if read_metadata(path).get("generation") == gens[seed] and (
+                meta = read_metadata(path)
+                if meta.get("generation") == gens[seed] and meta.get("code") == code_key() and (
                         not job.record or _recording(store, traj_id, job).is_file()):
                     continue
             todo.append(job)

@@ -183,6 +183,31 @@ def test_adding_a_filter_runs_only_the_new_jobs(small, tmp_path):
     assert len(rep.done) == 4 and len(rep.skipped) == 8
 
 
+def test_runs_made_by_other_code_are_stale(small, tmp_path):
+    # a run's metadata carries the hash of the code that made it; a resumed experiment
+    # re-runs what other code made rather than mixing two versions' numbers
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from uavfusion.pipeline.fusion import code_key
+    from uavfusion.pipeline.montecarlo import plan
+
+    exp, store, report, _, _, _ = small
+    other = Store(tmp_path / "copy")
+    shutil.copytree(store.root, other.root)
+    jobs, todo = plan(exp, other, report.traj_id)
+    assert len(jobs) == 8 and not todo
+    job = jobs[0]
+    f = other.estimates_path(report.traj_id, job.seed, job.filter_id)
+    t = pq.read_table(f)
+    assert t.schema.metadata[b"uavfusion.code"].decode() == code_key()
+    meta = {**t.schema.metadata, b"uavfusion.code": b"0123456789ab"}
+    pq.write_table(t.replace_schema_metadata(meta), f)
+    _, todo = plan(exp, other, report.traj_id)
+    assert [(j.seed, j.filter_id) for j in todo] == [(job.seed, job.filter_id)]
+
+
 @pytest.mark.parametrize("edit, expect", [
     (("[evaluation]", "[evaluation]\nalert_limit = 3"), "unknown key `alert_limit` in "
                                                         "[evaluation]"),
