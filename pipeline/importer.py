@@ -86,7 +86,8 @@ def imu_preset(log):
     """The IMU preset a filter should assume for the log: PX4's SITL (``ver_hw =
     PX4_SITL``) simulates the Gazebo IMU plugin's defaults, the ``industrial`` preset
     (measured on ``sitl_quad_position.ulg``: noise 3.0e-3 m/s^2/sqrt(Hz) and 2.4e-4
-    rad/s/sqrt(Hz), turn-on biases 0.13-0.21 m/s^2 and 6e-3 rad/s); real hardware gets
+    rad/s/sqrt(Hz), turn-on biases 0.13-0.21 m/s^2 and 6e-3 rad/s; a jMAVSim log, which
+    reports the same ``ver_hw``, is assumed alike, unmeasured); real hardware gets
     ``consumer`` (MPU-6000 class)."""
     return "industrial" if log.meta.get("ver_hw") == "PX4_SITL" else "consumer"
 
