@@ -29,7 +29,8 @@ def describe(store, traj_id, detail=False):
             "seeds": seeds, "segments": meta.get("segments", [])}
     if detail:
         info["metadata"] = {k: v for k, v in meta.items() if k in ("earth", "source", "vehicle",
-                                                                    "firmware", "board")}
+                                                                    "firmware", "board",
+                                                                    "truth")}
         gens = []
         for seed in seeds:
             sensors = {}

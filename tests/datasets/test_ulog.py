@@ -106,7 +106,8 @@ def test_sitl_log_brings_the_simulator_truth_and_scores_the_onboard_estimate(sto
     # Gazebo IMU's turn-on accelerometer bias, 0.2 m/s^2, tilts it in the hover)
     o = out["onboard_vs_truth"]
     assert o["rmse_pos_h"] < 0.3 and max(o["rmse_roll_deg"], o["rmse_pitch_deg"]) < 2.0, o
-    assert describe(store, traj_id)["kind"] == "log"
+    info = describe(store, traj_id, detail=True)
+    assert info["kind"] == "log" and info["metadata"]["truth"] == "simulator"
     with pytest.raises(UavfusionError, match="imported log"):
         generate_seeds(store, traj_id, [1], default_config())
     assert store.seeds(traj_id) == [0]
