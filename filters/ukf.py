@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
-from uavfusion.filters.ins import radii_h, rotvec_mul_quat
+from uavfusion.filters.ins import quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import positive
@@ -246,6 +246,7 @@ class UKF:
             K.fill_qd(dt, par, cfg.process_noise_scale, Qs[i])
         diverged, last = "", n
         t_ok = t[0]  # the last accepted GPS fix (the start counts as one)
+        C = np.empty((3, 3))
         try:
             for k in range(n):
                 if k > 0:
@@ -254,11 +255,9 @@ class UKF:
                                                  w_m[k - 1], w_m[k], t[k] - t[k - 1], flat, g,
                                                  par)
                     if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
-                        qx, qy, qz, qw = x[6:10]
-                        c2 = np.array([2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx),
-                                       1 - 2 * (qx * qx + qy * qy)])
-                        ukf.P[K.IMB, K.IMB] += (par[K.Q_MB] * abs(c2 @ w_m[k]) * (t[k] - t[k - 1])
-                                                * cfg.process_noise_scale)
+                        quat_to_dcm(x[6:10], C)
+                        ukf.P[K.IMB, K.IMB] += (par[K.Q_MB] * abs(K.heading_rate(C, w_m[k]))
+                                                * (t[k] - t[k - 1]) * cfg.process_noise_scale)
                 for j, s in enumerate(("gps", "baro", "mag")):
                     a = aid[s]
                     while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:

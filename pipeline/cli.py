@@ -181,7 +181,13 @@ def load_filter_file(path, type_=None):
 
 
 def cmd_fuse(args):
-    from uavfusion.pipeline.fusion import format_summary, make_filter, run_fusion
+    from uavfusion.pipeline.fusion import (
+        format_summary,
+        load_trajectory,
+        make_filter,
+        onboard_metrics,
+        run_fusion,
+    )
 
     store = _store(args)
     traj_id = store.resolve(args.trajectory)
@@ -201,6 +207,7 @@ def cmd_fuse(args):
                                  particles_every=args.particles_every)
     res = run_fusion(store, traj_id, args.seed, table, source=source, selection=selection,
                      recorder=recorder)
+    res.onboard = onboard_metrics(store, load_trajectory(store, traj_id))
     if args.json:
         _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
                      "estimates": str(res.path), "diverged": res.diverged,

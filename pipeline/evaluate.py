@@ -290,7 +290,7 @@ def evaluate(exp, store, traj_id, *, figures=True):
         "metrics_parquet": str(exp_dir / "metrics.parquet"),
         "onboard": None,
     }
-    if versus == "vs simulator truth":  # the autopilot's own estimate, scored the same way
+    if meta_ref.get("truth") == "simulator":  # the autopilot's estimate, scored the same way
         from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
 
         summary["onboard"] = onboard_metrics(store, load_trajectory(store, traj_id),

@@ -92,7 +92,10 @@ class Experiment:
         """What can only be checked against the stored trajectory, before any job runs: an
         imported log has seed 0 and its own sensors (a ``[sensors]`` table may only select
         from them: rates, loss, outages)."""
-        if store.is_log(traj_id):
+        from uavfusion.pipeline.fusion import make_filter
+
+        is_log = store.is_log(traj_id)
+        if is_log:
             for name, keys in self.sensor_keys.items():
                 extra = sorted(keys - SELECT_KEYS)
                 if extra:
@@ -106,14 +109,11 @@ class Experiment:
             have = set(store.sensors(traj_id, 0))
         else:
             have = {s.name for s in self.sensors.sensors}
+        what = "the log does not have" if is_log else "[sensors] does not generate"
         for i, table in enumerate(self.filters):
-            from uavfusion.pipeline.fusion import make_filter
-
             cfg, _ = make_filter(table, self.source, where=f"[[filter]] {i}")
             missing = [s for s in cfg.sensors if s not in have]
             if missing:
-                what = "the log does not have" if store.is_log(traj_id) else \
-                    "[sensors] does not generate"
                 raise UavfusionError(f"[[filter]] {i} ({cfg.name or cfg.type}) of "
                                      f"{self.source} fuses {', '.join(missing)}, which {what}")
 

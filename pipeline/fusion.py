@@ -26,7 +26,6 @@ from uavfusion.pipeline.errors import (
     error_columns,
     errors_vs_truth,
     nees,
-    rotation_error,
     truth_at,
 )
 from uavfusion.pipeline.generate import rng_for
@@ -221,7 +220,8 @@ class FusionResult:
     path: object = None
     output: object = None
     metrics: dict = field(default_factory=dict)
-    onboard: dict | None = None  # the autopilot's estimate against a simulator log's truth
+    #: the autopilot's estimate against a simulator log's truth (set by ``uavfusion fuse``)
+    onboard: dict | None = None
 
 
 #: the modules whose code makes a run's numbers: the filters, what they are fed, the errors
@@ -299,7 +299,6 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out)
     res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof)
-    res.onboard = onboard_metrics(store, traj)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
@@ -371,17 +370,21 @@ def onboard_metrics(store, traj, skip_s=0.0):
     path = store.reference_path(traj.traj_id)
     if not traj.is_log or traj.is_reference or not path.is_file():
         return None
+    from types import SimpleNamespace
+
     ref = read_columns(path)
     keep = ref["t"] >= skip_s
     ref = {k: v[keep] for k, v in ref.items()}
-    tr, _ = truth_at(traj.truth, ref["t"])
-    q = np.column_stack([ref[c] for c in ("q_x", "q_y", "q_z", "q_w")])
-    err = np.column_stack([
-        np.column_stack([ref[c] - tr[c] for c in ("pos_n", "pos_e", "pos_d")]),
-        np.column_stack([ref[c] - tr[c] for c in ("vel_n", "vel_e", "vel_d")]),
-        rotation_error(q, np.column_stack([tr[c] for c in ("q_x", "q_y", "q_z", "q_w")]))])
-    rpy = np.column_stack([ref["roll"], ref["pitch"], ref["yaw"]])
-    return error_metrics(error_columns(ref["t"], err, rpy, tr, traj.truth["t"]))
+
+    def cols(*names):
+        return np.column_stack([ref[c] for c in names])
+
+    est = SimpleNamespace(t=ref["t"], pos_n=cols("pos_n", "pos_e", "pos_d"),
+                          vel_n=cols("vel_n", "vel_e", "vel_d"),
+                          q_nb=cols("q_x", "q_y", "q_z", "q_w"))
+    err, tr = errors_vs_truth(est, traj.truth)
+    return error_metrics(error_columns(ref["t"], err, cols("roll", "pitch", "yaw"), tr,
+                                       traj.truth["t"]))
 
 
 def format_summary(res):

@@ -10,7 +10,7 @@ from conftest import REALDATA
 
 from uavfusion.datasets.store import read_columns, read_metadata
 from uavfusion.pipeline.cli import main
-from uavfusion.pipeline.fusion import run_fusion
+from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics, run_fusion
 from uavfusion.pipeline.importer import import_log
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -123,7 +123,8 @@ def test_sitl_imu_preset_makes_the_ekf_consistent_against_the_truth(store):
     res = run_fusion(store, traj_id, 0, {"type": "ekf"}, write=False)
     m = res.metrics
     assert m["mean_nees"] < 2 * m["nees_dof"] and m["rmse_pos_d"] < 0.2, m
-    assert m["rmse_vel_3d"] < res.onboard["rmse_vel_3d"], (m, res.onboard)
+    onboard = onboard_metrics(store, load_trajectory(store, traj_id))
+    assert m["rmse_vel_3d"] < onboard["rmse_vel_3d"], (m, onboard)
     meta = read_metadata(store.measurement_path(traj_id, 0, "imu"))
     assert meta["preset"] == "industrial"
 
@@ -144,7 +145,8 @@ def test_ekf_with_magnetometer_against_the_simulator_truth(store):
                                                                      "mag"]}, write=False)
     m = res.metrics
     assert m["rejected_mag"] < 60 and m["mean_nees"] < 2 * m["nees_dof"], m
-    assert m["rmse_yaw_deg"] < 1.5 * res.onboard["rmse_yaw_deg"], (m, res.onboard)
+    onboard = onboard_metrics(store, load_trajectory(store, traj_id))
+    assert m["rmse_yaw_deg"] < 1.5 * onboard["rmse_yaw_deg"], (m, onboard)
     assert m["rmse_pos_h"] < 0.3 and m["rmse_roll_deg"] < 2.0 and m["rmse_pitch_deg"] < 2.0, m
 
 
@@ -249,7 +251,6 @@ def test_experiment_on_an_imported_log_compares_with_the_onboard_estimator(store
 def test_experiment_on_the_sitl_log_scores_the_onboard_estimate_too(store, tmp_path):
     from uavfusion.pipeline.evaluate import evaluate, format_table
     from uavfusion.pipeline.experiment import load_experiment
-    from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
     from uavfusion.pipeline.montecarlo import run_experiment
 
     traj_id, _ = import_log(SITL, store)
