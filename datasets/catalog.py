@@ -15,12 +15,13 @@ def _t_range(path):
 
 def describe(store, traj_id, detail=False):
     """A dict describing one trajectory: kind, duration, samples, rate, size, seeds."""
-    truth = store.truth_path(traj_id)
+    truth = store.scoring_path(traj_id)
     kind = "log" if store.is_log(traj_id) else "simulated"
-    if not truth.is_file():
-        truth = store.reference_path(traj_id)
-    t0, t1, n = _t_range(truth) if truth.is_file() else (0.0, 0.0, 0)
-    meta = read_metadata(truth) if truth.is_file() else {}
+    if truth is None and kind == "log" and store.sensors(traj_id, 0):  # no reference: the IMU
+        truth = store.measurement_path(traj_id, 0, ("imu" if "imu" in store.sensors(
+            traj_id, 0) else store.sensors(traj_id, 0)[0]))
+    t0, t1, n = _t_range(truth) if truth is not None else (0.0, 0.0, 0)
+    meta = read_metadata(truth) if truth is not None else {}
     size = sum(file_size(store.root / sub / f"trajectory={traj_id}") for sub in (
         "truth", "forces", "reference", "measurements", "estimates", "recordings"))
     seeds = store.seeds(traj_id)
@@ -54,7 +55,7 @@ def verify(store, traj_ids):
         files = [store.truth_path(traj_id), store.forces_path(traj_id),
                  store.reference_path(traj_id)]
         files = [f for f in files if f.is_file()]
-        if not files:
+        if not files and not store.is_log(traj_id):  # a log may have neither
             problems.append(f"{traj_id}: no truth or reference table")
         for sub in ("measurements", "estimates"):
             d = store.root / sub / f"trajectory={traj_id}"

@@ -162,9 +162,21 @@ class Store:
         d = self.root / "trajectories"
         return sorted(p.stem for p in d.glob("*.toml")) if d.is_dir() else []
 
+    def scoring_path(self, traj_id):
+        """What estimates are scored against: the truth table, else an imported log's
+        reference (its onboard estimate), else None (a log with neither)."""
+        for p in (self.truth_path(traj_id), self.reference_path(traj_id)):
+            if p.is_file():
+                return p
+        return None
+
     def has_trajectory(self, traj_id):
-        return self.spec_path(traj_id).is_file() and (
-            self.truth_path(traj_id).is_file() or self.reference_path(traj_id).is_file())
+        """Whether the trajectory is complete: its spec, and its truth (or, for an imported
+        log, its measurements: a log may have no reference and no truth)."""
+        if not self.spec_path(traj_id).is_file():
+            return False
+        return self.scoring_path(traj_id) is not None or (
+            self.is_log(traj_id) and bool(self.sensors(traj_id, 0)))
 
     def resolve(self, name):
         """A trajectory id from an exact id or a unique prefix / spec name."""

@@ -13,6 +13,7 @@ errors, bias estimates with their sigmas, and per update the innovation and NIS.
 """
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -52,6 +53,8 @@ class FilterConfig:
     measurement_noise_scale: float = 1.0
     init_pos_sigma_m: float = 0.0  #: 0: from the GPS model
     init_vel_sigma_mps: float = 0.0  #: 0: from the GPS model
+    #: the sensors the filter can fuse (on an imported log it fuses all of these it has)
+    fusable: ClassVar[tuple] = ("imu", *AIDING)
 
     def __post_init__(self):
         for s in self.sensors:
@@ -123,6 +126,7 @@ class Output:
     innovations: dict = field(default_factory=dict)  #: column name -> (n,)
     extras: dict = field(default_factory=dict)  #: e.g. PF particles for recordings
     diverged: str = ""  #: one line naming time and cause, or ""
+    notes: list = field(default_factory=list)  #: lines for the summary (what was not observable)
 
 
 def chi2_gate(gate_prob, dof):

@@ -38,8 +38,25 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
+from uavfusion.filters.gpsins import (
+    baro_height,
+    field_angles,
+    gps_fix,
+    mag_heading,
+    tilt_variance,
+)
 from uavfusion.filters.init import initial_state, leveling_jacobian
-from uavfusion.filters.ins import WS, ins_step, nav_rates, quat_to_dcm, radii_h, rotvec_mul_quat
+from uavfusion.filters.ins import (
+    WS,
+    gravity,
+    ins_step,
+    nav_rates,
+    quat_to_dcm,
+    radii_h,
+    rotvec_mul_quat,
+)
+from uavfusion.filters.segments import imu_segments, window
+from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import non_negative, positive
 
@@ -365,45 +382,72 @@ def reset_to_gps(x, P, y, R, flat):
         P[IV + i, IV + i] = R[3 + i, 3 + i]
 
 
+#: the scalars of :func:`ekf_run`, packed in one float array
+(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, O_SAMPLED,
+ N_OPT) = range(12)
+#: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
+#: started being rejected (NaN while they are accepted) and the number of resets
+G_REJ0, G_RESETS = 0, 1
+
+
 @njit(cache=True)
-def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z, mag_t, mag_m,
-            mag_dec, flat, g_flat, origin_h, gates, scale_q, scale_r, reset_s, t_ok,
-            o_x, o_P, o_d, o_nis, o_rej, o_inn):
-    """Run the filter over all IMU steps.  Returns (status, step): 0 ok, 1 non-finite state,
-    2 covariance not positive definite.  ``t_ok`` (1,) holds the time of the last accepted
-    GPS fix (carried from chunk to chunk); a fix rejected more than ``reset_s`` after it
-    resets position and velocity (:func:`reset_to_gps`; 0: never)."""
+def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t, baro_z,
+            mag_t, mag_m, fake_t, fake_p, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset):
+    """Run the filter over the IMU steps of one segment (no gap inside).
+
+    Each measurement is fused at the first step at or after its time of validity, against
+    the state moved back to that time (:mod:`uavfusion.filters.gpsins`).  ``opts``
+    (:data:`N_OPT`,) holds the scalars (O_*).  A GPS fix rejected after fixes have been
+    rejected continuously for more than ``opts[O_RESET]`` seconds (0: never) resets
+    position and velocity to it (:func:`reset_to_gps`); ``gstate`` (2,) carries that
+    lock-out clock and the reset count across chunks.  ``fake_t``: times of a fake
+    horizontal position ``fake_p`` (the start, sigma ``sqrt(opts[O_NOAID])``) fused when the
+    filter has no GPS, as EKF2 does without aiding, so the tilt stays observable.
+
+    Returns (status, step): 0 ok, 1 non-finite state, 2 covariance not positive definite.
+    """
     n = imu_t.shape[0]
-    ig, ib, im = 0, 0, 0
+    flat = opts[O_FLAT] > 0.5
+    g_flat, origin_h = opts[O_G], opts[O_H0]
+    scale_q, scale_r, reset_s = opts[O_SQ], opts[O_SR], opts[O_RESET]
+    mean_imu, sampled = opts[O_MEAN] > 0.5, opts[O_SAMPLED] > 0.5
+    ig, ib, im, iff = 0, 0, 0, 0
     w_ie, w_en = np.empty(3), np.empty(3)
     C = np.empty((3, 3))
     F = np.zeros((ND, NS))  # every entry that is not zero is set at every step
     qd = np.zeros(NS)
     A = np.empty((ND, NS))
     fn = np.empty(3)
+    acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
-    for i in range(3):
-        Hg[i, IP + i] = -1.0
-        Hg[i, IGE + i] = -1.0
-        Hg[3 + i, IV + i] = -1.0
     Rg = np.zeros((6, 6))
     Rg[0, 0] = Rg[1, 1] = par[R_GWH] ** 2 * scale_r
     Rg[2, 2] = par[R_GWV] ** 2 * scale_r
     for i in range(3, 6):
         Rg[i, i] = par[R_GV] ** 2 * scale_r
     Hb = np.zeros((1, NS))
-    Hb[0, IP + 2] = 1.0
-    Hb[0, IBB] = -1.0
     Rb = np.array([[par[R_B] ** 2 * scale_r]])
     Hm = np.zeros((1, NS))
-    Rm = np.array([[par[R_M] ** 2 * scale_r]])
+    Rm = np.empty((1, 1))
+    h_tilt = np.empty(2)
+    Hf = np.zeros((2, NS))
+    Hf[0, IP] = Hf[1, IP + 1] = -1.0
+    Rf = np.zeros((2, 2))
+    Rf[0, 0] = Rf[1, 1] = opts[O_NOAID]
     yg = np.empty(6)
     yb = np.empty(1)
+    yf = np.empty(2)
     pws = np.empty(PWS)
+    f1, w1 = pws[15:18], pws[21:24]  # the slices propagate returns them in
+    for i in range(3):
+        f1[i] = imu_f[0, i] - x[XBA + i]
+        w1[i] = imu_w[0, i] - x[XBG + i]
     for k in range(n):
         if k > 0:
             dt = imu_t[k] - imu_t[k - 1]
-            f1, w1 = propagate(x, imu_f[k - 1], imu_f[k], imu_w[k - 1], imu_w[k], dt, flat,
+            # an interval-mean sample holds over the interval ending at its stamp
+            k0 = k if mean_imu else k - 1
+            f1, w1 = propagate(x, imu_f[k0], imu_f[k], imu_w[k0], imu_w[k], dt, flat,
                                g_flat, par, pws)
             # continuous-time error dynamics at the new state
             rn, re = nav_rates(x[0], x[2], x[3], x[4], flat, w_ie, w_en)
@@ -448,6 +492,8 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             ea = np.exp(-dt / par[TAU_G])
             fill_qd_diag(dt, par, scale_q, qd)
             qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
+            if sampled:
+                sampling_noise(imu_f[k - 1], imu_f[k], imu_w[k - 1], imu_w[k], dt, qd)
             propagate_cov(P, F, dt, ea, qd, A)
             for i in range(NX):
                 if not np.isfinite(x[i]):
@@ -455,68 +501,64 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
             for i in range(NS):
                 if not np.isfinite(P[i, i]):
                     return 2, k
+        else:
+            quat_to_dcm(x[6:10], C)
+            for i in range(3):
+                fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
+        # the navigation-frame acceleration, to move the velocity back to a fix's time
+        g = g_flat if flat else gravity(x[0], x[2])
+        for i in range(3):
+            acc_n[i] = fn[i]
+        acc_n[2] += g
         t = imu_t[k]
         for j in range(3):
             o_nis[k, j] = np.nan
             o_rej[k, j] = False
         for j in range(8):
             o_inn[k, j] = np.nan
+        o_reset[k] = False
         while ig < gps_t.shape[0] and gps_t[ig] <= t + 1e-9:
-            if flat:
-                for i in range(3):
-                    yg[i] = gps_p[ig, i] - x[i] - x[XGE + i]
-            else:
-                lat, h = x[0], x[2]
-                rn, re = radii_h(lat, h)
-                yg[0] = (gps_p[ig, 0] - lat) * rn - x[XGE]
-                yg[1] = (gps_p[ig, 1] - x[1]) * re * np.cos(lat) - x[XGE + 1]
-                yg[2] = -(gps_p[ig, 2] - h) - x[XGE + 2]
-            for i in range(3):
-                yg[3 + i] = gps_v[ig, i] - x[3 + i]
+            gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
             nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat)
             o_nis[k, 0] = nis
             o_rej[k, 0] = not ok
             if ok:
-                t_ok[0] = t
-            elif reset_s > 0.0 and t - t_ok[0] > reset_s:
+                gstate[G_REJ0] = np.nan
+            elif np.isnan(gstate[G_REJ0]):
+                gstate[G_REJ0] = t  # the lock-out clock starts at the first rejected fix
+            elif reset_s > 0.0 and t - gstate[G_REJ0] > reset_s:
                 reset_to_gps(x, P, yg, Rg, flat)
-                t_ok[0] = t
+                gstate[G_REJ0] = np.nan
+                gstate[G_RESETS] += 1.0
+                o_reset[k] = True
             for i in range(6):
                 o_inn[k, i] = yg[i]
             ig += 1
         while ib < baro_t.shape[0] and baro_t[ib] <= t + 1e-9:
-            if flat:
-                hh = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2.0 * _A)
-            else:
-                hh = x[2]
-            yb[0] = baro_z[ib] - hh - x[XBB]
+            baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
             nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat)
             o_nis[k, 1] = nis
             o_rej[k, 1] = not ok
             o_inn[k, 6] = yb[0]
             ib += 1
         while im < mag_t.shape[0] and mag_t[im] <= t + 1e-9:
-            quat_to_dcm(x[6:10], C)
-            yaw = np.arctan2(C[1, 0], C[0, 0])
-            pitch = -np.arcsin(min(1.0, max(-1.0, C[2, 0])))
-            roll = np.arctan2(C[2, 1], C[2, 2])
-            cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-            m = mag_m[im]
-            mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]
-            my = cr * m[1] - sr * m[2]
-            psi_m = mag_dec - np.arctan2(my, mx)
-            d = psi_m - yaw - x[XMB]
-            yb[0] = (d + np.pi) % (2.0 * np.pi) - np.pi
-            tp = np.tan(pitch)
-            Hm[0, IA + 0] = -np.cos(yaw) * tp
-            Hm[0, IA + 1] = -np.sin(yaw) * tp
-            Hm[0, IA + 2] = -1.0
-            Hm[0, IMB] = -1.0
+            mag_heading(x, mag_m[im], opts[O_DEC], opts[O_TAN_INCL], max(t - mag_t[im], 0.0),
+                        heading_rate(C, w1), yb, Hm, h_tilt)
+            Rm[0, 0] = par[R_M] ** 2 * scale_r + tilt_variance(P, h_tilt)
             nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat)
             o_nis[k, 2] = nis
             o_rej[k, 2] = not ok
             o_inn[k, 7] = yb[0]
             im += 1
+        while iff < fake_t.shape[0] and fake_t[iff] <= t + 1e-9:
+            if flat:
+                yf[0], yf[1] = fake_p[0] - x[0], fake_p[1] - x[1]
+            else:
+                rn, re = radii_h(x[0], x[2])
+                yf[0] = (fake_p[0] - x[0]) * rn
+                yf[1] = (fake_p[1] - x[1]) * re * np.cos(x[0])
+            _update(x, P, yf, Hf, Rf, np.inf, flat)
+            iff += 1
         for i in range(NX):
             o_x[k, i] = x[i]
         for i in range(9):
@@ -535,6 +577,22 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, gps_t, gps_p, gps_v, baro_t, baro_z,
     return 0, n
 
 
+@njit(cache=True)
+def sampling_noise(f0, f1, w0, w1, dt, qd):
+    """Add to ``qd`` the error of integrating point samples of the IMU (what a log that
+    keeps one sample every few tens of ms holds): the rate and specific force between two
+    samples are unknown beyond their line, so each axis' increment is uncertain by about
+    ``dt |sample difference| / sqrt(12)``; its variance, averaged over the body axes, goes
+    to each navigation axis of the attitude and the velocity."""
+    sw, sf = 0.0, 0.0
+    for i in range(3):
+        sw += (w1[i] - w0[i]) ** 2
+        sf += (f1[i] - f0[i]) ** 2
+    for i in range(3):
+        qd[IA + i] += dt * dt * sw / 36.0
+        qd[IV + i] += dt * dt * sf / 36.0
+
+
 @dataclass(frozen=True, kw_only=True)
 class EkfConfig(FilterConfig):
     type: str = "ekf"
@@ -542,15 +600,18 @@ class EkfConfig(FilterConfig):
     accel_bias_noise_scale: float = 1.0
     estimate_scale_factor: bool = True  #: IMU scale-factor and misalignment states
     init_level_sigma_deg: float = 0.5  #: leveling error beyond accelerometer errors
-    #: a GPS fix rejected this long (s) after the last accepted one resets position and
-    #: velocity to it (0: never)
+    #: once GPS fixes have been rejected for this long (s), the next rejected one resets
+    #: position and velocity to it (0: never)
     gps_reset_s: float = 5.0
+    #: without GPS, the sigma (m) of the fake horizontal position that holds the start
+    no_gps_sigma_m: float = 10.0
 
     def __post_init__(self):
         super().__post_init__()
         positive(self.gyro_bias_noise_scale, "gyro_bias_noise_scale")
         positive(self.accel_bias_noise_scale, "accel_bias_noise_scale")
         non_negative(self.gps_reset_s, "gps_reset_s")
+        positive(self.no_gps_sigma_m, "no_gps_sigma_m")
 
 
 def _params(assumed, cfg):
@@ -570,9 +631,10 @@ def _params(assumed, cfg):
 
 
 def initial_filter_state(streams, assumed, cfg):
-    """Nominal x (24,) and P (23, 23) from the first measurements."""
+    """Nominal x (NX,) and P (NS, NS) from the first measurements, and the
+    :func:`~uavfusion.filters.init.initial_state` they come from."""
     use_mag = "mag" in cfg.sensors
-    init = initial_state(streams, assumed, use_mag)
+    init = initial_state(streams, assumed, use_mag, cfg.no_gps_sigma_m)
     x = np.zeros(NX)
     if streams.flat:
         x[0:3] = init["pos"]
@@ -637,50 +699,38 @@ class EKF:
         self.assumed = assumed
 
     def run(self, streams, on_chunk=None, chunk_s=5.0):
-        """Run over all IMU steps; with ``on_chunk``, in chunks of ``chunk_s`` seconds, each
-        handed as an :class:`Output` to ``on_chunk`` as soon as it is done (live views)."""
+        """Run over all IMU steps, segment by segment (:func:`run_segments`); with
+        ``on_chunk``, in chunks of ``chunk_s`` seconds, each handed as an :class:`Output` to
+        ``on_chunk`` as soon as it is done (live views)."""
         cfg = self.config
-        imu = streams.imu
-        if imu is None or len(imu["t"]) < 2:
-            from uavfusion.frames import UavfusionError
-
-            raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
-        x, P, init = initial_filter_state(streams, self.assumed, cfg)
-        k0 = int(np.searchsorted(imu["t"], init["t0"]))
-        t = np.ascontiguousarray(imu["t"][k0:])
-        n = len(t)
-        empty1, empty3 = np.zeros(0), np.zeros((0, 3))
-
-        def aid(name, key, key2=None):
-            s = getattr(streams, name)
-            if s is None or name not in cfg.sensors or len(s["t"]) == 0:
-                return empty1, (empty1 if name == "baro" else empty3), empty3
-            m = s["t"] >= t[0] - 1e-9
-            a = np.ascontiguousarray(s[key][m])
-            b = np.ascontiguousarray(s[key2][m]) if key2 else empty3
-            return np.ascontiguousarray(s["t"][m]), a, b
-
-        gps_t, gps_p, gps_v = aid("gps", "pos" if streams.flat else "llh", "vel")
-        baro_t, baro_z, _ = aid("baro", "alt")
-        mag_t, mag_m, _ = aid("mag", "mag")
-        mag_dec = 0.0 if streams.mag_field_n is None else float(
-            np.arctan2(streams.mag_field_n[1], streams.mag_field_n[0]))
+        par = _params(self.assumed, cfg)
+        opts = run_options(streams, cfg)
         gates = np.array([chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                           chi2_gate(cfg.gate_prob, 1)])
-        o_x = np.full((n, NX), np.nan)
-        o_P = np.full((n, 9, 9), np.nan)
-        o_d = np.full((n, NS), np.nan)
-        o_nis = np.full((n, 3), np.nan)
-        o_rej = np.zeros((n, 3), bool)
-        o_inn = np.full((n, 8), np.nan)
-        f_m = np.ascontiguousarray(imu["acc"][k0:])
-        w_m = np.ascontiguousarray(imu["gyr"][k0:])
-        par = _params(self.assumed, cfg)
+
+        def segment(sub, x, P, init, k0, b0, rec, gstate):
+            return self._segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
+                                 on_chunk, chunk_s)
+        return run_segments(streams, cfg, self.assumed, par, segment)
+
+    def _segment(self, sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate, on_chunk,
+                 chunk_s):
+        """Run the IMU steps ``k0:b0`` of one segment into ``rec`` (x and P in place);
+        returns (status, the step it ended at)."""
+        t = np.ascontiguousarray(rec.t[k0:b0])
+        n = len(t)
+        aid = aiding_streams(sub, cfg, t[0], init["gps_t"])
+        gps_t, gps_p, gps_v = aid["gps"]
+        baro_t, baro_z, _ = aid["baro"]
+        mag_t, mag_m, _ = aid["mag"]
+        fake_t = fake_fix_times(sub, cfg, t)
+        fake_p = np.ascontiguousarray(x[0:3].copy())
+        f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
+        w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
         # chunks of the IMU steps: x and P carry over (the loop updates them in place); a
         # chunk starts one sample early so its first prediction starts where the last ended
         step = n if on_chunk is None else max(2, int(round(chunk_s / np.median(np.diff(t)))))
-        a, status, k = 0, 0, n
-        t_ok = np.array([t[0]])  # the last accepted GPS fix (the start counts as one)
+        a = 0
         while a < n:
             b = min(n, a + step)
             s0 = max(a - 1, 0)
@@ -690,32 +740,167 @@ class EKF:
                 m = (tt > t_lo) & (tt <= t_hi)
                 return (np.ascontiguousarray(tt[m]), *(np.ascontiguousarray(v[m]) for v in arrs))
 
-            gt, gp, gv = win(gps_t, gps_p, gps_v) if len(gps_t) else (gps_t, gps_p, gps_v)
-            bt, bz = win(baro_t, baro_z) if len(baro_t) else (baro_t, baro_z)
-            mt, mm = win(mag_t, mag_m) if len(mag_t) else (mag_t, mag_m)
-            sl = slice(s0, b)
-            keep = (o_nis[s0].copy(), o_rej[s0].copy(), o_inn[s0].copy())
-            status, kk = ekf_run(t[sl], f_m[sl], w_m[sl], x, P, par, gt, gp, gv, bt, bz, mt,
-                                 mm, mag_dec, streams.flat, streams.g_flat, streams.origin[2],
-                                 gates, cfg.process_noise_scale, cfg.measurement_noise_scale,
-                                 cfg.gps_reset_s, t_ok, o_x[sl], o_P[sl], o_d[sl], o_nis[sl],
-                                 o_rej[sl], o_inn[sl])
+            gt, gp, gv = win(gps_t, gps_p, gps_v)
+            bt, bz = win(baro_t, baro_z)
+            mt, mm = win(mag_t, mag_m)
+            (ft,) = win(fake_t)
+            o = slice(k0 + s0, k0 + b)
+            keep = rec.row(k0 + s0)
+            status, kk = ekf_run(t[s0:b], f_m[s0:b], w_m[s0:b], x, P, par, opts, gates, gt, gp,
+                                 gv, bt, bz, mt, mm, ft, fake_p, gstate, rec.x[o], rec.P[o],
+                                 rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o])
             if a > 0:  # the overlap row was the last chunk's: keep its update records
-                o_nis[s0], o_rej[s0], o_inn[s0] = keep
+                rec.restore(k0 + s0, keep)
             if status:
-                k = s0 + kk
-                break
+                return status, k0 + s0 + kk
             if on_chunk is not None:
-                on_chunk(ins_output(cfg, streams, t[a:b], o_x[a:b], o_P[a:b], o_d[a:b],
-                                    o_nis[a:b], o_rej[a:b], o_inn[a:b], ""))
+                on_chunk(rec.output(cfg, sub, slice(k0 + a, k0 + b), ""))
             a = b
-        diverged = ""
+        return 0, k0 + n
+
+
+def run_segments(streams, cfg, assumed, par, segment):
+    """The INS filters' run: the IMU cut at its gaps (:mod:`uavfusion.filters.segments`),
+    each segment initialized from its first measurements with the sensor error states
+    carried over, and ``segment(sub, x, P, init, k0, b0, rec, gstate)`` running its steps
+    ``k0:b0`` into the :class:`Records` ``rec`` (returns ``(status, step)``, status 0 when
+    it ran to the end, 1 or 2 when it diverged at ``step``); ``gstate`` is the GPS lock-out
+    state (:data:`G_REJ0`, :data:`G_RESETS`).  Returns the :class:`Output`."""
+    imu = streams.imu
+    if imu is None or len(imu["t"]) < 2:
+        raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
+    rec = Records(imu)
+    t_all = rec.t
+    gstate = np.array([np.nan, 0.0])
+    status, k_bad, prev = 0, len(t_all), None
+    for seg, (a0, b0) in enumerate(imu_segments(t_all)):
+        sub = window(streams, t_all[a0], t_all[b0 - 1])
+        try:
+            x, P, init = initial_filter_state(sub, assumed, cfg)
+        except UavfusionError:
+            if seg == 0:
+                raise
+            continue  # a later segment with no fix to start from: left out
+        if prev is not None:
+            carry_sensor_errors(x, P, prev[0], prev[1], t_all[a0] - prev[2], par, cfg)
+        k0 = a0 + int(np.searchsorted(t_all[a0:b0], init["t0"] - 1e-9))
+        if b0 - k0 < 2:
+            continue
+        rec.segment[k0:b0] = seg
+        gstate[G_REJ0] = np.nan
+        status, kk = segment(sub, x, P, init, k0, b0, rec, gstate)
         if status:
-            cause = "non-finite state" if status == 1 else "covariance not positive definite"
-            diverged = f"filter {cfg.filter_id} diverged at t = {t[k]:.3f} s: {cause}"
-            n = k  # keep what was estimated up to then
-        return ins_output(cfg, streams, t[:n], o_x[:n], o_P[:n], o_d[:n], o_nis[:n],
-                          o_rej[:n], o_inn[:n], diverged)
+            k_bad = kk
+            break
+        prev = (x, P, t_all[b0 - 1])
+    diverged = ""
+    if status:
+        cause = {1: "non-finite state", 2: "covariance not positive definite"}.get(
+            status, "numerical failure")
+        diverged = f"filter {cfg.filter_id} diverged at t = {t_all[k_bad]:.3f} s: {cause}"
+    keep = rec.segment >= 0
+    keep[k_bad:] = False  # keep what was estimated up to a divergence
+    out = rec.output(cfg, streams, keep, diverged)
+    out.notes += unaided_notes(streams, cfg)
+    return out
+
+
+def aiding_streams(sub, cfg, t0, t_fix0):
+    """The aiding measurements a segment starting at ``t0`` fuses, as contiguous arrays:
+    ``{name: (t, values, values2)}`` for gps (position: NED on a flat Earth, else lat/lon/h;
+    velocity), baro (height) and mag (field), empty when not fused; the fix that initialized
+    the state (at ``t_fix0``) is left out."""
+    empty1, empty3 = np.zeros(0), np.zeros((0, 3))
+    out = {}
+    for name, key, key2 in (("gps", "pos" if sub.flat else "llh", "vel"), ("baro", "alt", None),
+                            ("mag", "mag", None)):
+        s = getattr(sub, name)
+        if s is None or name not in cfg.sensors or len(s["t"]) == 0:
+            out[name] = (empty1, empty1 if name == "baro" else empty3, empty3)
+            continue
+        m = s["t"] >= t0 - 1e-9
+        if name == "gps" and np.isfinite(t_fix0):
+            m = s["t"] > t_fix0 + 1e-9  # the fix that initialized the state is not fused
+        out[name] = (np.ascontiguousarray(s["t"][m]), np.ascontiguousarray(s[key][m]),
+                     np.ascontiguousarray(s[key2][m]) if key2 else empty3)
+    return out
+
+
+def fake_fix_times(sub, cfg, t):
+    """Times of the fake horizontal position a segment over IMU times ``t`` fuses: 5 a
+    second when the filter has no GPS, else none."""
+    if "gps" in cfg.sensors and sub.gps is not None and len(sub.gps["t"]):
+        return np.zeros(0)
+    return np.arange(t[0], t[-1] + 1e-9, 0.2)
+
+
+def run_options(streams, cfg):
+    """The scalar options (:data:`N_OPT`,) of :func:`ekf_run` for these streams."""
+    opts = np.zeros(N_OPT)
+    opts[O_DEC], opts[O_TAN_INCL] = field_angles(streams.mag_field_n)
+    opts[O_FLAT] = float(streams.flat)
+    opts[O_G], opts[O_H0] = streams.g_flat, streams.origin[2]
+    opts[O_SQ], opts[O_SR] = cfg.process_noise_scale, cfg.measurement_noise_scale
+    opts[O_RESET] = cfg.gps_reset_s
+    mean = bool(streams.imu.get("interval_mean", False))
+    opts[O_MEAN], opts[O_SAMPLED] = float(mean), float(not mean)
+    opts[O_NOAID] = cfg.no_gps_sigma_m ** 2
+    return opts
+
+
+def carry_sensor_errors(x, P, x_prev, P_prev, gap_s, par, cfg):
+    """Carry the sensor error states (IMU biases and error matrices, baro and heading bias)
+    of the segment before a gap into the new one, their covariance grown by the gap's
+    process noise and uncorrelated with the re-initialized navigation states."""
+    s = slice(IBA, IBB + 1)
+    x[XBA:XBB + 1] = x_prev[XBA:XBB + 1]
+    x[XMB] = x_prev[XMB]
+    qd = np.zeros(NS)
+    fill_qd_diag(gap_s, par, cfg.process_noise_scale, qd)
+    for ix in (s, slice(IMB, IMB + 1)):
+        P[ix, :] = 0.0
+        P[:, ix] = 0.0
+    P[s, s] = P_prev[s, s] + np.diag(qd[s])
+    P[IMB, IMB] = P_prev[IMB, IMB] + par[Q_MB] * np.pi * cfg.process_noise_scale
+
+
+def unaided_notes(streams, cfg):
+    """What a run without GPS cannot estimate, for the summary."""
+    if "gps" in cfg.sensors and streams.gps is not None and len(streams.gps["t"]):
+        return []
+    return [f"no GPS: the horizontal position is unobservable (held at the start with "
+            f"{cfg.no_gps_sigma_m:g} m sigma, as EKF2 does without aiding); attitude and "
+            f"height come from the IMU, baro and magnetometer"]
+
+
+class Records:
+    """The per-step outputs of the INS filters over all IMU samples (NaN where no step)."""
+
+    def __init__(self, imu):
+        self.imu, self.t = imu, np.asarray(imu["t"])
+        n = len(self.t)
+        self.x = np.full((n, NX), np.nan)
+        self.P = np.full((n, 9, 9), np.nan)
+        self.d = np.full((n, NS), np.nan)
+        self.nis = np.full((n, 3), np.nan)
+        self.rej = np.zeros((n, 3), bool)
+        self.inn = np.full((n, 8), np.nan)
+        self.reset = np.zeros(n, bool)
+        self.segment = np.full(n, -1, np.int64)
+
+    def row(self, k):
+        return (self.nis[k].copy(), self.rej[k].copy(), self.inn[k].copy(), bool(self.reset[k]))
+
+    def restore(self, k, row):
+        self.nis[k], self.rej[k], self.inn[k], self.reset[k] = row
+
+    def output(self, cfg, streams, rows, diverged):
+        """An :class:`Output` of the rows ``rows`` (a slice or a boolean mask)."""
+        out = ins_output(cfg, streams, self.t[rows], self.x[rows], self.P[rows], self.d[rows],
+                         self.nis[rows], self.rej[rows], self.inn[rows], diverged)
+        out.extras["gps_reset"] = self.reset[rows]
+        out.extras["segment"] = self.segment[rows]
+        return out
 
 
 def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):

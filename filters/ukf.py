@@ -23,13 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from numba import njit
-from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
-from uavfusion.filters.ins import quat_to_dcm, radii_h, rotvec_mul_quat
-from uavfusion.frames import UavfusionError
-from uavfusion.frames import earth as E
+from uavfusion.filters.gpsins import baro_height, gps_fix, mag_heading, tilt_variance
+from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.frames.config import positive
 
 
@@ -208,131 +206,152 @@ class UKF:
 
     def run(self, streams):
         cfg = self.config
-        imu = streams.imu
-        if imu is None or len(imu["t"]) < 2:
-            raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
-        x, P0, init = K.initial_filter_state(streams, self.assumed, cfg)
         par = K._params(self.assumed, cfg)
-        pts = MerweScaledSigmaPoints(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
+        opts = K.run_options(streams, cfg)
         scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
+
+        def segment(sub, x, P, init, k0, b0, rec, gstate):
+            return self._segment(sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate)
+        return K.run_segments(streams, cfg, self.assumed, par, segment)
+
+    def _segment(self, sub, cfg, par, opts, scale, x, P0, init, k0, b0, rec, gstate):
+        """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``)."""
+        pts = MerweScaledSigmaPoints(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
         ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
         ukf.state_add = state_add
-        ukf.x, ukf.P = np.zeros(K.NS), P0.copy()
-        k0 = int(np.searchsorted(imu["t"], init["t0"]))
-        t = imu["t"][k0:]
-        f_m, w_m = np.ascontiguousarray(imu["acc"][k0:]), np.ascontiguousarray(imu["gyr"][k0:])
+        ukf.x, ukf.P = np.zeros(K.NS), clamp_yaw(P0, scale)
+        t = rec.t[k0:b0]
+        f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
+        w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
         n = len(t)
-        flat, g = streams.flat, streams.g_flat
+        flat, g, mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                  chi2_gate(cfg.gate_prob, 1))
         s_r = cfg.measurement_noise_scale
         Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
         Rb = np.array([[par[K.R_B] ** 2 * s_r]])
-        Rm = np.array([[par[K.R_M] ** 2 * s_r]])
-        mag_dec = 0.0 if streams.mag_field_n is None else float(
-            np.arctan2(streams.mag_field_n[1], streams.mag_field_n[0]))
-        aid = {s: getattr(streams, s) if s in cfg.sensors else None for s in ("gps", "baro",
-                                                                              "mag")}
-        ptr = {s: (0 if aid[s] is None else int(np.searchsorted(aid[s]["t"], t[0] - 1e-9)))
-               for s in aid}
-        X, Pb = np.full((n, K.NX), np.nan), np.full((n, 9, 9), np.nan)
-        D = np.full((n, K.NS), np.nan)
-        nis, rej = np.full((n, 3), np.nan), np.zeros((n, 3), bool)
-        inn = np.full((n, 8), np.nan)
+        Rf = np.eye(2) * opts[K.O_NOAID]
+        aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"])
+        fake_t = K.fake_fix_times(sub, cfg, t)
+        fake_p = x[0:3].copy()
+        ptr = dict.fromkeys(aid, 0)
+        ptr["fake"] = 0
         # the process noise of each distinct step (to 1 ns)
         dts, step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
         Qs = np.zeros((len(dts), K.NS, K.NS))
         for i, dt in enumerate(dts):
             K.fill_qd(dt, par, cfg.process_noise_scale, Qs[i])
-        diverged, last = "", n
-        t_ok = t[0]  # the last accepted GPS fix (the start counts as one)
         C = np.empty((3, 3))
+        H = {"gps": np.zeros((6, K.NS)), "baro": np.zeros((1, K.NS)), "mag": np.zeros((1, K.NS))}
+        h_tilt, acc_n = np.empty(2), np.zeros(3)
+        w1 = w_m[0]
         try:
             for k in range(n):
+                kk = k0 + k
                 if k > 0:
-                    ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, scale,
-                                                 Qs[step[k - 1]], f_m[k - 1], f_m[k],
-                                                 w_m[k - 1], w_m[k], t[k] - t[k - 1], flat, g,
+                    dt = t[k] - t[k - 1]
+                    a = k if mean else k - 1
+                    Q = Qs[step[k - 1]]
+                    if opts[K.O_SAMPLED] > 0.5 or par[K.Q_MB] > 0:
+                        qd = np.zeros(K.NS)
+                        if opts[K.O_SAMPLED] > 0.5:
+                            K.sampling_noise(f_m[k - 1], f_m[k], w_m[k - 1], w_m[k], dt, qd)
+                        if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
+                            quat_to_dcm(x[6:10], C)
+                            qd[K.IMB] = (par[K.Q_MB] * abs(K.heading_rate(C, w_m[k])) * dt
+                                         * cfg.process_noise_scale)
+                        Q = Q + np.diag(qd)
+                    ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, scale, Q,
+                                                 f_m[a], f_m[k], w_m[a], w_m[k], dt, flat, g,
                                                  par)
-                    if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
-                        quat_to_dcm(x[6:10], C)
-                        ukf.P[K.IMB, K.IMB] += (par[K.Q_MB] * abs(K.heading_rate(C, w_m[k]))
-                                                * (t[k] - t[k - 1]) * cfg.process_noise_scale)
+                    w1 = w_m[k] - x[K.XBG:K.XBG + 3]
+                quat_to_dcm(x[6:10], C)
+                acc_n[:] = C @ (f_m[k] - x[K.XBA:K.XBA + 3])
+                acc_n[2] += g if flat else gravity(x[0], x[2])
                 for j, s in enumerate(("gps", "baro", "mag")):
-                    a = aid[s]
-                    while a is not None and ptr[s] < len(a["t"]) and a["t"][ptr[s]] <= t[k] + 1e-9:
+                    at, av, av2 = aid[s]
+                    while ptr[s] < len(at) and at[ptr[s]] <= t[k] + 1e-9:
                         i = ptr[s]
                         ptr[s] += 1
-                        z, hx, R = self._measurement(s, a, i, x, streams, Rg, Rb, Rm, mag_dec)
+                        late = max(t[k] - at[i], 0.0)
+                        z, Hs = np.empty(6 if s == "gps" else 1), H[s]
+                        if s == "gps":
+                            gps_fix(x, av[i], av2[i], flat, late, acc_n, z, Hs)
+                            R = Rg
+                        elif s == "baro":
+                            baro_height(x, av[i], flat, opts[K.O_H0], late, z, Hs)
+                            R = Rb
+                        else:
+                            mag_heading(x, av[i], opts[K.O_DEC], opts[K.O_TAN_INCL], late,
+                                        K.heading_rate(C, w1), z, Hs, h_tilt)
+                            R = np.array([[par[K.R_M] ** 2 * s_r
+                                           + tilt_variance(ukf.P, h_tilt)]])
                         ukf.redraw()
-                        zs = hx(ukf.sigmas_f)
+                        zs = ukf.sigmas_f @ Hs.T  # the models are linear in the error
                         zp, S = ut(zs, ukf.Wm, ukf.Wc, R)
                         y = z - zp
                         d2 = float(y @ np.linalg.solve(S, y))
-                        nis[k, j] = d2
-                        inn[k, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
+                        rec.nis[kk, j] = d2
+                        rec.inn[kk, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
                         if d2 > gates[j]:
-                            rej[k, j] = True
-                            if s == "gps" and cfg.gps_reset_s and t[k] - t_ok > cfg.gps_reset_s:
-                                # locked out by the gate: reset to the fix (filters.ekf)
-                                K._correct(x, ukf.x, flat)
+                            rec.rej[kk, j] = True
+                            if s == "gps" and self._lockout(gstate, t[k], cfg):
+                                K._correct(x, ukf.x, flat)  # reset to the fix (filters.ekf)
                                 ukf.x = np.zeros(K.NS)
-                                z, _, _ = self._measurement(s, a, i, x, streams, Rg, Rb, Rm,
-                                                            mag_dec)
+                                gps_fix(x, av[i], av2[i], flat, late, acc_n, z, Hs)
                                 K.reset_to_gps(x, ukf.P, z, R, flat)
-                                t_ok = t[k]
+                                rec.reset[kk] = True
                             continue
                         if s == "gps":
-                            t_ok = t[k]
-                        ukf.update_with(z, R, zs, zp, S)
-                        ukf.P = 0.5 * (ukf.P + ukf.P.T)
-                        K._correct(x, ukf.x, flat)  # fold the error into the nominal
-                        ukf.x = np.zeros(K.NS)
-                if not record(x, ukf.x, ukf.P, flat, k, X, Pb, D):
+                            gstate[K.G_REJ0] = np.nan
+                        self._update(ukf, x, z, R, zs, zp, S, flat)
+                while ptr["fake"] < len(fake_t) and fake_t[ptr["fake"]] <= t[k] + 1e-9:
+                    ptr["fake"] += 1
+                    z = np.empty(2)
+                    if flat:
+                        z[:] = fake_p[:2] - x[:2]
+                    else:
+                        rn, re = radii_h(x[0], x[2])
+                        z[:] = (fake_p[0] - x[0]) * rn, (fake_p[1] - x[1]) * re * np.cos(x[0])
+                    ukf.redraw()
+                    zs = -ukf.sigmas_f[:, K.IP:K.IP + 2]
+                    zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)
+                    self._update(ukf, x, z, Rf, zs, zp, S, flat)
+                if not record(x, ukf.x, ukf.P, flat, kk, rec.x, rec.P, rec.d):
                     raise np.linalg.LinAlgError("non-finite state or covariance")
-        except np.linalg.LinAlgError as exc:
-            diverged = f"filter {cfg.filter_id} diverged at t = {t[k]:.3f} s: {exc}"
-            last = k
-        return K.ins_output(cfg, streams, t[:last], X[:last], Pb[:last], D[:last], nis[:last],
-                            rej[:last], inn[:last], diverged)
+        except np.linalg.LinAlgError:
+            return 3, kk
+        return 0, b0
 
     @staticmethod
-    def _measurement(s, a, i, x, streams, Rg, Rb, Rm, mag_dec):
-        """Relative measurement z - h(nominal) and the error hypothesis' predicted one."""
-        if s == "gps":
-            if streams.flat:
-                dp = a["pos"][i] - x[0:3]
-            else:
-                lat, h = x[0], x[2]
-                r_n, r_e = E.radii(lat)
-                llh = a["llh"][i]
-                dp = np.array([(llh[0] - lat) * (r_n + h),
-                               (llh[1] - x[1]) * (r_e + h) * np.cos(lat), -(llh[2] - h)])
-            z = np.concatenate([dp - x[K.XGE:K.XGE + 3], a["vel"][i] - x[3:6]])
+    def _lockout(gstate, t, cfg):
+        """Book a rejected GPS fix; True when it should reset the filter (fixes rejected
+        for more than ``gps_reset_s``)."""
+        if np.isnan(gstate[K.G_REJ0]):
+            gstate[K.G_REJ0] = t
+            return False
+        if cfg.gps_reset_s and t - gstate[K.G_REJ0] > cfg.gps_reset_s:
+            gstate[K.G_REJ0] = np.nan
+            gstate[K.G_RESETS] += 1
+            return True
+        return False
 
-            def hx(sg):  # (m, 38) -> (m, 6)
-                return np.hstack([-sg[:, K.IP:K.IP + 3] - sg[:, K.IGE:K.IGE + 3],
-                                  -sg[:, K.IV:K.IV + 3]])
-            return z, hx, Rg
-        if s == "baro":
-            hh = x[2] if not streams.flat else streams.origin[2] - x[2] + (
-                x[0] ** 2 + x[1] ** 2) / (2 * E.A)
-            z = np.array([a["alt"][i] - hh - x[K.XBB]])
+    @staticmethod
+    def _update(ukf, x, z, R, zs, zp, S, flat):
+        ukf.update_with(z, R, zs, zp, S)
+        ukf.P = 0.5 * (ukf.P + ukf.P.T)
+        K._correct(x, ukf.x, flat)  # fold the error into the nominal
+        ukf.x = np.zeros(K.NS)
 
-            def hx(sg):
-                return (sg[:, K.IP + 2] - sg[:, K.IBB])[:, None]
-            return z, hx, Rb
-        q = Rotation.from_quat(x[6:10])
-        yaw, pitch, roll = q.as_euler("ZYX")
-        m = a["mag"][i]
-        cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-        mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]
-        my = cr * m[1] - sr * m[2]
-        psi_m = mag_dec - np.arctan2(my, mx)
-        z = np.array([(psi_m - yaw - x[K.XMB] + np.pi) % (2 * np.pi) - np.pi])
 
-        def hx(sg):
-            qt = Rotation.from_rotvec(-sg[:, K.IA:K.IA + 3]) * q
-            dy = qt.as_euler("ZYX")[:, 0] - yaw
-            return ((dy + np.pi) % (2 * np.pi) - np.pi - sg[:, K.IMB])[:, None]
-        return z, hx, Rm
+def clamp_yaw(P, scale):
+    """P with the yaw variance shrunk (its correlations kept) so that no sigma point
+    reaches half a turn: ``sqrt(scale P_yy) <= 0.9 pi`` (an unknown heading would wrap)."""
+    P = P.copy()
+    i = K.IA + 2
+    top = (0.9 * np.pi) ** 2 / scale
+    if P[i, i] > top:
+        f = np.sqrt(top / P[i, i])
+        P[i, :] *= f
+        P[:, i] *= f
+    return P

@@ -210,7 +210,7 @@ def cmd_fuse(args):
     res.onboard = onboard_metrics(store, load_trajectory(store, traj_id))
     if args.json:
         _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
-                     "estimates": str(res.path), "diverged": res.diverged,
+                     "estimates": str(res.path), "diverged": res.diverged, "notes": res.notes,
                      "rrd": getattr(res, "rrd", None), **res.metrics,
                      "seconds": res.seconds, "steps": res.steps})
     else:

@@ -247,11 +247,12 @@ def consistency(runs, store, traj_id, filter_ids, seeds):
 
 def evaluate(exp, store, traj_id, *, figures=True):
     """Evaluate an experiment; writes metrics.parquet, summary.json, figures, index.html."""
-    from uavfusion.pipeline.fusion import make_filter, run_id
+    from uavfusion.pipeline.fusion import log_sensors, make_filter, run_id
 
     filter_ids = []
+    have = log_sensors(store, traj_id)
     for table in exp.filters:
-        cfg, _ = make_filter(table, exp.source)
+        cfg, _ = make_filter(table, exp.source, have=have)
         filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
     parts = scan_runs(store, traj_id, filter_ids, exp.seeds, exp.evaluation.skip_s)
     runs = per_run(parts, exp.evaluation)

@@ -111,7 +111,8 @@ class Experiment:
             have = {s.name for s in self.sensors.sensors}
         what = "the log does not have" if is_log else "[sensors] does not generate"
         for i, table in enumerate(self.filters):
-            cfg, _ = make_filter(table, self.source, where=f"[[filter]] {i}")
+            cfg, _ = make_filter(table, self.source, where=f"[[filter]] {i}",
+                                 have=sorted(have) if is_log else None)
             missing = [s for s in cfg.sensors if s not in have]
             if missing:
                 raise UavfusionError(f"[[filter]] {i} ({cfg.name or cfg.type}) of "

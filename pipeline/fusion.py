@@ -22,6 +22,7 @@ from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
 from uavfusion.frames.config import build
 from uavfusion.pipeline.errors import (
+    ERROR_COLUMNS,
     EVALUATED_COLUMNS,
     error_columns,
     errors_vs_truth,
@@ -29,7 +30,6 @@ from uavfusion.pipeline.errors import (
     truth_at,
 )
 from uavfusion.pipeline.generate import rng_for
-from uavfusion.pipeline.simulate import load_truth
 from uavfusion.sensors.config import MODELS, Selection
 
 #: what a filter sees by default (issue: consumer IMU at 100 Hz, GPS 5 Hz, baro 10 Hz)
@@ -47,9 +47,22 @@ def filter_registry():
     return base.REGISTRY
 
 
-def make_filter(table, source="<filter>", where="[filter]"):
+def make_filter(table, source="<filter>", where="[filter]", have=None):
+    """Validate a ``[filter]`` table into ``(config, class)``.  ``have``: the sensors an
+    imported log has; a table that names no ``sensors`` then fuses all of them the filter
+    can (a log's magnetometer included)."""
     _import_filters()
+    kind = table.get("type") if isinstance(table, dict) else None
+    if have is not None and "sensors" not in table and kind in base.REGISTRY:
+        fusable = base.REGISTRY[kind][0].fusable
+        table = {**table, "sensors": [s for s in fusable if s in have]}
     return base.filter_from_table(table, source, where)
+
+
+def log_sensors(store, traj_id):
+    """The sensors of an imported log (what its filters fuse by default), or None for a
+    simulated trajectory (its filters fuse their configs' default sensors)."""
+    return store.sensors(traj_id, 0) if store.is_log(traj_id) else None
 
 
 @dataclass
@@ -66,10 +79,20 @@ class Trajectory:
 
 
 def load_trajectory(store, traj_id):
-    truth = load_truth(store, traj_id)
-    path = store.truth_path(traj_id)
-    is_ref = not path.is_file()
-    meta = read_metadata(store.reference_path(traj_id) if is_ref else path)
+    """The trajectory's truth (or an imported log's reference; None for a log with
+    neither), origin and Earth model."""
+    path = store.scoring_path(traj_id)
+    is_log = store.is_log(traj_id)
+    if path is None:
+        if not is_log:
+            raise UavfusionError(f"no truth for {traj_id} in {store.root}")
+        spec = tomllib.loads(store.spec_path(traj_id).read_text())
+        lat, lon, h = spec["origin"]
+        return Trajectory(traj_id, None, (np.radians(lat), np.radians(lon), float(h)), False,
+                          False, {}, True)
+    truth = read_columns(path)
+    is_ref = path == store.reference_path(traj_id)
+    meta = read_metadata(path)
     if "origin" in meta:
         lat, lon, h = meta["origin"]
     else:
@@ -77,7 +100,7 @@ def load_trajectory(store, traj_id):
         lat, lon, h = (spec["start"][k] for k in ("lat_deg", "lon_deg", "alt_m"))
     flat = meta.get("earth", "wgs84") == "flat"
     return Trajectory(traj_id, truth, (np.radians(lat), np.radians(lon), float(h)), flat,
-                      is_ref, meta, store.is_log(traj_id))
+                      is_ref, meta, is_log)
 
 
 def _sensor_params(meta, name):
@@ -189,9 +212,16 @@ def estimates_table(out, traj, imu_table=None):
         cols[f"{s}_nis"] = v
         cols[f"{s}_rejected"] = out.rejected[s]
     cols.update(out.innovations)
-    err, tr = errors_vs_truth(out, traj.truth)
-    cols.update(error_columns(out.t, err, rpy, tr,
-                              traj.truth["t"] if traj.is_log else None))
+    for name in ("gps_reset", "segment"):  # the INS filters' lock-out resets and segments
+        if name in out.extras:
+            cols[name] = np.asarray(out.extras[name])
+    if traj.truth is None:  # nothing to score against
+        err = np.full((len(out.t), 9), np.nan)
+        cols.update({c: np.full(len(out.t), np.nan) for c in ERROR_COLUMNS})
+    else:
+        err, tr = errors_vs_truth(out, traj.truth)
+        cols.update(error_columns(out.t, err, rpy, tr,
+                                  traj.truth["t"] if traj.is_log else None))
     dof = 9 if has_att else 6
     cols["nees"] = nees(err, out.P, list(range(dof)))
     cols["nees_pos"] = nees(err, out.P, [0, 1, 2])
@@ -222,6 +252,7 @@ class FusionResult:
     metrics: dict = field(default_factory=dict)
     #: the autopilot's estimate against a simulator log's truth (set by ``uavfusion fuse``)
     onboard: dict | None = None
+    notes: list = field(default_factory=list)  #: what the run could not observe
 
 
 #: the modules whose code makes a run's numbers: the filters, what they are fed, the errors
@@ -273,9 +304,9 @@ def run_id(cfg, selection):
 def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None, write=True,
                recorder=None):
     """Run one filter on one seed and (by default) store its estimates table."""
-    cfg, cls = make_filter(table, source)
-    filter_id = run_id(cfg, selection)
     traj = load_trajectory(store, traj_id)
+    cfg, cls = make_filter(table, source, have=log_sensors(store, traj_id))
+    filter_id = run_id(cfg, selection)
     streams, assumed, tables = load_streams(store, traj, seed, cfg.sensors, selection)
     from threadpoolctl import threadpool_limits
 
@@ -297,13 +328,14 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
         seconds = time.perf_counter() - t0
     cols, dof = estimates_table(out, traj, tables["imu"])
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
-                       out.diverged, tables["gps"], output=out)
+                       out.diverged, tables["gps"], output=out, notes=out.notes)
     res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
                 "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
-                "diverged": out.diverged or "", "nees_dof": dof,
+                "diverged": out.diverged or "", "nees_dof": dof, "notes": out.notes,
+                "scored": traj.truth is not None,
                 "reference": traj.is_reference,
                 "generation": generation_key(store, traj_id, seed), "code": code_key(),
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
@@ -349,7 +381,12 @@ def run_metrics(cols, gps, truth, dof):
     The errors are the table's own ``err_*`` columns, the ones the evaluation reads (an
     imported log's steps far from its reference have none)."""
     m = error_metrics(cols)
-    if gps is not None and len(gps["t"]):
+    m["scored"] = truth is not None
+    if "gps_reset" in cols:
+        m["gps_resets"] = int(np.sum(cols["gps_reset"]))
+    if "segment" in cols and len(cols["segment"]):
+        m["segments"] = int(len(np.unique(cols["segment"])))
+    if gps is not None and len(gps["t"]) and truth is not None:
         g, _ = truth_at(truth, gps["t"])
         e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
         m["rmse_gps_h"] = _rms(e)
@@ -394,6 +431,18 @@ def format_summary(res):
              f"{res.seconds:.2f} s ({1e6 * res.seconds / max(res.steps, 1):.1f} us/step)"]
     if res.diverged:
         lines.append(f"DIVERGED: {res.diverged}")
+    lines += [f"  note: {n}" for n in res.notes]
+    if m.get("segments", 1) > 1:
+        lines.append(f"  segments       {m['segments']} (the IMU stream has gaps; the filter "
+                     "restarted after each)")
+    if m.get("gps_resets"):
+        lines.append(f"  GPS resets     {m['gps_resets']} (locked out by the gate, reset to "
+                     "a fix)")
+    if not m["scored"]:
+        lines.append("  no truth and no onboard estimate: nothing to score against")
+        if res.path is not None:
+            lines.append(f"  estimates      {res.path}")
+        return "\n".join(lines)
     lines.append(f"  position RMSE  N {m['rmse_pos_n']:.2f}  E {m['rmse_pos_e']:.2f}  "
                  f"D {m['rmse_pos_d']:.2f}  horizontal {m['rmse_pos_h']:.2f}  "
                  f"3D {m['rmse_pos_3d']:.2f} m")

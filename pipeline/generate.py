@@ -95,12 +95,12 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
     Everything is validated before the first file is written (rates against the truth
     rate, conflicting earlier generations).
     """
-    if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
-        raise UavfusionError(f"no truth for trajectory {traj_id} in {store.root}")
     if store.is_log(traj_id):
         raise UavfusionError(f"{traj_id} is an imported log: its measurements are the log's "
                              "(seed 0); sensor data are generated for simulated trajectories")
     truth = load_truth(store, traj_id)
+    if truth is None:
+        raise UavfusionError(f"no truth for trajectory {traj_id} in {store.root}")
     dense = 1.0 / float(np.median(np.diff(truth["t"])))
     for spec in config.sensors:
         r = spec.selection.rate_hz

@@ -74,13 +74,20 @@ def _job(root, traj_id, seed, table, selection, record):
 
 def plan(exp, store, traj_id):
     """All jobs of the experiment and whether each is already done."""
-    from uavfusion.pipeline.fusion import code_key, generation_key, make_filter, run_id
+    from uavfusion.pipeline.fusion import (
+        code_key,
+        generation_key,
+        log_sensors,
+        make_filter,
+        run_id,
+    )
 
     jobs, todo = [], []
     first = exp.seeds[0]
     gens = {}
+    have = log_sensors(store, traj_id)
     for table in exp.filters:
-        cfg, _ = make_filter(table, exp.source)
+        cfg, _ = make_filter(table, exp.source, have=have)
         fid = run_id(cfg, exp.selection)
         name = cfg.name or cfg.type
         for seed in exp.seeds:
@@ -178,7 +185,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
         traj_id, _ = simulate_to_store(load_spec(exp.trajectory), store)
     else:
         traj_id = store.resolve(exp.trajectory)
-    if not store.truth_path(traj_id).is_file() and not store.reference_path(traj_id).is_file():
+    if not store.has_trajectory(traj_id):
         raise UavfusionError(f"no truth for {traj_id}")
     exp.check_trajectory(store, traj_id)
     exp_dir = store.root / "experiments" / exp.exp_id

@@ -175,6 +175,18 @@ def _events(res, streams, sel_rate=5.0):
                 times.append(c["t"][i])
                 texts.append(f"{s} update rejected by the gate (NIS {c[f'{s}_nis'][i]:.1f})")
                 levels.append("WARN")
+    if "segment" in c and len(c["t"]) > 1:
+        for i in np.flatnonzero(np.diff(c["segment"]) != 0) + 1:
+            times.append(c["t"][i])
+            texts.append(f"IMU gap of {c['t'][i] - c['t'][i - 1]:.1f} s: segment "
+                         f"{int(c['segment'][i])} starts, the filter re-initialized")
+            levels.append("WARN")
+    if "gps_reset" in c:
+        for i in np.flatnonzero(c["gps_reset"]):
+            times.append(c["t"][i])
+            texts.append("GPS reset: fixes rejected too long, position and velocity reset "
+                         "to the fix")
+            levels.append("WARN")
     if res.diverged:
         times.append(c["t"][-1] if len(c["t"]) else 0.0)
         texts.append(res.diverged)
@@ -197,18 +209,20 @@ def record_run(rec, res, traj, streams, particles_every=1):
     c, out = res.columns, res.output
     t = c["t"]
     truth = traj.truth
-    tp = np.column_stack([truth["pos_n"], truth["pos_e"], truth["pos_d"]])
     label = "reference" if traj.is_reference else "truth"
-    rec.static(f"world/{label}/path", rr.LineStrips3D([tp[:: max(1, len(tp) // 20000)]],
-                                                      colors=[[120, 200, 120]]))
+    if truth is not None:
+        tp = np.column_stack([truth["pos_n"], truth["pos_e"], truth["pos_d"]])
+        rec.static(f"world/{label}/path", rr.LineStrips3D([tp[:: max(1, len(tp) // 20000)]],
+                                                          colors=[[120, 200, 120]]))
     rec.static("world/est/path", rr.LineStrips3D([out.pos_n[:: max(1, len(t) // 20000)]],
                                                  colors=[[80, 160, 255]]))
     gps = streams.gps
     if gps is not None and len(gps["t"]):
         rec.points("world/gps", gps["t"], gps["pos"], radius=0.6, color=(255, 120, 0))
-        g, _ = truth_at(truth, gps["t"])
-        for i, a in enumerate("ned"):
-            rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
+        if truth is not None:
+            g, _ = truth_at(truth, gps["t"])
+            for i, a in enumerate("ned"):
+                rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
     et, texts, levels = _events(res, streams)
     rec.text("events", et, texts, levels)
     clouds = out.extras.get("particles")
@@ -223,13 +237,16 @@ def record_steps(rec, c, out, traj, streams, first_step):
     t = c["t"]
     step = first_step + np.arange(len(t))
     truth = traj.truth
-    tq = np.column_stack([truth[k] for k in ("q_x", "q_y", "q_z", "q_w")])
     label = "reference" if traj.is_reference else "truth"
-    tr, _ = truth_at(truth, t)
-    pos_t = np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
-    if np.all(np.isfinite(tq)):
-        rec.poses(f"world/{label}/pose", t, pos_t,
-                  np.column_stack([tr[k] for k in ("q_x", "q_y", "q_z", "q_w")]), step)
+    if truth is not None:
+        tq = np.column_stack([truth[k] for k in ("q_x", "q_y", "q_z", "q_w")])
+        tr, _ = truth_at(truth, t)
+        pos_t = np.column_stack([tr["pos_n"], tr["pos_e"], tr["pos_d"]])
+        if np.all(np.isfinite(tq)):
+            rec.poses(f"world/{label}/pose", t, pos_t,
+                      np.column_stack([tr[k] for k in ("q_x", "q_y", "q_z", "q_w")]), step)
+    else:
+        pos_t = np.full_like(out.pos_n, np.nan)
     q = out.q_nb if np.all(np.isfinite(out.q_nb)) else np.tile([0, 0, 0, 1.0], (len(t), 1))
     rec.poses("world/est/pose", t, out.pos_n, q, step)
     half, qe = cov_ellipsoids(out.P[:, :3, :3])

@@ -32,11 +32,10 @@ def simulate_to_store(spec, store, *, force=False):
 
 
 def load_truth(store, traj_id):
-    """The truth columns of a stored trajectory (or its reference table for imported logs)."""
-    path = store.truth_path(traj_id)
-    if not path.is_file() and store.reference_path(traj_id).is_file():
-        path = store.reference_path(traj_id)
-    return read_columns(path)
+    """The truth columns of a stored trajectory (or its reference table for imported logs;
+    None for a log with neither)."""
+    path = store.scoring_path(traj_id)
+    return None if path is None else read_columns(path)
 
 
 def load_stored_spec(store, traj_id):

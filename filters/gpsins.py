@@ -1,0 +1,151 @@
+"""The loosely coupled GPS/INS measurement models the INS filters (EKF, UKF) share.
+
+Each model forms the innovation ``y = z - h(x)`` of one measurement against the nominal INS
+state ``x`` (layout in :mod:`uavfusion.filters.ekf`) and the rows of ``H`` with
+``y = H dx + v`` for the error state ``dx`` (estimate minus truth), so the EKF uses ``H``
+directly and the UKF applies it to its error sigma points (the models are linear in the
+error state).  ``tests/filters/test_gpsins.py`` checks every ``H`` against a numerical
+Jacobian of the innovation.
+
+Time of validity: the filters step at IMU times; a measurement valid ``late`` seconds
+before the step it is fused at is compared with the state moved back by ``late`` (the
+position by the velocity, the velocity by the acceleration, the heading by its rate), and
+``H`` carries the ``dp = dp_k - late dv_k`` coupling.
+
+Magnetometer: the heading is the body field levelled with the estimated roll and pitch,
+``psi_m = dec - atan2(m_y, m_x)``, less the estimated yaw and heading bias.  Its exact
+linearization is ``y = -dtheta_D + tan(I) (cos D dtheta_N + sin D dtheta_E) - db_mag``
+(``I`` the inclination, ``D`` the declination): a levelled heading does not depend on the
+pitch, but a tilt error turns the vertical field into the horizontal.  The filters fuse it
+decoupled, as PX4's EKF2 does: ``H`` on the attitude is ``[0, 0, -1]`` and the tilt term's
+variance ``h_t P_tt h_t^T`` is added to ``R`` as a consider term (:func:`mag_heading`
+returns ``h_t``), so the iron's heading error (which follows the heading) never tilts the
+attitude.
+"""
+
+import numpy as np
+from numba import njit
+
+from uavfusion.filters.ins import quat_to_dcm, radii_h
+from uavfusion.frames import earth as E
+
+# error state (NS = 38) and nominal state (NX = 39) indices, as filters.ekf documents
+NS = 38
+IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 37
+NX = 39
+XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
+
+_A = E.A
+
+
+@njit(cache=True)
+def wrap(a):
+    """An angle (rad) wrapped into [-pi, pi)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit(cache=True)
+def gps_fix(x, fix_p, fix_v, flat, late, acc_n, y, H):
+    """Innovation ``y`` (6,) and rows ``H`` (6, NS) of a GPS fix.
+
+    Parameters
+    ----------
+    x : (NX,) nominal state.  fix_p : (3,) the fix: NED metres on a flat Earth, else
+        lat, lon (rad), height (m).  fix_v : (3,) NED velocity (m/s).
+    late : s the fix's time of validity lies before the state's.  acc_n : (3,) the
+        navigation-frame acceleration (m/s^2) used to move the velocity back.
+    """
+    if flat:
+        for i in range(3):
+            y[i] = fix_p[i] - (x[i] - late * x[3 + i]) - x[XGE + i]
+    else:
+        lat, h = x[0], x[2]
+        rn, re = radii_h(lat, h)
+        y[0] = (fix_p[0] - lat) * rn + late * x[3] - x[XGE]
+        y[1] = (fix_p[1] - x[1]) * re * np.cos(lat) + late * x[4] - x[XGE + 1]
+        y[2] = -(fix_p[2] - h) + late * x[5] - x[XGE + 2]
+    for i in range(3):
+        y[3 + i] = fix_v[i] - (x[3 + i] - late * acc_n[i])
+    for r in range(6):
+        for c in range(NS):
+            H[r, c] = 0.0
+    for i in range(3):
+        H[i, IP + i] = -1.0
+        H[i, IV + i] = late
+        H[i, IGE + i] = -1.0
+        H[3 + i, IV + i] = -1.0
+
+
+@njit(cache=True)
+def baro_height(x, alt, flat, origin_h, late, y, H):
+    """Innovation ``y`` (1,) and row ``H`` (1, NS) of a barometric height ``alt`` (m above
+    the ellipsoid, bias included).  On a flat Earth the height is measured from the
+    ellipsoid, which lies below the origin's tangent plane by ``(n^2 + e^2) / (2 a)``."""
+    if flat:
+        hh = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2.0 * _A)
+    else:
+        hh = x[2]
+    y[0] = alt - (hh + late * x[5]) - x[XBB]
+    for c in range(NS):
+        H[0, c] = 0.0
+    H[0, IP + 2] = 1.0
+    H[0, IV + 2] = -late
+    H[0, IBB] = -1.0
+
+
+@njit(cache=True)
+def levelled_heading(q, m_b, dec):
+    """The magnetic heading (rad) of the body field ``m_b`` (3,) levelled with the roll and
+    pitch of ``q`` (scalar-last), declination ``dec`` added."""
+    C = np.empty((3, 3))
+    quat_to_dcm(q, C)
+    pitch = -np.arcsin(min(1.0, max(-1.0, C[2, 0])))
+    roll = np.arctan2(C[2, 1], C[2, 2])
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    mx = cp * m_b[0] + sp * sr * m_b[1] + sp * cr * m_b[2]
+    my = cr * m_b[1] - sr * m_b[2]
+    return dec - np.arctan2(my, mx)
+
+
+@njit(cache=True)
+def yaw_of(q):
+    """ZYX yaw (rad) of ``q`` (scalar-last)."""
+    x, y, z, w = q[0], q[1], q[2], q[3]
+    return np.arctan2(2.0 * (x * y + z * w), 1.0 - 2.0 * (y * y + z * z))
+
+
+@njit(cache=True)
+def mag_heading(x, m_b, dec, tan_incl, late, yaw_rate, y, H, h_tilt):
+    """Innovation ``y`` (1,), the decoupled row ``H`` (1, NS) and the tilt coefficients
+    ``h_tilt`` (2,) of a magnetometer heading (see the module docstring): the exact row is
+    ``H`` plus ``h_tilt`` on ``(dtheta_N, dtheta_E)``.
+
+    ``tan_incl``: tangent of the field's inclination (down positive); ``yaw_rate`` (rad/s)
+    moves the heading back by ``late`` seconds."""
+    psi_m = levelled_heading(x[6:10], m_b, dec)
+    y[0] = wrap(psi_m - (yaw_of(x[6:10]) - late * yaw_rate) - x[XMB])
+    for c in range(NS):
+        H[0, c] = 0.0
+    H[0, IA + 2] = -1.0
+    H[0, IMB] = -1.0
+    h_tilt[0] = tan_incl * np.cos(dec)
+    h_tilt[1] = tan_incl * np.sin(dec)
+
+
+@njit(cache=True)
+def tilt_variance(P, h_tilt):
+    """``h_t P_tt h_t^T``: the variance the tilt adds to a decoupled heading."""
+    s = 0.0
+    for i in range(2):
+        for j in range(2):
+            s += h_tilt[i] * P[IA + i, IA + j] * h_tilt[j]
+    return s
+
+
+def field_angles(mag_field_n):
+    """Declination (rad) and ``tan`` of the inclination of a NED field (3,), or (0, 0)."""
+    if mag_field_n is None:
+        return 0.0, 0.0
+    m = np.asarray(mag_field_n, float)
+    h = float(np.hypot(m[0], m[1]))
+    return float(np.arctan2(m[1], m[0])), float(m[2] / max(h, 1e-12))
