@@ -1,26 +1,62 @@
 """ArduPilot DataFlash (``.bin``/``.log``) import through pymavlink, one reader, one type list.
 
 IMU, GPS, BARO and MAG (first instance by default, ``instance`` chooses: the ``I`` column
-from ArduPilot 4.1, the ``IMU2``/``GPS2``/``BAR2``/``MAG2`` message names before it); the
-onboard estimate from ``POS`` (position) and ``ATT`` (attitude, degrees), with the
-velocity of ``XKF1``/``NKF1``/``EKF1`` (core ``C`` 0); in SITL logs the simulator's true
-state from ``SIM`` (attitude, position) and ``SIM2`` (velocity), on ``SIM``'s times.
+from ArduPilot 4.1, the ``IMU2``/``GPS2``/``BAR2``/``MAG2`` message names before it).
+
+The reference is one estimator's output, position, velocity and attitude from its own
+messages (:func:`choose_estimator`): EKF3 (``XKF1``), EKF2 (``NKF1``) or the 3.2-3.3 EKF
+(``EKF1``: "EKF1"), the one ``AHRS_EKF_TYPE`` names where it is logged; one core (the ``C``
+column from 4.1, ``XKF6``/``NKF6`` for core 1 before it): the core that was primary longest
+(``XKF4``/``NKF4`` ``PI``), else core 0, or ``core``.  Its ``PN``/``PE``/``PD`` are metres
+from the EKF origin: the first ``ORGN`` of type 0 (the EKF origin), or where the log has none
+(3.2-4.0 logs often do not) the origin that puts the EKF's positions onto the GPS fixes
+(:func:`uavfusion.datasets.logs.derive_origin`), said in the problems.  Without EKF
+messages: ``AHR2`` ("DCM (AHR2)"), else ``POS``/``ATT`` (the AHRS output; "simulator" when
+``AHRS_EKF_TYPE`` is 10, SITL flying on the simulator's state); these carry no velocity
+(NaN).  In SITL logs the simulator's true state from ``SIM`` (attitude, position) and
+``SIM2`` (velocity; where it is missing, ``SIM``'s positions differenced), on ``SIM``'s times.
+
 Units: ``TimeUS`` (or the 3.2-era ``TimeMS``) microseconds since boot, MAG milligauss,
 GPS ``Alt`` AMSL, ``BARO.Alt`` metres above the ground calibration (stored relative to the
 first fix's altitude, or ``AltAMSL`` where the log has it).  GPS velocity from ground speed,
 course and ``VZ`` (down); GPS accuracy from HDOP (``eph = 2 m x HDOP``, ``epv = 1.5 eph``)
-unless a ``GPA`` message gives it.
+unless a ``GPA`` message gives it.  Latencies (``meta["latency_s"]``): the GPS lag ArduPilot
+assumed (:func:`uavfusion.datasets.logs.ardupilot_gps_lag`: ``GPS_DELAY_MS = 0`` is the
+driver's default lag, not none), the baro's ``EK3_HGT_DELAY``/``EK2_HGT_DELAY`` of the chosen
+EKF.  pymavlink's own prints (bad bytes, unknown types) become problem lines.
 """
+
+from collections import Counter
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers, simulator_truth
+from uavfusion.datasets.logs import (
+    LogData,
+    ardupilot_gps_lag,
+    ardupilot_local_to_geodetic,
+    captured_stdout,
+    clean_time,
+    derive_origin,
+    finish,
+    gps_outliers,
+    simulator_truth,
+)
 from uavfusion.frames import UavfusionError
+from uavfusion.frames import earth as E
 
 SENSOR_TYPES = {"imu": ("IMU", "IMU2", "IMU3"), "gps": ("GPS", "GPS2"),
                 "baro": ("BARO", "BAR2", "BAR3"), "mag": ("MAG", "MAG2", "MAG3")}
-EKF_TYPES = ("XKF1", "NKF1", "EKF1")
+#: estimator output messages -> (estimator family, core when the log has no ``C`` column)
+EKF_TYPES = {"XKF1": ("EKF3", 0), "XKF6": ("EKF3", 1), "NKF1": ("EKF2", 0),
+             "NKF6": ("EKF2", 1), "EKF1": ("EKF1", 0)}
+#: status messages that carry the primary core index ``PI``
+EKF_STATUS = {"XKF4": "EKF3", "XKF9": "EKF3", "NKF4": "EKF2", "NKF9": "EKF2"}
+AHRS_EKF_TYPE = {2: "EKF2", 3: "EKF3"}
+PARAM_PREFIXES = ("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE", "GPS_DELAY", "GPS1_",
+                  "GPS2_", "FRAME_CLASS", "COMPASS_DEC", "EK2_HGT_DELAY", "EK3_HGT_DELAY",
+                  "EK2_ENABLE", "EK3_ENABLE", "EK2_IMU_MASK", "EK3_IMU_MASK", "EK2_PRIMARY",
+                  "EK3_PRIMARY", "EKF_POS_DELAY", "EKF_VEL_DELAY")
 
 
 def _t(m):
@@ -29,78 +65,135 @@ def _t(m):
     return int(m.get("TimeMS", 0)) * 1000
 
 
-def read_dataflash(path, instance=0):
+def read_dataflash(path, instance=0, core=None):
     from pymavlink import mavutil
 
-    try:
-        conn = mavutil.mavlink_connection(str(path))
-    except Exception as exc:
-        raise UavfusionError(f"{path}: not a readable DataFlash log ({exc})") from None
-    types = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + [
-        "ATT", "POS", "GPA", "VER", "MSG", "PARM", "SIM", "SIM2"]
-    rows = {k: [] for k in ("imu", "gps", "baro", "mag", "att", "pos", "ekf", "gpa", "sim",
-                            "sim2")}
     log = LogData(str(path), "dataflash")
+    P = log.problems
+    types = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + list(
+        EKF_STATUS) + ["ATT", "POS", "AHR2", "ORGN", "GPA", "VER", "MSG", "PARM", "SIM",
+                       "SIM2"]
+    rows = {k: [] for k in ("imu", "gps", "baro", "mag", "att", "pos", "ahr2", "orgn", "gpa",
+                            "sim", "sim2")}
+    ekf = {}  # (family, core) -> rows
+    primary = {}  # family -> Counter of PI
     msgs, params = [], {}
     n = 0
-    try:
-        while True:
-            m = conn.recv_match(type=types)
-            if m is None:
-                break
-            n += 1
-            t = m.get_type()
-            d = m.to_dict()
-            if t == "PARM":
-                params[d["Name"]] = d["Value"]
-                continue
-            if t == "MSG":
-                msgs.append(d.get("Message", ""))
-                continue
-            if t == "VER":
-                log.meta.update({k: str(v) for k, v in d.items() if k in ("FWS", "GH", "APJ",
-                                                                           "BU", "FV")})
-                continue
-            for sensor, names in SENSOR_TYPES.items():
-                if t in names:
-                    inst = d.get("I", names.index(t))
-                    if inst == instance:
-                        rows[sensor].append(d)
+    with captured_stdout(P, "pymavlink"):
+        try:
+            conn = mavutil.mavlink_connection(str(path))
+        except Exception as exc:
+            raise UavfusionError(f"{path}: not a readable DataFlash log ({exc})") from None
+        try:
+            while True:
+                m = conn.recv_match(type=types)
+                if m is None:
                     break
-            else:
-                if t in EKF_TYPES and d.get("C", 0) == 0:
-                    rows["ekf"].append(d)
-                elif t == "ATT":
-                    rows["att"].append(d)
-                elif t == "POS":
-                    rows["pos"].append(d)
-                elif t == "GPA" and d.get("I", 0) == instance:
-                    rows["gpa"].append(d)
-                elif t in ("SIM", "SIM2"):
-                    rows[t.lower()].append(d)
-    except Exception as exc:  # a truncated or damaged tail: keep what was read
-        log.problems.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
+                n += 1
+                t = m.get_type()
+                d = m.to_dict()
+                if t == "PARM":
+                    params[d["Name"]] = d["Value"]
+                    continue
+                if t == "MSG":
+                    msgs.append(d.get("Message", ""))
+                    continue
+                if t == "VER":
+                    log.meta.update({k: str(v) for k, v in d.items()
+                                     if k in ("FWS", "GH", "APJ", "BU", "FV")})
+                    continue
+                if t in EKF_TYPES:
+                    fam, c = EKF_TYPES[t]
+                    ekf.setdefault((fam, int(d.get("C", c))), []).append(d)
+                    continue
+                if t in EKF_STATUS:
+                    if "PI" in d:
+                        primary.setdefault(EKF_STATUS[t], Counter())[int(d["PI"])] += 1
+                    continue
+                for sensor, names in SENSOR_TYPES.items():
+                    if t in names:
+                        inst = d.get("I", names.index(t))
+                        if inst == instance:
+                            rows[sensor].append(d)
+                        break
+                else:
+                    if t == "GPA":
+                        if d.get("I", 0) == instance:
+                            rows["gpa"].append(d)
+                    else:
+                        rows[t.lower()].append(d)
+        except Exception as exc:  # a truncated or damaged tail: keep what was read
+            P.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
     if n == 0:
         raise UavfusionError(f"{path}: no DataFlash messages could be read")
     fw = [s for s in msgs if s.startswith(("ArduCopter", "ArduPlane", "ArduRover", "ArduSub",
-                                           "Rover", "Blimp"))]
+                                           "Rover", "Blimp", "APM:"))]
     if fw:
         log.meta["firmware"] = fw[0]
-        log.meta["vehicle"] = fw[0].split()[0]
+        log.meta["vehicle"] = fw[0].split()[0].removeprefix("APM:")
     log.meta["parameters"] = {k: float(v) for k, v in params.items()
-                              if k.startswith(("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE",
-                                               "GPS_DELAY", "GPS1_DELAY", "FRAME_CLASS",
-                                               "COMPASS_DEC"))}
+                              if k.startswith(PARAM_PREFIXES)}
     if "COMPASS_DEC" in params:  # radians, set by the autopilot from its field tables
         log.meta["declination_deg"] = float(np.degrees(params["COMPASS_DEC"]))
-    P = log.problems
     for sensor in SENSOR_TYPES:
         if not rows[sensor]:
             P.append(f"no {sensor.upper()} messages (instance {instance})")
     log.tables.update(_sensors(rows, P, instance))
-    log.reference = _reference(rows, P)
+    lag, how = ardupilot_gps_lag(params, msgs, instance)
+    family, c = choose_estimator(ekf, primary, params, core, path)
+    log.meta["latency_s"] = {"gps": lag, "baro": 0.0, "mag": 0.0}
+    log.meta["latency_source"] = {"gps": how}
+    if family is not None:
+        k = f"EK{family[-1]}_HGT_DELAY"
+        if params.get(k, 0) > 0:
+            log.meta["latency_s"]["baro"] = params[k] / 1000.0
+            log.meta["latency_source"]["baro"] = f"{k} = {params[k]:g} ms"
+    ahrs = params.get("AHRS_EKF_TYPE")
+    if family is not None:
+        name = "EKF1" if family == "EKF1" else f"{family} core {c}"
+        log.reference = _ekf_reference(ekf[(family, c)], rows["orgn"], log.tables.get("gps"),
+                                       lag, P)
+        if ahrs == 10:
+            P.append(f"AHRS_EKF_TYPE = 10: the autopilot flew on the simulator's state (POS and "
+                     f"ATT are the simulator's); the reference is {name}")
+    elif rows["ahr2"] and any(r.get("Lat") for r in rows["ahr2"]):
+        name = "DCM (AHR2)"
+        log.reference = _ahr2_reference(rows["ahr2"], P)
+    else:
+        name = "simulator" if ahrs == 10 else "AHRS (POS/ATT)"
+        log.reference = _pos_att_reference(rows["pos"], rows["att"], P)
+    if log.reference is None:
+        P.append("no onboard estimate (no XKF1, NKF1, EKF1, AHR2, or POS and ATT messages)")
+    else:
+        log.meta["estimator"] = name
     log.truth = _truth(rows, P)
     return finish(log)
+
+
+def choose_estimator(ekf, primary, params, core, path):
+    """``(family, core)`` of the reference, or ``(None, None)`` without EKF messages.  The
+    family ``AHRS_EKF_TYPE`` names (2: EKF2, 3: EKF3) where it was logged, else EKF3, EKF2,
+    EKF1 in that order; the core ``core``, else the one most often primary (``PI``), else the
+    lowest.  A ``core`` the log does not have raises, naming those it has."""
+    families = {f for f, c in ekf if len(ekf[(f, c)]) >= 2}
+    if not families:
+        if core is not None:
+            raise UavfusionError(f"{path}: --core {core}: the log has no EKF messages (XKF1, "
+                                 "NKF1, EKF1)")
+        return None, None
+    want = AHRS_EKF_TYPE.get(int(params.get("AHRS_EKF_TYPE", -1)))
+    family = want if want in families else next(f for f in ("EKF3", "EKF2", "EKF1")
+                                                 if f in families)
+    cores = sorted(c for f, c in ekf if f == family and len(ekf[(f, c)]) >= 2)
+    if core is not None:
+        if core not in cores:
+            raise UavfusionError(f"{path}: --core {core}: the log has {family} core"
+                                 f"{'s' if len(cores) > 1 else ''} "
+                                 f"{', '.join(map(str, cores))}")
+        return family, core
+    votes = primary.get(family, Counter())
+    best = [c for c, _ in votes.most_common() if c in cores]
+    return family, (best[0] if best else cores[0])
 
 
 def _col(rows, key, scale=1.0):
@@ -120,7 +213,9 @@ def _sensors(rows, P, instance):
         if len(r) < len(rows["gps"]):
             P.append(f"gps: {len(rows['gps']) - len(r)} samples without a 3D fix were skipped")
         if r:
-            t = np.array([_t(x) for x in r], np.int64)
+            # 3.2-3.3: TimeMS is the GPS time of week there, T the boot time in ms
+            t = np.array([int(x["T"]) * 1000 if "T" in x and "TimeUS" not in x else _t(x)
+                          for x in r], np.int64)
             i = clean_time("gps", t, P)
             spd, crs = _col(r, "Spd")[i], np.radians(_col(r, "GCrs")[i])
             hdop = _col(r, "HDop")[i]
@@ -155,10 +250,70 @@ def _sensors(rows, P, instance):
     return out
 
 
-def _reference(rows, P):
-    pos, att = rows["pos"], rows["att"]
+def _state(t, lat, lon, alt, v_n, rpy, P):
+    """Reference columns from geodetic positions, NED velocity (n, 3) (NaN where the
+    estimator gives none) and roll, pitch, yaw (n, 3) rad."""
+    q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
+    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    ref = {"t_us": t, "lat": lat, "lon": lon, "alt": alt, "vel_n": v_n[:, 0],
+           "vel_e": v_n[:, 1], "vel_d": v_n[:, 2], "q_x": q[:, 0], "q_y": q[:, 1],
+           "q_z": q[:, 2], "q_w": q[:, 3], "roll": rpy[:, 0], "pitch": rpy[:, 1],
+           "yaw": (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi}
+    for a in "xyz":
+        ref[f"acc_{a}"] = np.full(len(t), np.nan)
+        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
+    keep = gps_outliers(ref, P, tag="reference")
+    return {k: v[keep] for k, v in ref.items()}
+
+
+def _ekf_reference(e, orgn, gps, lag_s, P):
+    """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin."""
+    t = np.array([_t(x) for x in e], np.int64)
+    i = clean_time("reference", t, P)
+    e = [e[j] for j in i]
+    t = t[i]
+    ned = np.column_stack([_col(e, k) for k in ("PN", "PE", "PD")])
+    moving = np.flatnonzero((ned[:, 0] != 0) | (ned[:, 1] != 0))
+    if not len(moving):
+        P.append("reference: the EKF never left its origin (PN = PE = 0): no reference")
+        return None
+    if moving[0] > 0:  # no horizontal position yet (no origin, no GPS): not an estimate
+        P.append(f"reference: the EKF had no horizontal position for its first "
+                 f"{(t[moving[0]] - t[0]) / 1e6:.1f} s (PN = PE = 0): those rows are left out")
+        e, t, ned = e[moving[0]:], t[moving[0]:], ned[moving[0]:]
+    org = [r for r in orgn if r.get("Type", 0) == 0 and (r.get("Lat") or r.get("Lng"))]
+    if org:
+        origin = (float(org[0]["Lat"]), float(org[0]["Lng"]), float(org[0]["Alt"]))
+    else:
+        origin = None if gps is None or not len(gps["t_us"]) else derive_origin(
+            t, ned, gps, lag_s)
+        if origin is None:
+            P.append("reference: the log has no EKF origin (ORGN) and too few GPS fixes to "
+                     "derive it: no reference")
+            return None
+        P.append("reference: the log has no EKF origin (ORGN); derived from the GPS fixes "
+                 f"(the median of GPS minus EKF position, EKF at stamp - {lag_s:g} s)")
+    lat, lon, alt = ardupilot_local_to_geodetic(ned[:, 0], ned[:, 1], ned[:, 2], *origin)
+    v = np.column_stack([_col(e, k) for k in ("VN", "VE", "VD")])
+    rpy = np.radians(np.column_stack([_col(e, k) for k in ("Roll", "Pitch", "Yaw")]))
+    return _state(t, lat, lon, alt, v, rpy, P)
+
+
+def _ahr2_reference(a, P):
+    """ArduPilot's DCM (``AHR2``): position and attitude, no velocity."""
+    a = [r for r in a if r.get("Lat") or r.get("Lng")]
+    t = np.array([_t(x) for x in a], np.int64)
+    i = clean_time("reference", t, P)
+    a = [a[j] for j in i]
+    rpy = np.radians(np.column_stack([_col(a, k) for k in ("Roll", "Pitch", "Yaw")]))
+    return _state(t[i], _col(a, "Lat"), _col(a, "Lng"), _col(a, "Alt"),
+                  np.full((len(a), 3), np.nan), rpy, P)
+
+
+def _pos_att_reference(pos, att, P):
+    """The AHRS output: ``POS`` position with ``ATT`` attitude (degrees) interpolated onto
+    its times; no velocity."""
     if not pos or not att:
-        P.append("no onboard estimate (POS and ATT messages)")
         return None
     t = np.array([_t(x) for x in pos], np.int64)
     i = clean_time("reference", t, P)
@@ -168,40 +323,23 @@ def _reference(rows, P):
     ta = ta[ia].astype(float)
     rpy = np.radians(np.column_stack([_col(att, k)[ia] for k in ("Roll", "Pitch", "Yaw")]))
     tf = t.astype(float)
-    # interpolate the Euler angles (yaw unwrapped) onto the position times
     ang = np.column_stack([np.interp(tf, ta, np.unwrap(rpy[:, j])) for j in range(3)])
-    q = Rotation.from_euler("ZYX", ang[:, ::-1]).as_quat()
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    ref = {"t_us": t, "lat": _col(pos, "Lat")[i], "lon": _col(pos, "Lng")[i],
-           "alt": _col(pos, "Alt")[i], "q_x": q[:, 0], "q_y": q[:, 1], "q_z": q[:, 2],
-           "q_w": q[:, 3], "roll": ang[:, 0], "pitch": ang[:, 1],
-           "yaw": (ang[:, 2] + np.pi) % (2 * np.pi) - np.pi}
-    if rows["ekf"]:
-        e = rows["ekf"]
-        te = np.array([_t(x) for x in e], float)
-        for k, c in (("VN", "vel_n"), ("VE", "vel_e"), ("VD", "vel_d")):
-            ref[c] = np.interp(tf, te, _col(e, k))
-    else:
-        for c in ("vel_n", "vel_e", "vel_d"):
-            ref[c] = np.full(len(t), np.nan)
-    for a in "xyz":
-        ref[f"acc_{a}"] = np.full(len(t), np.nan)
-        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
-    keep = gps_outliers(ref, P, tag="reference")
-    return {k: v[keep] for k, v in ref.items()}
+    return _state(t, _col(pos, "Lat")[i], _col(pos, "Lng")[i], _col(pos, "Alt")[i],
+                  np.full((len(t), 3), np.nan), ang, P)
 
 
 def _truth(rows, P):
     """The simulator's true state (SITL logs only), or None."""
     sim, sim2 = rows["sim"], rows["sim2"]
-    if not sim or not sim2:
+    if len(sim) < 3:
         return None
     t = np.array([_t(x) for x in sim], np.int64)
     i = clean_time("truth", t, P)
-    t2 = np.array([_t(x) for x in sim2], np.int64)
-    i2 = clean_time("truth velocity", t2, P)
-    i = i[(t[i] >= t2[i2][0]) & (t[i] <= t2[i2][-1])]
-    if len(i) < 2:
+    if sim2:
+        t2 = np.array([_t(x) for x in sim2], np.int64)
+        i2 = clean_time("truth velocity", t2, P)
+        i = i[(t[i] >= t2[i2][0]) & (t[i] <= t2[i2][-1])]
+    if len(i) < 3:
         P.append("truth: the simulator's SIM and SIM2 do not overlap in time")
         return None
     if "Q1" in sim[0]:  # [w, x, y, z]
@@ -210,7 +348,14 @@ def _truth(rows, P):
         rpy = np.radians(np.column_stack([_col(sim, k)[i] for k in ("Roll", "Pitch", "Yaw")]))
         q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
     tf = t[i].astype(float)
-    v = np.column_stack([np.interp(tf, t2[i2].astype(float), _col(sim2, k)[i2])
-                         for k in ("VN", "VE", "VD")])
-    return simulator_truth(t[i], _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i],
-                           v, q)
+    lat, lon, alt = _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i]
+    if sim2:
+        v = np.column_stack([np.interp(tf, t2[i2].astype(float), _col(sim2, k)[i2])
+                             for k in ("VN", "VE", "VD")])
+    else:  # no SIM2 (ArduPilot <= 4.1): the velocity of SIM's own positions
+        p = E.geodetic_to_ned(np.radians(lat), np.radians(lon), alt, np.radians(lat[0]),
+                              np.radians(lon[0]), alt[0])
+        v = np.gradient(p, tf / 1e6, axis=0)
+        P.append("truth: no SIM2 in the log; the simulator's velocity is its SIM positions "
+                 "differenced")
+    return simulator_truth(t[i], lat, lon, alt, v, q)

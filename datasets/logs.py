@@ -2,12 +2,17 @@
 
 Every importer returns a :class:`LogData`: the sensor tables (``imu``, ``gps``, ``baro``,
 ``mag``) with the store's column names, SI units, NED and body FRD axes, one clock ``t``
-(seconds from the first sample kept), the autopilot's own estimate as ``reference`` in the
-truth table's columns, the simulator's true state as ``truth`` where a simulator (PX4 SITL,
-ArduPilot SITL) logged it, the log's metadata, and one line per problem met (topic missing,
-corrupted data, time going backwards, gaps, outliers).
+(seconds from the first sample kept), one onboard estimator's output as ``reference`` in
+the truth table's columns (named in ``meta["estimator"]``: position, velocity and attitude
+all from that estimator's own messages), the simulator's true state as ``truth`` where a
+simulator (PX4 SITL, ArduPilot SITL) logged it, the log's metadata (with the latencies the
+autopilot assumed, ``meta["latency_s"]``, and where they come from), and one line per problem
+met (topic missing, corrupted data, time going backwards, gaps, outliers).
 """
 
+import contextlib
+import io
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,3 +113,146 @@ def gps_outliers(gps, problems, limit_m=5000.0, tag="gps"):
         problems.append(f"{tag}: {int(bad.sum())} positions more than {limit_m / 1000:g} km "
                         "from the others were skipped")
     return np.flatnonzero(~bad)
+
+
+#: ArduPilot's ``LOCATION_SCALING_FACTOR``: metres per 1e-7 degree of latitude
+AP_M_PER_1E7_DEG = 0.011131884502145034
+
+
+def ardupilot_local_to_geodetic(pos_n, pos_e, pos_d, lat0_deg, lon0_deg, alt0_m):
+    """An ArduPilot EKF's NED position (m, relative to its origin) to latitude, longitude
+    (deg) and altitude (m), the way ``Location::offset`` does it (flat: metres per degree
+    fixed, longitude scaled by the cosine of the mid latitude, altitude = origin - down)."""
+    m_per_deg = AP_M_PER_1E7_DEG * 1e7
+    lat = lat0_deg + np.asarray(pos_n, float) / m_per_deg
+    scale = np.clip(np.cos(np.radians(0.5 * (lat + lat0_deg))), 0.01, 1.0)
+    lon = lon0_deg + np.asarray(pos_e, float) / (m_per_deg * scale)
+    return lat, lon, alt0_m - np.asarray(pos_d, float)
+
+
+def derive_origin(t_us, pos_ned, gps, lag_s):
+    """The origin (lat, lon, alt) that puts an EKF's local NED positions ``pos_ned`` (n, 3) m
+    at ``t_us`` (n,) onto the GPS fixes (``t_us``, ``lat``, ``lon``, ``alt``): the median over
+    the fixes of GPS minus EKF, the EKF taken at each fix's stamp minus ``lag_s``; None with
+    fewer than 5 fixes inside the EKF's time span.  For logs that do not record the origin."""
+    tg = np.asarray(gps["t_us"], float) - lag_s * 1e6
+    te = np.asarray(t_us, float)
+    k = (tg >= te[0]) & (tg <= te[-1])
+    if k.sum() < 5:
+        return None
+    e = np.column_stack([np.interp(tg[k], te, pos_ned[:, j]) for j in range(3)])
+    lat, lon, alt = (np.asarray(gps[c], float)[k] for c in ("lat", "lon", "alt"))
+    m_per_deg = AP_M_PER_1E7_DEG * 1e7
+    lat0 = float(np.median(lat - e[:, 0] / m_per_deg))
+    scale = np.cos(np.radians(lat0))
+    lon0 = float(np.median(lon - e[:, 1] / (m_per_deg * scale)))
+    return lat0, lon0, float(np.median(alt + e[:, 2]))
+
+
+#: ArduPilot's u-blox lag by hardware generation (``AP_GPS_UBLOX::get_lag``), keyed by the
+#: MON-VER hardware string the driver logs ("u-blox 1 HW: 00080000 SW: ...")
+UBLOX_HW_LAG_S = {"00040005": 0.22, "00040007": 0.22, "00070000": 0.12, "00080000": 0.12,
+                  "00190000": 0.12, "000A0000": 0.12}
+#: the lag ArduPilot's drivers report when GPS_DELAY_MS is 0 (``get_lag`` of each backend;
+#: ``AP_GPS_Backend::get_lag`` 0.2 s where a driver does not override it), by GPS_TYPE
+AP_GPS_TYPE_LAG_S = {5: ("NMEA", 0.2), 9: ("DroneCAN", 0.2), 10: ("SBF", 0.08),
+                     19: ("MSP", 0.11), 21: ("ExternalAHRS", 0.11), 22: ("DroneCAN", 0.2),
+                     23: ("DroneCAN", 0.2), 24: ("Unicore NMEA", 0.14),
+                     25: ("Unicore NMEA", 0.14), 26: ("SBF", 0.08)}
+AP_UBLOX_TYPES = (2, 17, 18)
+
+
+def ardupilot_gps_lag(params, texts, instance=0):
+    """The GPS lag (s) an ArduPilot EKF assumed, and where it comes from: ``AP_GPS::get_lag``.
+    ``GPS_DELAY_MS`` (``GPS1_DELAY_MS`` from 4.5; ``GPS_DELAY_MS2`` / ``GPS2_DELAY_MS`` for
+    the second receiver) when above 0 (3.2-3.3, before those existed: the EKF's
+    ``EKF_POS_DELAY``); at 0 (the default) the driver's own lag for the
+    receiver: u-blox 0.12 s for the 7, M8, M9, M10 and F9 generations and 0.22 s for the 5
+    and 6 or a generation not yet known, SBF 0.08 s, Unicore 0.14 s, MSP and ExternalAHRS
+    0.11 s, NMEA, DroneCAN and the others 0.2 s.  The receiver is the ``GPS_TYPE`` (auto, 1:
+    the driver the autopilot says it detected in its messages); with no parameters at all,
+    ArduPilot's 0.1 s floor (``lag_sec = 0.1`` before any driver answers) is not used: 0.2 s,
+    the backend default, is assumed and said so."""
+    n = instance + 1
+    names = ((f"GPS{n}_DELAY_MS", "GPS_DELAY_MS") if n == 1 else
+             (f"GPS{n}_DELAY_MS", "GPS_DELAY_MS2"))
+    for k in names:
+        if params.get(k, 0) > 0:
+            return params[k] / 1000.0, f"{k} = {params[k]:g} ms"
+    delay_name = next((k for k in names if k in params), None)
+    if delay_name is None and "EKF_POS_DELAY" in params:  # 3.2-3.3: the EKF's own delay
+        return params["EKF_POS_DELAY"] / 1000.0, f"EKF_POS_DELAY = {params['EKF_POS_DELAY']:g} ms"
+    tk = next((k for k in ((f"GPS{n}_TYPE", "GPS_TYPE") if n == 1 else
+                           (f"GPS{n}_TYPE", "GPS_TYPE2")) if k in params), None)
+    if tk is None and delay_name is None:
+        return 0.2, "no GPS parameters in the log: ArduPilot's backend default 0.2 s assumed"
+    gtype = int(params.get(tk, 1)) if tk else 1
+    zero = f"{delay_name} = 0 (the driver's default)" if delay_name else "no GPS_DELAY_MS"
+    hw = [m.group(1).upper() for s in texts
+          if (m := re.match(rf"u-blox {n} HW: ([0-9A-Fa-f]{{8}})", s))]
+    detected = " ".join(s for s in texts if s.startswith(f"GPS {n}: "))
+    if gtype in AP_UBLOX_TYPES or (gtype == 1 and ("u-blox" in detected or hw)):
+        if hw and hw[0] in UBLOX_HW_LAG_S:
+            return UBLOX_HW_LAG_S[hw[0]], f"{zero}: u-blox HW {hw[0]}, {UBLOX_HW_LAG_S[hw[0]]:g} s"
+        return 0.22, f"{zero}: u-blox of unknown generation, 0.22 s"
+    if gtype == 1:
+        for name, lag in AP_GPS_TYPE_LAG_S.values():
+            if name.split()[0] in detected:
+                return lag, f"{zero}: {tk} = 1, detected {name}, {lag:g} s"
+        return 0.2, f"{zero}: {tk} = 1, receiver not identified, 0.2 s"
+    name, lag = AP_GPS_TYPE_LAG_S.get(gtype, (f"type {gtype}", 0.2))
+    return lag, f"{zero}: {tk} = {gtype} ({name}), {lag:g} s"
+
+
+@contextlib.contextmanager
+def captured_stdout(problems, tag):
+    """Run a block with stdout captured (pymavlink and pyulog print their warnings there);
+    each distinct line goes to ``problems`` once, prefixed by ``tag``, with a count."""
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            yield
+    finally:
+        seen = {}
+        for line in out.getvalue().splitlines():
+            key = re.sub(r"\d+", "N", line.strip())
+            if key:
+                seen.setdefault(key, [line.strip(), 0])[1] += 1
+        for first, n in seen.values():
+            problems.append(f"{tag}: {first}" + (f" ({n} times)" if n > 1 else ""))
+
+
+def gps_vs_state(gps, state, lag_s=0.0):
+    """Horizontal RMS (m) between the GPS fixes and a state table (``t`` s, ``pos_n``,
+    ``pos_e``) interpolated at each fix's stamp minus ``lag_s``; NaN with no overlap."""
+    tg = np.asarray(gps["t"], float) - lag_s
+    ts = np.asarray(state["t"], float)
+    k = (tg >= ts[0]) & (tg <= ts[-1])
+    if not k.any():
+        return float("nan")
+    dn = np.interp(tg[k], ts, state["pos_n"]) - np.asarray(gps["pos_n"])[k]
+    de = np.interp(tg[k], ts, state["pos_e"]) - np.asarray(gps["pos_e"])[k]
+    return float(np.sqrt(np.mean(dn ** 2 + de ** 2)))
+
+
+def estimate_gps_lag(gps, state, max_lag_s=0.5, step_s=0.005, min_speed_mps=1.0):
+    """The GPS lag the data show: the shift in [0, ``max_lag_s``] that minimises the
+    horizontal RMS between the fixes and ``state`` (a truth) interpolated at stamp - lag.
+    Only fixes whose lagged time lies in the state's span for every shift count.  Returns
+    ``{"lag_s", "rmse_at_stamp_m", "rmse_at_lag_m", "fixes"}``, or None where it is not
+    observable: fewer than 20 fixes, or a state moving at under ``min_speed_mps`` RMS (a
+    hover: every shift fits as well)."""
+    tg = np.asarray(gps["t"], float)
+    ts = np.asarray(state["t"], float)
+    k = (tg - max_lag_s >= ts[0]) & (tg <= ts[-1])
+    if k.sum() < 20:
+        return None
+    v = np.hypot(np.interp(tg[k], ts, state["vel_n"]), np.interp(tg[k], ts, state["vel_e"]))
+    if not np.isfinite(v).all() or np.sqrt(np.mean(v ** 2)) < min_speed_mps:
+        return None
+    sub = {c: np.asarray(gps[c])[k] for c in ("t", "pos_n", "pos_e")}
+    lags = np.arange(0.0, max_lag_s + step_s / 2, step_s)
+    rms = np.array([gps_vs_state(sub, state, lag) for lag in lags])
+    j = int(np.argmin(rms))
+    return {"lag_s": float(lags[j]), "rmse_at_stamp_m": float(rms[0]),
+            "rmse_at_lag_m": float(rms[j]), "fixes": int(k.sum())}
