@@ -4,12 +4,20 @@ By default a filter assumes the parameters the generation was made with (read fr
 measurement files' metadata); a filter config scales or overrides them, so a mismatched
 filter can be studied.  Conversions from the sensor parameters:
 
-* IMU white noise: the dense generation draws ``sigma = density / sqrt(dt_dense)`` per
-  sample, and rate selection keeps samples (it does not average them), so the per-sample
-  sigma a filter sees is that of the dense rate; quantization adds ``LSB^2 / 12``.
-* bias drift: a random walk of PSD ``K^2 + 2 sigma_bi^2 / tau`` (rate random walk plus the
-  short-term growth of the Gauss-Markov instability); initial variance
-  ``sigma_turn_on^2 + sigma_bi^2``.
+* IMU white noise: the dense generation draws ``sigma = N / sqrt(dt_dense)`` per sample
+  (``N`` the Allan-convention density, :meth:`ImuParams.white_density`), and the selection
+  decimates by integration (``sensors.select.select_imu``): each IMU sample the filter reads
+  is the mean over its interval ``dt_imu``, so its sigma is ``N / sqrt(dt_imu)``, the same
+  whatever rate the truth was integrated at.  Quantization of the dense samples (LSB ``q``)
+  adds ``q^2 / 12`` a dense sample when the noise dithers it (dense sigma at least ``q/2``:
+  the rounding errors are then uniform and independent), which the mean divides by
+  ``dt_imu / dt_dense``; below that the rounding error follows the signal and does not
+  average out, and ``q^2 / 12`` is kept whole.
+* bias drift: a random walk of PSD ``K^2 + 2 sigma_gm^2 / T`` (rate random walk plus the
+  short-term growth of the Gauss-Markov bias, whose ``sigma_gm = B / 0.6174`` and
+  ``T = tau_B / 1.8926`` follow from the Allan bias instability, ``ImuParams.gauss_markov``);
+  initial variance ``sigma_turn_on^2 + sigma_gm^2`` (``sigma_turn_on^2`` alone when the
+  Gauss-Markov bias starts at zero).
 * GPS: white position and velocity noise in R, the Gauss-Markov part as states.
 * baro: white noise plus quantization ``q^2 / 12`` in R; bias initial variance
   ``bias_m^2 + bias_sigma^2 + drift_sigma^2``, drift as a random walk ``2 sigma_d^2 / tau``.
@@ -54,25 +62,43 @@ class AssumedModel:
     mag_latency: float = 0.0  #: s
 
 
-def assumed_from_params(imu, gps, baro, mag, dense_dt):
-    """The default assumed model for params dataclasses of the generation (any may be None)."""
-    def white(density, resolution):
-        return float(np.sqrt(density**2 / dense_dt + resolution**2 / 12.0))
+def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
+    """The default assumed model for params dataclasses of the generation (any may be None).
 
-    def drift(k, bi, tau):
-        return float(k**2 + 2.0 * bi**2 / tau)
+    Parameters
+    ----------
+    imu, gps, baro, mag : params dataclass or None
+    dense_dt : float
+        Sample interval of the dense IMU generation (s).
+    imu_dt : float, optional
+        Interval of the IMU stream the filter reads (s), each sample the mean over it
+        (``sensors.select.INTERVAL``); ``dense_dt`` when not given (every dense sample).
+    """
+    imu_dt = dense_dt if imu_dt is None else max(float(imu_dt), dense_dt)
+
+    def white(density, resolution):
+        q2 = resolution**2 / 12.0
+        if density / np.sqrt(dense_dt) >= resolution / 2.0:  # dithered: averages down
+            q2 *= dense_dt / imu_dt
+        return float(np.sqrt(density**2 / imu_dt + q2))
+
+    def drift(k, gm):
+        sigma, tau = gm
+        return float(k**2 + 2.0 * sigma**2 / tau)
+
+    def init(turn_on, gm):
+        return float(np.hypot(turn_on, 0.0 if imu.bias_gm_from_zero else gm[0]))
 
     kw = {}
     if imu is not None:
+        gm_g, gm_a = imu.gauss_markov("gyro"), imu.gauss_markov("accel")
         kw.update(
-            gyro_sigma=white(imu.gyro_noise_density, imu.gyro_resolution),
-            accel_sigma=white(imu.accel_noise_density, imu.accel_resolution),
-            gyro_bias_psd=drift(imu.gyro_random_walk, imu.gyro_bias_instability,
-                                imu.gyro_bias_tau_s),
-            accel_bias_psd=drift(imu.accel_random_walk, imu.accel_bias_instability,
-                                 imu.accel_bias_tau_s),
-            gyro_bias_init=float(np.hypot(imu.gyro_bias_sigma, imu.gyro_bias_instability)),
-            accel_bias_init=float(np.hypot(imu.accel_bias_sigma, imu.accel_bias_instability)),
+            gyro_sigma=white(imu.white_density("gyro"), imu.gyro_resolution),
+            accel_sigma=white(imu.white_density("accel"), imu.accel_resolution),
+            gyro_bias_psd=drift(imu.random_walk_density("gyro"), gm_g),
+            accel_bias_psd=drift(imu.random_walk_density("accel"), gm_a),
+            gyro_bias_init=init(imu.gyro_bias_sigma, gm_g),
+            accel_bias_init=init(imu.accel_bias_sigma, gm_a),
             gyro_scale_init=float(imu.gyro_scale_factor_sigma),
             gyro_misalign_init=float(imu.gyro_misalignment_sigma),
             accel_scale_init=float(imu.accel_scale_factor_sigma),

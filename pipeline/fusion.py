@@ -117,8 +117,12 @@ def load_streams(store, traj, seed, sensors, selection=None):
         raise UavfusionError(f"seed {seed} of {traj.traj_id} has no {', '.join(missing)} "
                              f"measurements (has {', '.join(have)})")
     dense_dt = dense_dt or (float(np.median(np.diff(traj.truth["t"]))))
+    # the IMU stream holds means over its intervals (sensors.select.select_imu): the noise
+    # the filter sees is that of the interval, not of one dense sample
+    imu_dt = (float(np.median(tables["imu"]["interval_s"])) if tables["imu"] is not None
+              and len(tables["imu"]["t"]) else dense_dt)
     assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
-                                  dense_dt)
+                                  dense_dt, imu_dt)
     for name in ("imu", "gps", "baro", "mag"):
         # every measurement is fused at its time of validity, the stamp less the sensor's
         # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon

@@ -5,7 +5,9 @@ dataclass in SI units, ``rng`` a :class:`numpy.random.Generator` owned by the ca
 result is a dict of columns, one row per truth sample ("dense"), with the true error terms
 beside the measurements where the model has them.
 
-The error terms are composed from the pieces in :mod:`.noise`.  Noise densities are
-one-sided root PSDs (a density ``N`` sampled every ``dt`` gives a standard deviation
-``N / sqrt(dt)``; the Allan deviation of such a white noise at tau = 1 s equals ``N``).
+The error terms are composed from the pieces in :mod:`.noise`.  Noise densities follow
+the Allan (IEEE Std 952) convention, the root of the two-sided PSD: a density ``N`` sampled
+every ``dt`` gives a standard deviation ``N / sqrt(dt)`` and the Allan deviation of such a
+white noise at tau = 1 s equals ``N``; a one-sided root PSD is ``sqrt(2) N`` (the IMU takes
+either, ``noise_density_convention``).
 """

@@ -1,13 +1,22 @@
 """Composable error pieces.  All take the sample interval ``dt`` (s) and a Generator.
 
 Shapes: ``n`` samples of ``m`` axes give ``(n, m)`` arrays.
+
+Densities follow the Allan (IEEE Std 952) convention: a white noise of density ``N``
+(unit/sqrt(Hz)) is the continuous white noise whose two-sided PSD is ``N^2``, so its mean
+over ``dt`` has the standard deviation ``N / sqrt(dt)`` and its Allan deviation is
+``N / sqrt(tau)`` (``N`` at tau = 1 s).  A one-sided PSD of the same noise is ``2 N^2``:
+a datasheet's one-sided density ``N1`` is ``N = N1 / sqrt(2)`` here (the IMU's
+``noise_density_convention = "one_sided"`` converts it).  The same holds for the
+random-walk density ``K``: the walk gains ``K^2 dt`` of variance in ``dt``.
 """
 
 import numpy as np
 
 
 def white(rng, n, m, density, dt):
-    """White noise of one-sided density ``density`` (unit/sqrt(Hz)): sigma = density/sqrt(dt)."""
+    """White noise of density ``density`` (unit/sqrt(Hz), Allan convention: the root of the
+    two-sided PSD) sampled as means over ``dt``: sigma = density / sqrt(dt)."""
     if density == 0:
         return np.zeros((n, m))
     return rng.standard_normal((n, m)) * (density / np.sqrt(dt))
@@ -20,12 +29,13 @@ def white_sigma(rng, n, m, sigma):
     return rng.standard_normal((n, m)) * sigma
 
 
-def gauss_markov(rng, n, m, sigma, tau, dt):
-    """First-order Gauss-Markov process, stationary with std ``sigma`` and correlation ``tau``.
+def gauss_markov(rng, n, m, sigma, tau, dt, *, stationary=True):
+    """First-order Gauss-Markov process of stationary std ``sigma`` and correlation ``tau``.
 
     Discretized exactly, so its statistics do not depend on the sample rate:
     ``x[k+1] = a x[k] + sigma sqrt(1 - a^2) w[k]``, ``a = exp(-dt / tau)``,
-    ``x[0] ~ N(0, sigma^2)``.
+    ``x[0] ~ N(0, sigma^2)`` (stationary) or ``x[0] = 0`` (``stationary=False``: the
+    process then grows towards ``sigma`` over a few ``tau``, as Gazebo's IMU bias does).
     Runs through :func:`scipy.signal.lfilter` (no Python loop).
     """
     if sigma == 0:
@@ -35,7 +45,9 @@ def gauss_markov(rng, n, m, sigma, tau, dt):
 
     a = np.exp(-dt / tau)
     w = rng.standard_normal((n, m)) * (sigma * np.sqrt(1.0 - a * a))
-    w[0] = rng.standard_normal(m) * sigma  # stationary start
+    w[0] = rng.standard_normal(m) * sigma  # stationary start (drawn either way: same draws)
+    if not stationary:
+        w[0] = 0.0
     return lfilter([1.0], [1.0, -a], w, axis=0)
 
 
