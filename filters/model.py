@@ -19,8 +19,15 @@ filter can be studied.  Conversions from the sensor parameters:
   initial variance ``sigma_turn_on^2 + sigma_gm^2`` (``sigma_turn_on^2`` alone when the
   Gauss-Markov bias starts at zero).
 * GPS: white position and velocity noise in R, the Gauss-Markov part as states.
-* baro: white noise plus quantization ``q^2 / 12`` in R; bias initial variance
+* baro: white noise plus quantization in R; bias initial variance
   ``bias_m^2 + bias_sigma^2 + drift_sigma^2``, drift as a random walk ``2 sigma_d^2 / tau``.
+  A quantization step ``q`` up to twice the noise sigma is dithered by the noise: its error
+  is uniform and white, ``q^2 / 12`` in R.  A coarser step makes an error that is a
+  deterministic sawtooth of the altitude within ``+-q/2``: constant in level flight (a
+  bias), changing at each step crossed in a climb.  The model then takes its bound as one
+  sigma, ``(q / 2)^2`` in R, and adds ``q^2 / 12`` to the bias's initial variance; the baro's
+  NIS in such a run is no consistency test (the error is not white), and the examples keep
+  ``q`` below the noise.
 * latency: each sensor's ``latency_s``; the pipeline fuses every measurement at its time
   of validity, the stamp less the latency (``pipeline.fusion.load_streams``).
 """
@@ -116,9 +123,12 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
         kw.update(gps_pos_white_h=2.5, gps_pos_white_v=4.0, gps_gm_h=0.0, gps_gm_v=0.0,
                   gps_tau=60.0, gps_vel_sigma=0.1)
     if baro is not None:
-        kw.update(baro_sigma=float(np.sqrt(baro.noise_sigma_m**2 + baro.quantization_m**2 / 12)),
+        q, sd = baro.quantization_m, baro.noise_sigma_m
+        coarse = q > 2.0 * sd  # not dithered: a sawtooth of the altitude, see the module
+        kw.update(baro_sigma=float(np.sqrt(sd**2 + (q**2 / 4 if coarse else q**2 / 12))),
                   baro_bias_init=float(np.sqrt(baro.bias_m**2 + baro.bias_sigma_m**2
-                                               + baro.drift_sigma_m**2)),
+                                               + baro.drift_sigma_m**2
+                                               + (q**2 / 12 if coarse else 0.0))),
                   baro_bias_psd=float(2.0 * baro.drift_sigma_m**2 / baro.drift_tau_s))
     else:
         kw.update(baro_sigma=1.0, baro_bias_init=5.0, baro_bias_psd=1e-3)

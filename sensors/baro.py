@@ -33,7 +33,7 @@ class BaroParams:
     bias_sigma_m: float = 2.0  #: m, per-seed draw
     drift_sigma_m: float = 1.0  #: m, Gauss-Markov sigma (~10 m/h class drift)
     drift_tau_s: float = 300.0  #: s
-    quantization_m: float = 0.0  #: m, output step (the paper's example: 50 m)
+    quantization_m: float = 0.0  #: m, output step (the paper used 50 m: see filters.model)
     latency_s: float = 0.0
 
     def __post_init__(self):
