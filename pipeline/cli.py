@@ -6,7 +6,6 @@ Heavy modules are imported inside the commands, so ``uavfusion --help`` is quick
 """
 
 import argparse
-import json
 import sys
 
 from uavfusion.frames import UavfusionError
@@ -19,7 +18,9 @@ def _store(args):
 
 
 def _print_json(obj):
-    print(json.dumps(obj, indent=2, default=float))
+    from uavfusion.pipeline.jsonout import dumps
+
+    print(dumps(obj, indent=2))  # strict JSON: NaN and infinities as null
 
 
 # -- simulate -----------------------------------------------------------------------------

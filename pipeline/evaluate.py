@@ -1,30 +1,68 @@
 """Evaluation of an experiment with polars over the store (lazy scans of the estimates).
 
-Per run (filter x seed), over the samples after ``skip_s``: RMSE of position (N, E, D,
-horizontal, vertical, 3D), velocity (3D) and attitude (roll, pitch, yaw), mean NEES and NIS,
-and integrity against the alert limits.  Across runs: the ensemble RMSE against time, the
-average NEES and NIS with their 95 % chi-square bounds (``chi2(N dof) / N`` for N runs),
-paired t-tests between every pair of filters on their common seeds (Welch's test when no
-seed is common), and the integrity summary.
+Scoring grid.  The KF and PF write a row at each aiding epoch (GPS, baro), the EKF and UKF at
+every IMU step; comparing their errors row by row would compare different instants.  Every
+filter is scored at the times ``k / score_rate_hz`` (``[evaluation]``, default 10 Hz): the
+row nearest each grid time, if within 1 ms (:data:`GRID_TOLERANCE_S`), is *scored*.  A filter
+with no row at the grid times is scored at its own steps, and the summary says so.  On an
+imported log the grid is used only when every filter has rows at >= 90 % of the grid times
+in its span; otherwise every filter is scored at its own steps (the log's timestamps).  NIS
+statistics use every update (they exist at update epochs only); resets count every step.
+
+Per run (filter x seed), over the scored samples after ``skip_s``: RMSE of position (N, E, D,
+horizontal, vertical, 3D), velocity (3D) and attitude (roll, pitch, yaw), mean NEES and NIS
+(NaN, the value between updates, is left out of every NEES and NIS mean; a NaN error, a
+diverged run, is not), integrity against the alert limits, and GPS resets when the
+estimates carry ``gps_reset``.  Across runs: ``rmse_*`` in the summary is the mean over runs
+of each run's RMSE; ``rmse_*_pooled`` is ``sqrt(mean over runs of the run's MSE)``.  Paired
+t-tests between every pair of filters on their common seeds (Welch's test when no seed is
+common), with Holm-Bonferroni adjusted p-values (``p_holm``) over all the t-tests of the
+evaluation, and the integrity summary (MI and HMI as counts and as rates per scored epoch).
+
+Consistency (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and
+Navigation*, 5.4), for the NEES (``nees_dof`` from the run) and each sensor's NIS:
+
+- **per epoch**: at every epoch (scored grid time for the NEES, update time for a NIS) the
+  average over the ``n`` runs that have a value there (runs aligned on the time rounded to
+  1 ms; epochs with fewer than half the runs are left out) is tested against its two-sided
+  95 % band ``chi2(n dof) / n``.  ``*_epoch_fraction`` is the fraction of tested epochs
+  inside (0.95 expected for a consistent filter), ``*_epochs_above`` / ``*_epochs_below``
+  the fractions above and below it.
+- **over runs**: a 95 % t-interval ``*_mean_ci95`` on the mean of the N per-run time-averaged
+  values (the runs are independent; the epochs of one run are not, so the per-run average
+  is one sample).  None for a single run.
+
+Verdict (``nees_verdict``, ``nis_<sensor>_verdict``): *overconfident* when the t-interval
+lies above ``dof`` (errors larger than the covariance says), *underconfident* when below;
+otherwise *consistent* when at least :data:`EPOCH_FRACTION_MIN` (90 %) of the epochs are
+inside their band (95 % expected; the margin allows for the correlation of neighbouring
+epochs), else *inconsistent over time* (with a single run, the side with more epochs out of
+the band names it).  ``nees_consistent`` / ``nis_<sensor>_consistent`` is the verdict being
+*consistent*.  ``anees``, ``nees_low``, ``nees_high`` (the mean over every run and epoch, and
+the band ``chi2(N dof) / N``) are kept for continuity; they are not the verdict.
 
 Integrity: protection levels from each step's covariance for the integrity risk ``IR``:
 ``HPL = sqrt(-2 ln IR) sigma_major`` (the radial tail of a 2-D Gaussian is at most
-``exp(-k^2 / 2)``) and ``VPL = z(IR / 2) sigma_down``.  A step is *available* when the PL is
-within the alert limit AL; *misleading information* (MI) when error > PL <= AL >= error, and
-*hazardously misleading* (HMI) when error > AL >= PL (the regions of a Stanford diagram).
+``exp(-k^2 / 2)``; ``sigma_major`` the major semi-axis of the N-E covariance, from
+``pos_n_std``, ``pos_e_std``, ``pos_ne_cov``) and ``VPL = z(IR / 2) sigma_down``, both made by
+:func:`protection_levels` for the counts and the Stanford figure alike.  A step is
+*available* when the PL is within the alert limit AL; *misleading information* (MI) when
+error > PL <= AL >= error, and *hazardously misleading* (HMI) when error > AL >= PL (the
+regions of a Stanford diagram).
 
-``summary.json`` (and ``uavfusion evaluate --json``) holds ``experiment``, ``trajectory``,
-``versus`` ("vs truth", "vs simulator truth" for a SITL log, "vs onboard estimator"),
-``seeds``, ``seed_root``, ``filters`` (per filter the means over runs of every ``rmse_*``,
-``mean_*`` and ``availability_*`` metric, and the ``mi_*``/``hmi_*`` counts),
-``consistency`` (ANEES and ANIS with their bounds), ``ttests`` (``a``, ``b``, ``metric``,
-``test``, ``n``, ``mean_diff``, ``ci95_low``, ``ci95_high``, ``t``, ``p_value``),
-``evaluation`` (the settings), ``metrics_parquet``, ``onboard`` (a SITL log's onboard
-estimate against the same truth: its ``rmse_*``, or null), ``figures`` and ``report``.
+``summary.json`` (and ``uavfusion evaluate --json``, strict JSON: NaN is written as null)
+holds ``experiment``, ``trajectory``, ``versus`` ("vs truth", "vs simulator truth" for a SITL
+log, "vs onboard estimator"), ``seeds``, ``seed_root``, ``filters`` (per filter the means over
+runs of every ``rmse_*``, ``mean_*`` and ``availability_*`` metric, ``rmse_*_pooled``, the
+``mi_*``/``hmi_*`` counts and ``*_rate`` rates, ``samples``, and ``resets`` when the
+estimates have them), ``consistency`` (above), ``ttests`` (``a``, ``b``, ``metric``, ``test``,
+``n``, ``mean_diff``, ``ci95_low``, ``ci95_high``, ``t``, ``p_value``, ``p_holm``),
+``evaluation`` (the settings and the ``score_grid``), ``metrics_parquet``, ``onboard`` (a SITL
+log's onboard estimate against the same truth: its ``rmse_*``, or null), ``figures`` and
+``report``.
 """
 
 import itertools
-import json
 
 import numpy as np
 import polars as pl
@@ -129,54 +167,162 @@ def combined(parts):
     return pl.concat(parts, how="diagonal_relaxed")
 
 
+#: a step within this of a grid time is scored at it (s)
+GRID_TOLERANCE_S = 1e-3
+#: an imported log is scored on the grid only if every filter has rows at this fraction of
+#: the grid times in its span
+LOG_GRID_COVERAGE = 0.9
+#: the fraction of epochs inside their 95 % band for a *consistent* verdict (module doc)
+EPOCH_FRACTION_MIN = 0.90
+
+
+def score_grid(parts, rate_hz, *, is_log=False):
+    """Mark the scored rows of every run: ``scored`` (bool) and ``tk_ms``, the epoch key
+    (the grid time, or a step's own time, in whole ms) that aligns runs.
+
+    Parameters
+    ----------
+    parts : list of polars.LazyFrame
+        One per run (:func:`scan_runs`).
+    rate_hz : float
+        The grid: times ``k / rate_hz`` (Hz).
+    is_log : bool
+        An imported log (the grid must cover every filter, else no grid).
+
+    Returns
+    -------
+    parts : list of polars.LazyFrame
+        The runs with ``scored`` and ``tk_ms``; every row is kept (the NIS and the resets
+        count every step).
+    grid : dict
+        ``rate_hz``, ``tolerance_s`` and per filter ``scored_at`` ("grid" or "own steps"),
+        ``coverage`` (the smallest fraction over runs of the grid times in the run's span that
+        have a row) and ``note`` when a filter is not on the grid.
+    """
+    tol = GRID_TOLERANCE_S
+    k = (pl.col("t") * rate_hz).round().cast(pl.Int64)
+    dist = (pl.col("t") - k / rate_hz).abs()
+    on = dist <= tol
+    info = pl.collect_all([lf.select(
+        pl.col("filter_name").first(), on.sum().alias("on"),
+        k.filter(on).n_unique().alias("epochs"), pl.col("t").min().alias("t0"),
+        pl.col("t").max().alias("t1")) for lf in parts])
+    per_filter = {}
+    for row in (i.row(0, named=True) for i in info):
+        name = row["filter_name"]
+        if name is None:  # a run without rows after skip_s: evaluate() reports it
+            continue
+        span = (int(np.floor((row["t1"] + tol) * rate_hz))
+                - int(np.ceil((row["t0"] - tol) * rate_hz)) + 1)
+        f = per_filter.setdefault(name, {"on": True, "coverage": 1.0})
+        f["on"] = f["on"] and row["on"] > 0
+        f["coverage"] = min(f["coverage"], row["epochs"] / max(span, 1))
+    log_ok = all(f["coverage"] >= LOG_GRID_COVERAGE for f in per_filter.values())
+    grid = {"rate_hz": float(rate_hz), "tolerance_s": tol, "filters": {}}
+    use = {}
+    for name, f in per_filter.items():
+        use[name] = f["on"] and (log_ok or not is_log)
+        g = {"scored_at": "grid" if use[name] else "own steps", "coverage": f["coverage"]}
+        if not f["on"]:
+            g["note"] = (f"no row within {tol * 1e3:g} ms of the {rate_hz:g} Hz grid: scored "
+                         "at its own steps")
+        elif not use[name]:
+            g["note"] = (f"an imported log whose filters do not all have rows at "
+                         f"{LOG_GRID_COVERAGE:.0%} of the {rate_hz:g} Hz grid times: every "
+                         "filter scored at its own steps")
+        elif f["coverage"] < 0.99:
+            g["note"] = (f"rows at {f['coverage']:.0%} of the grid times only: scored at "
+                         "those")
+        grid["filters"][name] = g
+    out = []
+    for lf, i in zip(parts, info, strict=True):
+        name = i["filter_name"][0]
+        if use.get(name, False):
+            lf = lf.with_columns(
+                (on & (dist == dist.min().over(k))).alias("scored"),
+                (k * (1e3 / rate_hz)).round().cast(pl.Int64).alias("tk_ms"))
+        else:
+            lf = lf.with_columns(pl.lit(True).alias("scored"),
+                                 (pl.col("t") * 1e3).round().cast(pl.Int64).alias("tk_ms"))
+        out.append(lf)
+    return out, grid
+
+
 def _rms(expr):
     return (expr**2).mean().sqrt()
 
 
-def per_run(parts, ev):
-    """One row per (filter, seed) with its metrics, aggregated run file by run file."""
+def _mean(expr):
+    """Mean with NaN (a NIS between updates, a NEES of a singular block) left out."""
+    return expr.fill_nan(None).mean()
+
+
+def protection_levels(lf, ev):
+    """``lf`` with ``hpl`` and ``vpl`` (m) for the integrity risk of ``ev``:
+    ``HPL = sqrt(-2 ln IR) sigma_major`` with ``sigma_major`` the major semi-axis of the
+    N-E position covariance (``pos_n_std``, ``pos_e_std`` (m), ``pos_ne_cov`` (m^2), zero
+    when absent), ``VPL = z(IR / 2) pos_d_std``.  The one HPL of the counts and the
+    Stanford figure."""
     kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
     kv = float(stats.norm.isf(ev.integrity_risk / 2))
+    names = lf.collect_schema().names()
+    a, b = pl.col("pos_n_std") ** 2, pl.col("pos_e_std") ** 2
+    c = pl.col("pos_ne_cov") if "pos_ne_cov" in names else pl.lit(0.0)
+    major = ((a + b) / 2 + (((a - b) / 2) ** 2 + c**2).sqrt()).sqrt()
+    return lf.with_columns((kh * major).alias("hpl"), (kv * pl.col("pos_d_std")).alias("vpl"))
+
+
+def per_run(parts, ev):
+    """One row per (filter, seed) with its metrics, aggregated run file by run file (the
+    error metrics over the ``scored`` rows of :func:`score_grid`, every row when absent)."""
     rows = []
     for lf in parts:
         names = lf.collect_schema().names()
-        a, b = pl.col("pos_n_std") ** 2, pl.col("pos_e_std") ** 2
-        c = pl.col("pos_ne_cov") if "pos_ne_cov" in names else pl.lit(0.0)
-        major = ((a + b) / 2 + (((a - b) / 2) ** 2 + c**2).sqrt()).sqrt()
-        lf = lf.with_columns((kh * major).alias("hpl"), (kv * pl.col("pos_d_std")).alias("vpl"))
+        if "scored" not in names:
+            lf = lf.with_columns(pl.lit(True).alias("scored"))
+        lf = protection_levels(lf, ev)
         rows.append(lf.select([pl.col("filter_name").first(), pl.col("filter_id").first(),
                                pl.col("seed").first(), *_aggs(ev, names)]))
-    return pl.concat(pl.collect_all(rows), how="diagonal_relaxed").sort(["filter_name",
-                                                                          "seed"])
+    runs = pl.concat(pl.collect_all(rows), how="diagonal_relaxed")
+    n = runs["samples"].cast(pl.Float64)
+    runs = runs.with_columns(*[(pl.col(m) / n).alias(f"{m}_rate")
+                               for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")])
+    return runs.sort(["filter_name", "seed"])
 
 
 def _aggs(ev, names):
     ah, av = ev.alert_limit_h_m, ev.alert_limit_v_m
-    ed = pl.col("e_d").abs()
+    s = pl.col("scored")
+
+    def c(name):
+        return pl.col(name).filter(s)
+
+    e_h, hpl, vpl = c("e_h"), c("hpl"), c("vpl")
+    ed = c("e_d").abs()
     aggs = [
-        _rms(pl.col("e_n")).alias("rmse_pos_n"), _rms(pl.col("e_e")).alias("rmse_pos_e"),
-        _rms(pl.col("e_d")).alias("rmse_pos_d"), _rms(pl.col("e_h")).alias("rmse_pos_h"),
-        _rms(pl.col("e_d")).alias("rmse_pos_v"),
-        (pl.col("e_h") ** 2 + pl.col("e_d") ** 2).mean().sqrt().alias("rmse_pos_3d"),
-        (pl.col("ev_n") ** 2 + pl.col("ev_e") ** 2 + pl.col("ev_d") ** 2).mean().sqrt()
-        .alias("rmse_vel_3d"),
-        (_rms(pl.col("e_roll")) * 180 / np.pi).alias("rmse_roll_deg"),
-        (_rms(pl.col("e_pitch")) * 180 / np.pi).alias("rmse_pitch_deg"),
-        (_rms(pl.col("e_yaw")) * 180 / np.pi).alias("rmse_yaw_deg"),
-        pl.col("nees").mean().alias("mean_nees"),
-        (pl.col("hpl") <= ah).mean().alias("availability_h"),
-        (pl.col("vpl") <= av).mean().alias("availability_v"),
-        ((pl.col("e_h") > pl.col("hpl")) & (pl.col("hpl") <= ah) & (pl.col("e_h") <= ah))
-        .sum().alias("mi_h"),
-        ((pl.col("e_h") > ah) & (pl.col("hpl") <= ah)).sum().alias("hmi_h"),
-        ((ed > pl.col("vpl")) & (pl.col("vpl") <= av) & (ed <= av)).sum().alias("mi_v"),
-        ((ed > av) & (pl.col("vpl") <= av)).sum().alias("hmi_v"),
-        pl.col("hpl").mean().alias("mean_hpl"), pl.col("vpl").mean().alias("mean_vpl"),
-        pl.len().alias("samples"),
+        _rms(c("e_n")).alias("rmse_pos_n"), _rms(c("e_e")).alias("rmse_pos_e"),
+        _rms(c("e_d")).alias("rmse_pos_d"), _rms(e_h).alias("rmse_pos_h"),
+        _rms(c("e_d")).alias("rmse_pos_v"),
+        (e_h**2 + c("e_d") ** 2).mean().sqrt().alias("rmse_pos_3d"),
+        (c("ev_n") ** 2 + c("ev_e") ** 2 + c("ev_d") ** 2).mean().sqrt().alias("rmse_vel_3d"),
+        (_rms(c("e_roll")) * 180 / np.pi).alias("rmse_roll_deg"),
+        (_rms(c("e_pitch")) * 180 / np.pi).alias("rmse_pitch_deg"),
+        (_rms(c("e_yaw")) * 180 / np.pi).alias("rmse_yaw_deg"),
+        _mean(c("nees")).alias("mean_nees"),
+        (hpl <= ah).mean().alias("availability_h"),
+        (vpl <= av).mean().alias("availability_v"),
+        ((e_h > hpl) & (hpl <= ah) & (e_h <= ah)).sum().alias("mi_h"),
+        ((e_h > ah) & (hpl <= ah)).sum().alias("hmi_h"),
+        ((ed > vpl) & (vpl <= av) & (ed <= av)).sum().alias("mi_v"),
+        ((ed > av) & (vpl <= av)).sum().alias("hmi_v"),
+        hpl.mean().alias("mean_hpl"), vpl.mean().alias("mean_vpl"),
+        s.sum().alias("samples"),
     ]
-    for s in DOFS:
-        if f"{s}_nis" in names:
-            aggs.append(pl.col(f"{s}_nis").mean().alias(f"mean_nis_{s}"))
+    for sensor in DOFS:  # every update, on the grid or not
+        if f"{sensor}_nis" in names:
+            aggs.append(_mean(pl.col(f"{sensor}_nis")).alias(f"mean_nis_{sensor}"))
+    if "gps_reset" in names:
+        aggs.append(pl.col("gps_reset").cast(pl.Int64).sum().alias("resets"))
     return aggs
 
 
@@ -187,12 +333,28 @@ def ensemble_over_time(lf, every_s=1.0):
             .agg(pl.col("t").min().alias("t"), _rms(pl.col("e_h")).alias("rmse_h"),
                  pl.col("e_h").quantile(0.05).alias("e_h_p05"),
                  pl.col("e_h").quantile(0.95).alias("e_h_p95"),
-                 pl.col("nees").mean().alias("anees"), pl.col("seed").n_unique().alias("runs"))
+                 _mean(pl.col("nees")).alias("anees"), pl.col("seed").n_unique().alias("runs"))
             .sort(["filter_name", "tb"]).collect())
 
 
+def holm(p):
+    """Holm-Bonferroni adjusted p-values of a family of tests (same order as ``p``).
+
+    The i-th smallest of m p-values becomes ``max_{j <= i} min(1, (m - j + 1) p_(j))``;
+    NaN p-values (an undefined test) stay NaN and are not counted in m."""
+    p = np.asarray(p, dtype=float)
+    out = np.full(p.shape, np.nan)
+    idx = np.flatnonzero(np.isfinite(p))
+    m = len(idx)
+    if m:
+        order = idx[np.argsort(p[idx], kind="stable")]
+        out[order] = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    return out
+
+
 def ttests(runs, metrics=("rmse_pos_h", "rmse_pos_3d")):
-    """Paired t-tests (common seeds) between every pair of filters; Welch's otherwise."""
+    """Paired t-tests (common seeds) between every pair of filters; Welch's otherwise.
+    ``p_holm``: Holm-Bonferroni over all the returned tests."""
     out = []
     names = sorted(runs["filter_name"].unique().to_list())
     for a, b in itertools.combinations(names, 2):
@@ -218,11 +380,87 @@ def ttests(runs, metrics=("rmse_pos_h", "rmse_pos_3d")):
                         "mean_diff": float(d.mean()), "ci95_low": float(ci[0]),
                         "ci95_high": float(ci[1]), "t": float(res.statistic),
                         "p_value": float(res.pvalue)})
+    for row, ph in zip(out, holm([r["p_value"] for r in out]), strict=True):
+        row["p_holm"] = float(ph)
     return out
 
 
-def consistency(runs, store, traj_id, filter_ids, seeds):
-    """Average NEES and NIS over runs with their 95 % chi-square bounds."""
+def t_interval(x, level=0.95):
+    """Student-t interval ``(low, high)`` on the mean of the finite values of ``x``, None
+    with fewer than two."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return None
+    se = stats.sem(x)
+    if not se > 0:
+        return (float(x.mean()), float(x.mean()))
+    lo, hi = stats.t.interval(level, len(x) - 1, loc=x.mean(), scale=se)
+    return (float(lo), float(hi))
+
+
+def epoch_band(lf, column, dof, n_runs, key="tk_ms"):
+    """The per-epoch consistency test of ``column`` (NEES or a NIS) over runs.
+
+    Parameters
+    ----------
+    lf : polars.LazyFrame
+        One filter's rows of every run: ``seed``, ``key`` (the epoch, aligned across runs)
+        and ``column`` (NaN or null where there is none).
+    dof : int
+        Degrees of freedom of one value.
+    n_runs : int
+        N, the runs of the filter; epochs with fewer than ``ceil(N / 2)`` runs are left out.
+
+    Returns
+    -------
+    dict
+        ``epochs`` (tested), ``inside``, ``above``, ``below`` (fractions of them against the
+        95 % band ``chi2(n dof) / n`` of the ``n`` runs at each epoch; None without epochs).
+    """
+    g = (lf.select("seed", key, pl.col(column).fill_nan(None))
+         .drop_nulls(column)
+         .group_by([key, "seed"]).agg(pl.col(column).mean())
+         .group_by(key).agg(pl.col(column).mean().alias("avg"), pl.len().alias("n"))
+         .filter(pl.col("n") >= max(1, int(np.ceil(n_runs / 2))))
+         .collect())
+    if g.height == 0:
+        return {"epochs": 0, "inside": None, "above": None, "below": None}
+    n = g["n"].to_numpy().astype(float)
+    avg = g["avg"].to_numpy()
+    lo = stats.chi2.ppf(0.025, n * dof) / n
+    hi = stats.chi2.ppf(0.975, n * dof) / n
+    return {"epochs": int(g.height), "inside": float(np.mean((avg >= lo) & (avg <= hi))),
+            "above": float(np.mean(avg > hi)), "below": float(np.mean(avg < lo))}
+
+
+def verdict(band, ci, dof):
+    """The consistency verdict from :func:`epoch_band` and the t-interval (module doc)."""
+    if ci is not None and ci[0] > dof:
+        return "overconfident"
+    if ci is not None and ci[1] < dof:
+        return "underconfident"
+    if band["inside"] is None:
+        return "untested"
+    if band["inside"] >= EPOCH_FRACTION_MIN:
+        return "consistent"
+    if ci is None:
+        return "overconfident" if band["above"] > band["below"] else "underconfident"
+    return "inconsistent over time"
+
+
+def _consistency_keys(prefix, band, ci, dof):
+    v = verdict(band, ci, dof)
+    return {f"{prefix}_epoch_fraction": band["inside"], f"{prefix}_epochs": band["epochs"],
+            f"{prefix}_epochs_above": band["above"], f"{prefix}_epochs_below": band["below"],
+            f"{prefix}_mean_ci95": None if ci is None else list(ci),
+            f"{prefix}_verdict": v, f"{prefix}_consistent": v == "consistent"}
+
+
+def consistency(runs, store, traj_id, filter_ids, seeds, lf=None):
+    """NEES and NIS consistency per filter (module doc): the per-epoch band fraction (when
+    ``lf``, the rows of every run after :func:`score_grid`, is given), the t-interval on
+    the per-run means, the verdict, and the mean over runs with ``chi2(N dof) / N``."""
     out = []
     for name, fid in filter_ids:
         r = runs.filter(pl.col("filter_name") == name)
@@ -231,34 +469,73 @@ def consistency(runs, store, traj_id, filter_ids, seeds):
             continue
         meta = read_metadata(store.estimates_path(traj_id, r["seed"][0], fid))
         dof = int(meta.get("nees_dof", 9))
+        mine = None if lf is None else lf.filter(pl.col("filter_name") == name)
         lo, hi = stats.chi2.ppf([0.025, 0.975], n * dof) / n
-        row = {"filter": name, "runs": n, "nees_dof": dof, "anees": float(r["mean_nees"].mean()),
+        x = r["mean_nees"].fill_nan(None)
+        row = {"filter": name, "runs": n, "nees_dof": dof, "anees": _f(x.mean()),
                "nees_low": float(lo), "nees_high": float(hi)}
-        row["nees_consistent"] = bool(lo <= row["anees"] <= hi)
+        band = (epoch_band(mine.filter(pl.col("scored")), "nees", dof, n) if mine is not None
+                else {"epochs": 0, "inside": None, "above": None, "below": None})
+        row.update(_consistency_keys("nees", band, t_interval(x.to_numpy()), dof))
         for s, d in DOFS.items():
-            # a filter that does not fuse the sensor has no NIS of it (null beside others')
-            if f"mean_nis_{s}" in r.columns and r[f"mean_nis_{s}"].null_count() < n:
-                lo, hi = stats.chi2.ppf([0.025, 0.975], n * d) / n
-                row[f"anis_{s}"] = float(r[f"mean_nis_{s}"].mean())
-                row[f"nis_{s}_bounds"] = [float(lo), float(hi)]
+            col = f"mean_nis_{s}"
+            # a filter that does not fuse the sensor has no NIS of it (null or NaN)
+            if col not in r.columns:
+                continue
+            x = r[col].fill_nan(None)
+            if x.null_count() == n:
+                continue
+            lo, hi = stats.chi2.ppf([0.025, 0.975], n * d) / n
+            row[f"anis_{s}"] = float(x.mean())
+            row[f"nis_{s}_bounds"] = [float(lo), float(hi)]
+            band = (epoch_band(mine.with_columns((pl.col("t") * 1e3).round().cast(pl.Int64)
+                                                 .alias("tk_nis")), f"{s}_nis", d, n,
+                               key="tk_nis") if mine is not None
+                    else {"epochs": 0, "inside": None, "above": None, "below": None})
+            row.update(_consistency_keys(f"nis_{s}", band, t_interval(x.to_numpy()), d))
         out.append(row)
     return out
+
+
+#: position and velocity RMSE keys that also get ``*_pooled`` (sqrt of the mean run MSE)
+POOLED = ("rmse_pos_n", "rmse_pos_e", "rmse_pos_d", "rmse_pos_h", "rmse_pos_v", "rmse_pos_3d",
+          "rmse_vel_3d")
+
+
+def _filter_summary(name, fid, r):
+    row = {"filter": name, "filter_id": fid, "runs": int(r.height),
+           **{m: _f(r[m].fill_nan(None).mean() if m.startswith("mean_") else r[m].mean())
+              for m in r.columns if m.startswith(("rmse_", "mean_", "availability"))}}
+    for m in POOLED:
+        row[f"{m}_pooled"] = _f((r[m] ** 2).mean() ** 0.5 if r[m].null_count() < r.height
+                                else None)
+    samples = int(r["samples"].sum())
+    row["samples"] = samples
+    for m in ("mi_h", "hmi_h", "mi_v", "hmi_v"):
+        row[m] = int(r[m].sum())
+        row[f"{m}_rate"] = row[m] / samples if samples else float("nan")
+    if "resets" in r.columns:
+        row["resets"] = None if r["resets"].null_count() == r.height else int(r["resets"].sum())
+    return row
 
 
 def evaluate(exp, store, traj_id, *, figures=True):
     """Evaluate an experiment; writes metrics.parquet, summary.json, figures, index.html."""
     from uavfusion.pipeline.fusion import make_filter, run_id
+    from uavfusion.pipeline.jsonout import dumps
 
     filter_ids = []
     for table in exp.filters:
         cfg, _ = make_filter(table, exp.source)
         filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
-    parts = scan_runs(store, traj_id, filter_ids, exp.seeds, exp.evaluation.skip_s)
-    runs = per_run(parts, exp.evaluation)
+    ev = exp.evaluation
+    parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
+    parts, grid = score_grid(parts, ev.score_rate_hz, is_log=store.is_log(traj_id))
+    runs = per_run(parts, ev)
     empty = runs["filter_name"].null_count()
     if empty:  # a run with no step after skip_s aggregates to a row of nulls
         raise UavfusionError(f"{empty} of {runs.height} runs of {exp.exp_id} have no estimate "
-                             f"after `skip_s` = {exp.evaluation.skip_s:g} s ([evaluation] of "
+                             f"after `skip_s` = {ev.skip_s:g} s ([evaluation] of "
                              f"{exp.source}): the flight is shorter; lower it")
     lf = combined(parts)
     exp_dir = store.root / "experiments" / exp.exp_id
@@ -274,19 +551,16 @@ def evaluate(exp, store, traj_id, *, figures=True):
     summary = {
         "experiment": exp.exp_id, "trajectory": traj_id, "versus": versus,
         "seeds": list(exp.seeds), "seed_root": exp.seed_root,
-        "filters": [
-            {"filter": name, "filter_id": fid, "runs": int(r.height),
-             **{m: _f(r[m].mean()) for m in r.columns if m.startswith(("rmse_", "mean_",
-                                                                      "availability"))},
-             **{m: int(r[m].sum()) for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")}}
-            for name, fid in filter_ids
-            for r in [runs.filter(pl.col("filter_name") == name)] if r.height],
-        "consistency": consistency(runs, store, traj_id, filter_ids, exp.seeds),
+        "filters": [_filter_summary(name, fid, r) for name, fid in filter_ids
+                    for r in [runs.filter(pl.col("filter_name") == name)] if r.height],
+        "consistency": consistency(runs, store, traj_id, filter_ids, exp.seeds, lf),
         "ttests": ttests(runs),
-        "evaluation": {"alert_limit_h_m": exp.evaluation.alert_limit_h_m,
-                       "alert_limit_v_m": exp.evaluation.alert_limit_v_m,
-                       "integrity_risk": exp.evaluation.integrity_risk,
-                       "skip_s": exp.evaluation.skip_s},
+        "evaluation": {"alert_limit_h_m": ev.alert_limit_h_m,
+                       "alert_limit_v_m": ev.alert_limit_v_m,
+                       "integrity_risk": ev.integrity_risk, "skip_s": ev.skip_s,
+                       "score_rate_hz": ev.score_rate_hz, "score_grid": grid,
+                       "rmse": "rmse_*: mean over runs of each run's RMSE; rmse_*_pooled: "
+                               "sqrt of the mean over runs of each run's MSE"},
         "metrics_parquet": str(exp_dir / "metrics.parquet"),
         "onboard": None,
     }
@@ -294,46 +568,85 @@ def evaluate(exp, store, traj_id, *, figures=True):
         from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
 
         summary["onboard"] = onboard_metrics(store, load_trajectory(store, traj_id),
-                                             exp.evaluation.skip_s)
+                                             ev.skip_s)
     if figures:
         from uavfusion.pipeline.figures import make_figures, write_report
 
-        ens = ensemble_over_time(lf)
-        summary["figures"] = make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir)
+        scored = lf.filter(pl.col("scored"))
+        ens = ensemble_over_time(scored)
+        summary["figures"] = make_figures(exp, store, traj_id, filter_ids, scored, ens, exp_dir)
         summary["report"] = str(write_report(exp_dir, summary, runs))
-    write_atomic(exp_dir / "summary.json",
-                 lambda tmp: open(tmp, "w").write(json.dumps(summary, indent=2)))
+    text = dumps(summary, indent=2)
+    write_atomic(exp_dir / "summary.json", lambda tmp: open(tmp, "w").write(text))
     return summary, runs
 
 
 def _f(v):
-    """A float for JSON, NaN for a metric a filter does not have (polars gives None)."""
+    """A float for JSON, NaN for a metric a filter does not have (polars gives None; the
+    JSON writer, :mod:`uavfusion.pipeline.jsonout`, writes it as null)."""
     return float("nan") if v is None else float(v)
 
 
+def _num(v):
+    """A number to format: NaN for None (a summary read back from JSON)."""
+    return float("nan") if v is None else v
+
+
 def format_table(summary):
-    """The readable comparison table ``uavfusion evaluate`` prints."""
+    """The readable comparison table ``uavfusion evaluate`` prints.
+
+    RMSE columns are the mean over runs of each run's RMSE; ANEES the mean over runs of
+    each run's mean NEES with the 95 % t-interval on it, ``in band`` the fraction of epochs
+    whose run-average NEES is inside its 95 % chi-square band; HMI a count (its rate per
+    scored epoch in the summary)."""
+    resets = any(f.get("resets") is not None for f in summary["filters"])
+    g = summary.get("evaluation", {}).get("score_grid")
     lines = [f"{summary['experiment']} on {summary['trajectory']} ({len(summary['seeds'])} "
-             f"seeds, errors {summary['versus']})",
+             f"seeds, errors {summary['versus']}"
+             + (f", scored on a {g['rate_hz']:g} Hz grid" if g else "") + ")",
+             "RMSE: mean over runs of each run's RMSE (m, m/s, deg)",
              f"{'filter':14} {'runs':>4} {'pos_h':>7} {'pos_3d':>7} {'vel':>7} {'yaw_deg':>8} "
-             f"{'ANEES':>8} {'bounds':>13} {'avail_h':>8} {'HMI':>4}"]
+             f"{'ANEES':>7} {'t-CI95':>15} {'in band':>7} {'verdict':>22} {'avail_h':>7} "
+             f"{'HMI':>4}" + (f" {'resets':>6}" if resets else "")]
     cons = {c["filter"]: c for c in summary["consistency"]}
     for f in summary["filters"]:
         c = cons.get(f["filter"], {})
-        b = f"[{c.get('nees_low', np.nan):.1f}, {c.get('nees_high', np.nan):.1f}]"
-        lines.append(f"{f['filter']:14} {f['runs']:4d} {f['rmse_pos_h']:7.2f} "
-                     f"{f['rmse_pos_3d']:7.2f} {f['rmse_vel_3d']:7.3f} "
-                     f"{f.get('rmse_yaw_deg', float('nan')):8.2f} {c.get('anees', np.nan):8.2f} "
-                     f"{b:>13} {f['availability_h']:8.3f} {f['hmi_h'] + f['hmi_v']:4d}")
+        ci = c.get("nees_mean_ci95")
+        ci = f"[{ci[0]:.1f}, {ci[1]:.1f}]" if ci else "-"
+        frac = c.get("nees_epoch_fraction")
+        lines.append(f"{f['filter']:14} {f['runs']:4d} {_num(f['rmse_pos_h']):7.2f} "
+                     f"{_num(f['rmse_pos_3d']):7.2f} {_num(f['rmse_vel_3d']):7.3f} "
+                     f"{_num(f.get('rmse_yaw_deg')):8.2f} {_num(c.get('anees')):7.2f} "
+                     f"{ci:>15} {'-' if frac is None else f'{frac:.2f}':>7} "
+                     f"{c.get('nees_verdict', '-'):>22} {_num(f['availability_h']):7.3f} "
+                     f"{f['hmi_h'] + f['hmi_v']:4d}"
+                     + (f" {f.get('resets') if f.get('resets') is not None else '-':>6}"
+                        if resets else ""))
     o = summary.get("onboard")
     if o:
-        lines.append(f"{'onboard':14} {'':>4} {o['rmse_pos_h']:7.2f} {o['rmse_pos_3d']:7.2f} "
-                     f"{o['rmse_vel_3d']:7.3f} {o.get('rmse_yaw_deg', float('nan')):8.2f}"
+        lines.append(f"{'onboard':14} {'':>4} {_num(o['rmse_pos_h']):7.2f} "
+                     f"{_num(o['rmse_pos_3d']):7.2f} {_num(o['rmse_vel_3d']):7.3f} "
+                     f"{_num(o.get('rmse_yaw_deg')):8.2f}"
                      "   (the autopilot's own estimate, same truth)")
-    lines.append("paired t-tests on horizontal RMSE (a - b, 95 % CI, p):")
+    nis = []
+    for c in summary["consistency"]:
+        for s in DOFS:
+            if f"anis_{s}" in c:
+                ci = c.get(f"nis_{s}_mean_ci95")
+                frac = c.get(f"nis_{s}_epoch_fraction")
+                nis.append(f"  {c['filter']:12} {s:5} {_num(c[f'anis_{s}']):6.2f} (dof "
+                           f"{DOFS[s]}) " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "-")
+                           + f"  in band {'-' if frac is None else f'{frac:.2f}'}  "
+                           f"{c.get(f'nis_{s}_verdict', '-')}")
+    if nis:
+        lines.append("ANIS (mean over runs, 95 % t-interval, fraction of epochs in band):")
+        lines.extend(nis)
+    lines.append("paired t-tests on horizontal RMSE (a - b, 95 % CI, p Holm-adjusted over "
+                 "all t-tests, raw p):")
     for t in summary["ttests"]:
         if t["metric"] == "rmse_pos_h":
-            lines.append(f"  {t['a']} - {t['b']}: {t['mean_diff']:+.3f} m "
-                         f"[{t['ci95_low']:+.3f}, {t['ci95_high']:+.3f}]  p = {t['p_value']:.2g}"
-                         f" ({t['test']}, n = {t['n']})")
+            lines.append(f"  {t['a']} - {t['b']}: {_num(t['mean_diff']):+.3f} m "
+                         f"[{_num(t['ci95_low']):+.3f}, {_num(t['ci95_high']):+.3f}]  "
+                         f"p_holm = {_num(t.get('p_holm')):.2g} (p = {_num(t['p_value']):.2g};"
+                         f" {t['test']}, n = {t['n']})")
     return "\n".join(lines)

@@ -14,6 +14,7 @@
     type = "ekf"
     [evaluation]
     alert_limit_h_m = 40   alert_limit_v_m = 50   integrity_risk = 1e-7   skip_s = 10
+    score_rate_hz = 10                        # every filter scored on this time grid
     [record]
     rrd = "first_seed"                        # none | first_seed | all
 
@@ -48,12 +49,18 @@ class Evaluation:
     alert_limit_v_m: float = 50.0
     integrity_risk: float = 1e-7
     skip_s: float = 10.0
+    #: every filter is scored at the times k / score_rate_hz (pipeline.evaluate, Hz)
+    score_rate_hz: float = 10.0
 
     def __post_init__(self):
         positive(self.alert_limit_h_m, "alert_limit_h_m")
         positive(self.alert_limit_v_m, "alert_limit_v_m")
         require(0 < self.integrity_risk < 0.5, "integrity_risk", "must be in (0, 0.5)")
         non_negative(self.skip_s, "skip_s")
+        positive(self.score_rate_hz, "score_rate_hz")
+        require(self.score_rate_hz <= 500, "score_rate_hz",
+                f"must be at most 500 Hz (the grid keeps steps within 1 ms of its times), "
+                f"got {self.score_rate_hz!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,6 +156,16 @@ def _seeds(value, source):
     return tuple(seeds), root_
 
 
+#: [evaluation] keys added after experiment ids were published: in the id only when they
+#: differ from these defaults, so an existing experiment keeps its id (and its directory)
+_NEW_EVALUATION_KEYS = {"score_rate_hz": 10.0}
+
+
+def _hashed(ev):
+    return {k: v for k, v in to_dict(ev).items()
+            if not (k in _NEW_EVALUATION_KEYS and v == _NEW_EVALUATION_KEYS[k])}
+
+
 def experiment_from_dict(data, source, base_dir):
     from uavfusion.pipeline.fusion import make_filter
 
@@ -206,7 +223,7 @@ def experiment_from_dict(data, source, base_dir):
                            "seeds": list(seeds), "sensors": {
                                s.name: {**to_dict(s.params), **to_dict(selection[s.name])}
                                for s in sensor_specs},
-                           "filter": list(filters), "evaluation": to_dict(ev)})
+                           "filter": list(filters), "evaluation": _hashed(ev)})
     return Experiment(name=str(data["name"]), source=source, trajectory=traj, seeds=seeds,
                       seed_root=root, sensors=SensorsConfig(tuple(sensor_specs)),
                       selection=selection, filters=tuple(filters), evaluation=ev, record=rec,

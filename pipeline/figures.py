@@ -162,11 +162,11 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     ax.legend(fontsize=8)
     out["nees"] = "figures/" + _save(fig, d / "nees.png")
 
+    from uavfusion.pipeline.evaluate import protection_levels
+
     ev = exp.evaluation
-    kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
-    s = lf.select("filter_name", "e_h", "pos_n_std", "pos_e_std").collect()
-    hpl = kh * np.sqrt(np.maximum(s["pos_n_std"].to_numpy(), s["pos_e_std"].to_numpy()) ** 2)
-    e = s["e_h"].to_numpy()
+    s = protection_levels(lf, ev).select("e_h", "hpl").collect()  # the counts' HPL
+    hpl, e = s["hpl"].to_numpy(), s["e_h"].to_numpy()
     fig, ax = plt.subplots(figsize=(6, 5))
     top = max(np.nanmax(hpl), np.nanmax(e), ev.alert_limit_h_m) * 1.1
     ax.hist2d(np.clip(e, 0, top), np.clip(hpl, 0, top), bins=120, range=[[0, top], [0, top]],
@@ -181,33 +181,62 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     return out
 
 
+def _fmt(v, spec):
+    """``v`` formatted, "-" for a value the summary does not have (None or NaN)."""
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    return format(v, spec)
+
+
+def _ci(v):
+    return "-" if not v else f"[{v[0]:.2f}, {v[1]:.2f}]"
+
+
 def write_report(exp_dir, summary, runs):
-    """``index.html``: the tables and the figures together."""
+    """``index.html``: the tables and the figures together (RMSE: the mean over runs of
+    each run's RMSE, and pooled, the square root of the mean of the runs' MSE)."""
     rows = "".join(
         "<tr>" + "".join(f"<td>{html.escape(str(v if not isinstance(v, float) else round(v, 3)))}"
                          "</td>" for v in r) + "</tr>" for r in runs.iter_rows())
     head = "".join(f"<th>{html.escape(c)}</th>" for c in runs.columns)
+    resets = any(f.get("resets") is not None for f in summary["filters"])
     filt = "".join(
         f"<tr><td>{html.escape(f['filter'])}</td><td>{f['runs']}</td>"
-        f"<td>{f['rmse_pos_h']:.3f}</td><td>{f['rmse_pos_3d']:.3f}</td>"
-        f"<td>{f['rmse_vel_3d']:.3f}</td><td>{f['availability_h']:.3f}</td>"
-        f"<td>{f['hmi_h'] + f['hmi_v']}</td></tr>" for f in summary["filters"])
+        f"<td>{_fmt(f['rmse_pos_h'], '.3f')}</td><td>{_fmt(f['rmse_pos_h_pooled'], '.3f')}</td>"
+        f"<td>{_fmt(f['rmse_pos_3d'], '.3f')}</td>"
+        f"<td>{_fmt(f['rmse_vel_3d'], '.3f')}</td><td>{_fmt(f['availability_h'], '.3f')}</td>"
+        f"<td>{f['mi_h'] + f['mi_v']} ({_fmt(f['mi_h_rate'], '.2%')} h)</td>"
+        f"<td>{f['hmi_h'] + f['hmi_v']} ({_fmt(f['hmi_h_rate'], '.2%')} h)</td>"
+        + (f"<td>{_fmt(f.get('resets'), 'd')}</td>" if resets else "") + "</tr>"
+        for f in summary["filters"])
     cons = "".join(
-        f"<tr><td>{html.escape(c['filter'])}</td><td>{c['anees']:.2f}</td>"
-        f"<td>[{c['nees_low']:.2f}, {c['nees_high']:.2f}]</td><td>{c['nees_consistent']}</td>"
-        "</tr>" for c in summary["consistency"])
+        f"<tr><td>{html.escape(c['filter'])}</td><td>NEES (dof {c['nees_dof']})</td>"
+        f"<td>{_fmt(c['anees'], '.2f')}</td><td>{_ci(c.get('nees_mean_ci95'))}</td>"
+        f"<td>{_fmt(c.get('nees_epoch_fraction'), '.2f')}</td>"
+        f"<td>[{c['nees_low']:.2f}, {c['nees_high']:.2f}]</td>"
+        f"<td>{html.escape(str(c.get('nees_verdict', c['nees_consistent'])))}</td></tr>"
+        + "".join(
+            f"<tr><td></td><td>NIS {s}</td><td>{_fmt(c[f'anis_{s}'], '.2f')}</td>"
+            f"<td>{_ci(c.get(f'nis_{s}_mean_ci95'))}</td>"
+            f"<td>{_fmt(c.get(f'nis_{s}_epoch_fraction'), '.2f')}</td>"
+            f"<td>{_ci(c[f'nis_{s}_bounds'])}</td>"
+            f"<td>{html.escape(str(c.get(f'nis_{s}_verdict', '')))}</td></tr>"
+            for s in ("gps", "baro", "mag") if f"anis_{s}" in c)
+        for c in summary["consistency"])
     tt = "".join(
         f"<tr><td>{html.escape(t['a'])} - {html.escape(t['b'])}</td><td>{t['metric']}</td>"
-        f"<td>{t['mean_diff']:+.3f}</td><td>[{t['ci95_low']:+.3f}, {t['ci95_high']:+.3f}]</td>"
-        f"<td>{t['p_value']:.3g}</td><td>{t['test']}</td></tr>" for t in summary["ttests"])
+        f"<td>{t['mean_diff']:+.3f}</td><td>[{_fmt(t['ci95_low'], '+.3f')}, "
+        f"{_fmt(t['ci95_high'], '+.3f')}]</td><td>{_fmt(t['p_value'], '.3g')}</td>"
+        f"<td>{_fmt(t.get('p_holm'), '.3g')}</td><td>{t['test']}</td></tr>"
+        for t in summary["ttests"])
     figs = "".join(f'<figure><img src="{html.escape(p)}" alt="{html.escape(k)}">'
                    f"<figcaption>{html.escape(k)}</figcaption></figure>"
                    for k, p in summary.get("figures", {}).items())
     o = summary.get("onboard")
     onboard = "" if not o else (
-        f"<tr><td>onboard (the autopilot's estimate)</td><td></td><td>{o['rmse_pos_h']:.3f}"
-        f"</td><td>{o['rmse_pos_3d']:.3f}</td><td>{o['rmse_vel_3d']:.3f}</td><td></td><td></td>"
-        "</tr>")
+        f"<tr><td>onboard (the autopilot's estimate)</td><td></td>"
+        f"<td>{_fmt(o['rmse_pos_h'], '.3f')}</td><td></td><td>{_fmt(o['rmse_pos_3d'], '.3f')}"
+        f"</td><td>{_fmt(o['rmse_vel_3d'], '.3f')}</td><td></td><td></td><td></td></tr>")
     page = f"""<!doctype html><html><head><meta charset="utf-8">
 <title>{html.escape(summary['experiment'])}</title>
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse;font-size:12px}}
@@ -215,12 +244,18 @@ td,th{{border:1px solid #ccc;padding:2px 6px}}img{{max-width:900px}}</style></he
 <h1>{html.escape(summary['experiment'])}</h1>
 <p>trajectory {html.escape(summary['trajectory'])}, {len(summary['seeds'])} seeds, errors
 {html.escape(summary['versus'])}</p>
-<h2>Filters</h2><table><tr><th>filter</th><th>runs</th><th>RMSE h (m)</th><th>RMSE 3D (m)</th>
-<th>RMSE vel (m/s)</th><th>availability h</th><th>HMI</th></tr>{filt}{onboard}</table>
-<h2>Consistency</h2><table><tr><th>filter</th><th>ANEES</th><th>95 % bounds</th>
-<th>consistent</th></tr>{cons}</table>
+<h2>Filters</h2><p>RMSE: the mean over runs of each run's RMSE; pooled: the square root of
+the mean over runs of each run's MSE. MI and HMI: counts, and the horizontal rate per scored
+epoch.</p><table><tr><th>filter</th><th>runs</th><th>RMSE h (m)</th><th>pooled h (m)</th>
+<th>RMSE 3D (m)</th><th>RMSE vel (m/s)</th><th>availability h</th><th>MI</th><th>HMI</th>
+{'<th>GPS resets</th>' if resets else ''}</tr>{filt}{onboard}</table>
+<h2>Consistency</h2><p>Mean over runs of the per-run mean, its 95 % t-interval, the fraction
+of epochs whose run-average is inside its 95 % chi-square band (0.95 expected), the band
+of the mean over all runs and epochs, and the verdict.</p><table><tr><th>filter</th>
+<th>statistic</th><th>mean</th><th>t-interval</th><th>epochs in band</th><th>95 % bounds</th>
+<th>verdict</th></tr>{cons}</table>
 <h2>t-tests</h2><table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95 % CI</th>
-<th>p</th><th>test</th></tr>{tt}</table>
+<th>p</th><th>p (Holm)</th><th>test</th></tr>{tt}</table>
 <h2>Figures</h2>{figs}
 <h2>Per run</h2><table><tr>{head}</tr>{rows}</table></body></html>"""
     path = exp_dir / "index.html"

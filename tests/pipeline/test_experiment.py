@@ -61,19 +61,30 @@ def test_jobs_and_metrics_file(small):
     assert set(table["filter_name"]) == {"ekf", "kf"} and set(table["seed"]) == {7, 8, 9, 10}
 
 
+def _scored(t, exp):
+    """The steps scored: after skip_s, within 1 ms of a time of the 10 Hz grid."""
+    rate = exp.evaluation.score_rate_hz
+    return (t >= exp.evaluation.skip_s) & (np.abs(t - np.round(t * rate) / rate) <= 1e-3)
+
+
 def test_rmse_equals_numpy_on_estimates_and_truth(small):
     exp, store, report, summary, runs, _ = small
     truth = read_columns(store.truth_path(report.traj_id))
     row = runs.filter((pl.col("filter_name") == "ekf") & (pl.col("seed") == 8)).row(0,
                                                                                   named=True)
     est = read_columns(store.estimates_path(report.traj_id, 8, row["filter_id"]))
-    k = est["t"] >= exp.evaluation.skip_s
+    k = _scored(est["t"], exp)  # the 100 Hz EKF scored at 10 Hz
+    assert k.sum() == row["samples"] and k.sum() < 0.11 * len(k)
     j = np.searchsorted(truth["t"], est["t"][k] - 1e-9)
     eh = np.hypot(est["pos_n"][k] - truth["pos_n"][j], est["pos_e"][k] - truth["pos_e"][j])
     ed = est["pos_d"][k] - truth["pos_d"][j]
-    assert row["rmse_pos_h"] == pytest.approx(np.sqrt(np.mean(eh**2)), rel=1e-9)
-    assert row["rmse_pos_3d"] == pytest.approx(np.sqrt(np.mean(eh**2 + ed**2)), rel=1e-9)
+    # the evaluation reads the stored float32 errors (2^-24 relative each): over the ~650
+    # scored samples their rounding averages to ~2e-9, no longer below 1e-9 as over 6500
+    assert row["rmse_pos_h"] == pytest.approx(np.sqrt(np.mean(eh**2)), rel=1e-7)
+    assert row["rmse_pos_3d"] == pytest.approx(np.sqrt(np.mean(eh**2 + ed**2)), rel=1e-7)
     assert row["mean_nees"] == pytest.approx(np.mean(est["nees"][k]), rel=1e-6)
+    m = est["t"] >= exp.evaluation.skip_s  # the NIS: every update, on the grid or not
+    assert row["mean_nis_gps"] == pytest.approx(np.nanmean(est["gps_nis"][m]), rel=1e-6)
 
 
 def test_p_values_equal_scipy_on_the_stored_metrics(small):
@@ -99,12 +110,133 @@ def test_nees_bounds_are_chi_square_quantiles(small):
         assert (c["nees_low"], c["nees_high"]) == pytest.approx((lo, hi))
 
 
+def _strict_json(text):
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_anis_is_finite_and_the_mean_of_the_updates(small):
+    # NIS is NaN between updates: ANIS is the mean over runs of each run's mean over its
+    # updates, not NaN
+    exp, store, report, summary, runs, _ = small
+    cons = {c["filter"]: c for c in summary["consistency"]}
+    for name in ("ekf", "kf"):
+        r = runs.filter(pl.col("filter_name") == name)
+        means = {}
+        for s in ("gps", "baro"):
+            per_run = []
+            for seed, fid in zip(r["seed"], r["filter_id"], strict=True):
+                est = read_columns(store.estimates_path(report.traj_id, seed, fid))
+                nis = est[f"{s}_nis"][est["t"] >= exp.evaluation.skip_s]
+                if name == "ekf":  # the case of the fault (the KF writes baro epochs only)
+                    assert np.isnan(nis).any()
+                per_run.append(np.mean(nis[~np.isnan(nis)]))
+            means[s] = np.mean(per_run)
+            assert np.isfinite(cons[name][f"anis_{s}"])
+            assert cons[name][f"anis_{s}"] == pytest.approx(means[s], rel=1e-6)
+        f = next(f for f in summary["filters"] if f["filter"] == name)
+        assert f["mean_nis_gps"] == pytest.approx(means["gps"], rel=1e-6)
+
+
+def test_summary_json_is_strict_json(small):
+    exp, store, _, _, _, _ = small
+    out = _strict_json((store.root / "experiments" / exp.exp_id / "summary.json").read_text())
+    kf = next(f for f in out["filters"] if f["filter"] == "kf")
+    assert kf["rmse_yaw_deg"] is None  # the KF estimates no attitude: null, not NaN
+    assert out["evaluation"]["score_rate_hz"] == 10
+
+
+def test_consistency_per_epoch_and_over_runs(small):
+    _, _, _, summary, runs, _ = small
+    for c in summary["consistency"]:
+        x = runs.filter(pl.col("filter_name") == c["filter"])["mean_nees"].to_numpy()
+        assert c["nees_epochs"] >= 600  # the 10 Hz grid over 64 s after skip_s, all 4 runs
+        assert c["nees_epoch_fraction"] + c["nees_epochs_above"] + c["nees_epochs_below"] == (
+            pytest.approx(1.0))
+        lo, hi = stats.t.interval(0.95, 3, loc=x.mean(), scale=stats.sem(x))
+        assert c["nees_mean_ci95"] == pytest.approx([lo, hi])
+        assert c["nees_consistent"] == (c["nees_verdict"] == "consistent")
+        for s in ("gps", "baro"):
+            assert c[f"nis_{s}_epochs"] > 0 and f"nis_{s}_verdict" in c
+    # GPS updates at 5 Hz: as many GPS NIS epochs as fixes after skip_s, baro twice as many
+    ekf = next(c for c in summary["consistency"] if c["filter"] == "ekf")
+    assert ekf["nis_baro_epochs"] == pytest.approx(2 * ekf["nis_gps_epochs"], abs=2)
+
+
+def test_t_tests_carry_holm_adjusted_p_values(small):
+    _, _, _, summary, _, _ = small
+    tt = sorted(summary["ttests"], key=lambda t: t["p_value"])
+    assert len(tt) == 2
+    m = len(tt)
+    assert tt[0]["p_holm"] == pytest.approx(min(1.0, m * tt[0]["p_value"]))
+    assert all(t["p_holm"] >= t["p_value"] for t in tt)
+    assert all(a["p_holm"] <= b["p_holm"] for a, b in zip(tt, tt[1:], strict=False))
+
+
+def test_pooled_rmse_beside_the_mean_of_run_rmses(small):
+    _, _, _, summary, runs, _ = small
+    for f in summary["filters"]:
+        r = runs.filter(pl.col("filter_name") == f["filter"])
+        for m in ("rmse_pos_h", "rmse_pos_3d", "rmse_vel_3d"):
+            assert f[m] == pytest.approx(r[m].mean())
+            assert f[f"{m}_pooled"] == pytest.approx(np.sqrt(np.mean(r[m].to_numpy() ** 2)))
+            assert f[f"{m}_pooled"] >= f[m]
+
+
+def test_kf_and_ekf_scored_at_the_same_instants(small):
+    # the KF writes rows at its aiding epochs (10 Hz), the EKF at every IMU step (100 Hz):
+    # both are scored on the 10 Hz grid
+    from uavfusion.pipeline.evaluate import scan_runs, score_grid
+
+    exp, store, report, summary, runs, _ = small
+    ekf, kf = (runs.filter(pl.col("filter_name") == n).sort("seed") for n in ("ekf", "kf"))
+    assert ekf["samples"].to_list() == kf["samples"].to_list()
+    ids = [(n, r["filter_id"][0]) for n, r in (("ekf", ekf), ("kf", kf))]
+    parts, grid = score_grid(scan_runs(store, report.traj_id, ids, [7], exp.evaluation.skip_s),
+                             exp.evaluation.score_rate_hz)
+    t = [lf.filter(pl.col("scored")).collect()["t"].to_numpy() for lf in parts]
+    assert len(t[0]) == len(t[1]) > 600
+    np.testing.assert_allclose(t[0], t[1], atol=1e-6)
+    g = summary["evaluation"]["score_grid"]
+    assert g["rate_hz"] == 10 and {f["scored_at"] for f in g["filters"].values()} == {"grid"}
+
+
+def test_gps_resets_are_counted_when_the_estimates_have_them(small, tmp_path):
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from uavfusion.pipeline.evaluate import format_table
+
+    exp, store, report, _, runs, _ = small
+    other = Store(tmp_path / "resets")
+    shutil.copytree(store.root, other.root)
+    for fid in runs.filter(pl.col("filter_name") == "ekf")["filter_id"].unique():
+        for seed in exp.seeds:
+            f = other.estimates_path(report.traj_id, seed, fid)
+            t = pq.read_table(f)
+            tt = t.column("t").to_numpy()
+            # two resets after skip_s (one off the 10 Hz grid), one before it
+            reset = np.isin(np.round(tt * 100), [300, 1203, 2500])
+            pq.write_table(t.append_column("gps_reset", pa.array(reset)), f)
+    summary, r = evaluate(exp, other, report.traj_id, figures=False)
+    f = {x["filter"]: x for x in summary["filters"]}
+    assert f["ekf"]["resets"] == 2 * len(exp.seeds) and f["kf"]["resets"] is None
+    assert r.filter(pl.col("filter_name") == "ekf")["resets"].to_list() == [2] * 4
+    assert "resets" in format_table(summary)
+    assert "resets" not in format_table(evaluate(exp, store, report.traj_id,
+                                                 figures=False)[0])
+
+
 def test_integrity_counts_follow_their_definitions(small):
     exp, store, report, summary, runs, _ = small
     row = runs.filter(pl.col("filter_name") == "ekf").row(0, named=True)
     est = read_columns(store.estimates_path(report.traj_id, row["seed"], row["filter_id"]))
     truth = read_columns(store.truth_path(report.traj_id))
-    k = est["t"] >= exp.evaluation.skip_s
+    k = _scored(est["t"], exp)
     j = np.searchsorted(truth["t"], est["t"][k] - 1e-9)
     eh = np.hypot(est["pos_n"][k] - truth["pos_n"][j], est["pos_e"][k] - truth["pos_e"][j])
     a, b, c = est["pos_n_std"][k] ** 2, est["pos_e_std"][k] ** 2, est["pos_ne_cov"][k]
@@ -115,6 +247,11 @@ def test_integrity_counts_follow_their_definitions(small):
     assert row["mi_h"] == np.sum((eh > hpl) & (hpl <= al) & (eh <= al))
     assert row["hmi_h"] == np.sum((eh > al) & (hpl <= al))
     assert row["mean_hpl"] == pytest.approx(hpl.mean(), rel=1e-6)
+    assert row["mi_h_rate"] == pytest.approx(row["mi_h"] / k.sum())
+    f = next(f for f in summary["filters"] if f["filter"] == "ekf")
+    r = runs.filter(pl.col("filter_name") == "ekf")
+    assert f["samples"] == r["samples"].sum()
+    assert f["hmi_h_rate"] == pytest.approx(r["hmi_h"].sum() / r["samples"].sum())
 
 
 def test_figures_exist_and_the_report_links_them(small):
@@ -232,7 +369,7 @@ def test_bad_experiment_files_fail_before_any_job(tmp_path, capsys, edit, expect
 def test_evaluate_by_name_and_json_schema(small, capsys):
     exp, store, _, _, _, _ = small
     main(["--store", str(store.root), "evaluate", "small", "--json"])
-    out = json.loads(capsys.readouterr().out)
+    out = _strict_json(capsys.readouterr().out)  # strict: a NaN would raise
     assert out["experiment"] == exp.exp_id
     for key in ("filters", "consistency", "ttests", "figures", "report", "metrics_parquet",
                 "evaluation", "versus"):
