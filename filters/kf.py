@@ -2,8 +2,12 @@
 
 State (10): position (3) and velocity (3) in the origin tangent plane (NED m, m/s), the
 GPS Gauss-Markov position error (3) and the baro bias (1).  Constant-velocity model driven
-by white acceleration of PSD ``accel_psd`` (m^2/s^3).  The filter steps at every GPS fix and
-baro sample; updates use filterpy's Joseph-form ``update`` after a chi-square gate.
+by white acceleration of PSD ``accel_psd`` (m^2/s^3).  The first GPS fix initializes the
+state; the filter then steps at every later GPS fix and baro sample; updates use
+filterpy's Joseph-form ``update`` after a chi-square gate.  A filter locked out by its gate
+resets to a fix (``gps_reset_s``, :class:`~uavfusion.filters.kinematic.GpsReset`); the
+resets are ``extras["gps_reset"]``, a boolean per step.  The output's velocity is in the
+local-level NED frame at the estimated position (:mod:`uavfusion.filters.kinematic`).
 """
 
 from dataclasses import dataclass
@@ -12,9 +16,17 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
-from uavfusion.filters.kinematic import cv_matrices, events, measurement, tangent_velocity
+from uavfusion.filters.kinematic import (
+    GpsReset,
+    cv_matrices,
+    events,
+    local_level_output,
+    measurement,
+    reset_to_fix,
+    tangent_velocity,
+)
 from uavfusion.frames import UavfusionError
-from uavfusion.frames.config import positive
+from uavfusion.frames.config import non_negative, positive
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -22,10 +34,15 @@ class KfConfig(FilterConfig):
     type: str = "kf"
     sensors: tuple = ("gps", "baro")
     accel_psd: float = 2.0  #: white-acceleration PSD (m^2/s^3): how hard the vehicle maneuvers
+    #: GPS fixes rejected without a break for this long (s), counted from the first
+    #: rejected one after the last accepted fix, reset position and velocity to the next
+    #: rejected one (0: never)
+    gps_reset_s: float = 5.0
 
     def __post_init__(self):
         super().__post_init__()
         positive(self.accel_psd, "accel_psd")
+        non_negative(self.gps_reset_s, "gps_reset_s")
 
 
 def transition(dt, cfg, assumed):
@@ -81,19 +98,24 @@ def measurement_models(assumed, cfg):
     return (Hg, Rg), (Hb, Rb)
 
 
-def kinematic_output(cfg, streams, t, X, P, nis, rej):
-    """An :class:`Output` of the 10-state kinematic filters (no attitude)."""
+def kinematic_output(cfg, streams, t, X, P, nis, rej, resets):
+    """An :class:`Output` of the 10-state kinematic filters (no attitude): the tangent-plane
+    states ``X`` (n, 10) and covariances ``P`` (n, 10, 10) at the step times ``t`` (n,),
+    with the velocity in local-level NED; ``resets`` (n,) bool: the steps that reset to a
+    GPS fix (``extras["gps_reset"]``)."""
     n = len(t)
+    vel_n, P6 = local_level_output(streams, X, P)
     P9 = np.full((n, 9, 9), np.nan)
-    P9[:, :6, :6] = P[:, :6, :6]
+    P9[:, :6, :6] = P6
     sd = np.sqrt(np.abs(np.diagonal(P, axis1=1, axis2=2)))
     biases = {f"gps_err_{a}": (X[:, 6 + i], sd[:, 6 + i]) for i, a in enumerate("ned")}
     biases["baro_bias"] = (X[:, 9], sd[:, 9])
-    out = Output(t=t, pos_n=X[:, 0:3], vel_n=X[:, 3:6], q_nb=np.full((n, 4), np.nan), P=P9,
+    out = Output(t=t, pos_n=X[:, 0:3], vel_n=vel_n, q_nb=np.full((n, 4), np.nan), P=P9,
                  biases=biases)
     for j, s in enumerate(("gps", "baro")):
         if s in cfg.sensors and getattr(streams, s) is not None:
             out.nis[s], out.rejected[s] = nis[:, j], rej[:, j]
+    out.extras["gps_reset"] = np.asarray(resets, bool)
     return out
 
 
@@ -114,11 +136,11 @@ class KF:
         models = measurement_models(am, cfg)
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
-        ev = [e for e in events(streams, cfg.sensors) if e[0] >= t0]
-        times = sorted({e[0] for e in ev})
+        ev, times = events(streams, cfg.sensors, t0)
         n = len(times)
         X, P = np.empty((n, 10)), np.empty((n, 10, 10))
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
+        resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
         k, t_prev, j, trans = -1, t0, 0, {}
         for t in times:
             k += 1
@@ -140,7 +162,12 @@ class KF:
                 nis[k, which] = d2
                 if d2 > gates[which]:
                     rej[k, which] = True
+                    if which == 0 and lockout.rejected(t):
+                        kf.x, kf.P = reset_to_fix(kf.x, kf.P, z, R, am)
+                        resets[k] = True
                     continue
+                if which == 0:
+                    lockout.accepted()
                 kf.update(z, R=R, H=H)
             X[k], P[k] = kf.x, kf.P
-        return kinematic_output(cfg, streams, np.array(times), X, P, nis, rej)
+        return kinematic_output(cfg, streams, np.array(times), X, P, nis, rej, resets)

@@ -50,7 +50,13 @@ from numba import njit
 from uavfusion.filters import resample
 from uavfusion.filters.base import chi2_gate, register
 from uavfusion.filters.kf import KfConfig, initial, kinematic_output, measurement_models, transition
-from uavfusion.filters.kinematic import events, measurement, tangent_velocity
+from uavfusion.filters.kinematic import (
+    GpsReset,
+    events,
+    measurement,
+    reset_to_fix,
+    tangent_velocity,
+)
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import require
 
@@ -204,7 +210,9 @@ def _resample(Z, w, resampler, h, rng):
     """
     N = len(w)
     m, C = _moments(Z, w)
-    C /= 1.0 - w @ w  # unbiased: the mean is estimated too
+    unbias = 1.0 - w @ w  # unbiased: the mean is estimated too
+    if unbias > 1e-12:  # (all the weight on one particle: C = 0, nothing to unbias)
+        C /= unbias
     Z = Z[:, resampler(w, rng)]
     root = _sqrt(C)
     if h:
@@ -215,6 +223,20 @@ def _resample(Z, w, resampler, h, rng):
     # directions without spread (l-means that are exact functions of x) stay without
     return np.ascontiguousarray(m[:, None] + (root @ _sqrt(Cz, inverse=True))
                                 @ (Z - mz[:, None]))
+
+
+def _draw(x, P, N, rng):
+    """A new cloud of ``N`` equally weighted particles for the state ``x`` (10,) and
+    covariance ``P`` (10, 10) (the KF's order): the velocity drawn from its marginal, each
+    particle's linear-state means conditioned on its draw.  Returns ``Z`` (10, N), the
+    linear states' shared covariance (7, 7), the log-weights and weights (N,)."""
+    Z = np.tile(x[ORDER][:, None], (1, N))
+    L, G, Pl = _split(P[np.ix_(ORDER, ORDER)])
+    logw = np.full(N, -np.log(N))
+    none1, none2 = np.zeros(0), np.zeros((0, 10))
+    _propagate(Z, np.eye(10), rng.standard_normal((NS, N)), L, G, none2, none1, none2,
+               none2, logw, NONE)
+    return Z, Pl, logw, np.full(N, 1.0 / N)
 
 
 @register("pf", PfConfig)
@@ -235,24 +257,19 @@ class PF:
         # particles: columns of Z (10, N), the sampled velocity and the means of the
         # linear states; Pl (7, 7) the linear states' covariance, the same for every
         # particle (the models are linear and shared: only the means depend on its path)
-        Z = np.tile(x0[ORDER][:, None], (1, N))
-        L, G, Pl = _split(P0[np.ix_(ORDER, ORDER)])
-        logw = np.full(N, -np.log(N))
-        none1, none2 = np.zeros(0), np.zeros((0, 10))
-        _propagate(Z, np.eye(10), rng.standard_normal((NS, N)), L, G, none2, none1, none2,
-                   none2, logw, NONE)
-        w = np.full(N, 1.0 / N)
+        Z, Pl, logw, w = _draw(x0, P0, N, rng)
         mean_z, C_z = _moments(Z, w)
+        none1, none2 = np.zeros(0), np.zeros((0, 10))
         (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
         models = ((Hg[:, ORDER], Rg), (Hb[:, ORDER], Rb))
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         resampler = resample.METHODS[cfg.resample]
-        ev = [e for e in events(streams, cfg.sensors) if e[0] >= t0]
-        times = sorted({e[0] for e in ev})
+        ev, times = events(streams, cfg.sensors, t0)
         n = len(times)
         Xm, Pm = np.empty((n, 10)), np.empty((n, 10, 10))
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
+        resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
         ess = np.empty(n)
         clouds = []
         k, t_prev, j, trans = -1, t0, 0, {}
@@ -271,7 +288,7 @@ class PF:
             Fl = F[:, NS:]
             Sig = Fl @ Pl @ Fl.T + Q
             # gate each measurement of this time against the predicted mixture
-            Hs, zs, Rs = [], [], []
+            Hs, zs, Rs, fix = [], [], [], None
             if j < len(ev) and ev[j][0] == t:
                 mean = F @ mean_z
                 Pp = F @ C_z @ F.T + Sig
@@ -284,8 +301,19 @@ class PF:
                 nis[k, which] = d2
                 if d2 > gates[which]:
                     rej[k, which] = True
+                    if which == 0 and lockout.rejected(t):
+                        fix = (z, R)  # locked out by the gate: reset after this step
                     continue
+                if which == 0:
+                    lockout.accepted()
                 Hs.append(H), zs.append(z), Rs.append(R)
+            if dt <= 0 and not Hs and fix is None:  # the first step, nothing to fuse
+                ess[k] = 1.0 / np.sum(w * w)
+                Xm[k], Pm[k] = mean_z, C_z
+                Pm[k, NS:, NS:] += Pl
+                if self.keep_particles:
+                    clouds.append((Z[NS:NS + 3].T.astype(np.float32), w.astype(np.float32)))
+                continue
             eps = rng.standard_normal((NS, N))
             if not Hs:
                 L, G, Pl = _split(Sig)
@@ -323,7 +351,15 @@ class PF:
             w /= total
             logw -= np.log(total)
             ess[k] = 1.0 / np.sum(w * w)
-            if ess[k] < cfg.resample_threshold * N:
+            if fix is not None:
+                # re-initialize from the fix (filters.kinematic.reset_to_fix) and draw a
+                # new cloud around it, as at the start; the baro bias keeps its moments
+                mean_z, C_z = _moments(Z, w)
+                C_z[NS:, NS:] += Pl
+                x_r, P_r = reset_to_fix(mean_z[BACK], C_z[np.ix_(BACK, BACK)], *fix, am)
+                Z, Pl, logw, w = _draw(x_r, P_r, N, rng)
+                resets[k] = True
+            elif ess[k] < cfg.resample_threshold * N:
                 Z = _resample(Z, w, resampler, cfg.roughening, rng)
                 w = np.full(N, 1.0 / N)
                 logw = np.log(w)
@@ -333,7 +369,7 @@ class PF:
             if self.keep_particles:  # each particle's position (the mean it carries)
                 clouds.append((Z[NS:NS + 3].T.astype(np.float32), w.astype(np.float32)))
         Xm, Pm = Xm[:, BACK], Pm[:, BACK][:, :, BACK]  # to the KF's order
-        out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej)
+        out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej, resets)
         out.extras["ess"] = ess
         if self.keep_particles:
             out.extras["particles"] = clouds
