@@ -3,13 +3,15 @@
 ::
 
     [imu]  preset = "consumer"   gyro_bias_instability = 2.2e-5   rate_hz = 100
+           gyro_bias_instability_tau_s = 500   noise_density_convention = "allan"
     [gps]  pos_sigma_h_m = 2.5   pos_tau_s = 60   rate_hz = 5   outages = [[300, 330]]
-    [baro] quantization_m = 50   bias_m = 30
+    [baro] quantization_m = 0.1   bias_m = 30
     [mag]  declination_deg = 1.2 inclination_deg = 55 intensity_ut = 45
 
 Model keys are the fields of each sensor's params dataclass (a preset fills them first, the
 user's values override it).  Selection keys (``rate_hz``, ``phase_s``, ``dropout``,
-``outages``) do not change the dense generation; they say what a fusion run is fed.
+``outages``) do not change the dense generation; they say what a fusion run is fed (the
+IMU's ``rate_hz`` decimates by integration, :func:`uavfusion.sensors.select.select_imu`).
 """
 
 import math
@@ -60,6 +62,8 @@ class Selection:
 
 
 SELECT_KEYS = {f.name for f in fields(Selection)}
+#: keys of older sensors files, renamed when the bias instability became the Allan floor
+RENAMED = {f"{k}_bias_tau_s": f"{k}_bias_instability_tau_s" for k in ("gyro", "accel")}
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,10 @@ def sensor_from_table(name, table, source, where=None):
     model_keys = {f.name for f in fields(cls)}
     allowed = model_keys | SELECT_KEYS | {"preset"}
     for key in table:
+        if key in RENAMED:
+            raise UavfusionError(f"`{key}` in {where} of {source} was the Gauss-Markov "
+                                 f"correlation time; give `{RENAMED[key]}`, the averaging "
+                                 f"time of the Allan floor (1.89 x the correlation time)")
         if key not in allowed:
             raise UavfusionError(f"unknown key `{key}` in {where} of {source}"
                                  f"{suggest(key, allowed)}")

@@ -203,3 +203,11 @@ def test_one_sided_density_convention_gives_sqrt2_less_noise():
 
     with pytest.raises(UavfusionError, match="noise_density_convention"):
         sensors_from_dict({"imu": {"noise_density_convention": "two_sided"}}, "s.toml")
+
+
+def test_the_renamed_correlation_time_key_names_its_successor():
+    from uavfusion.frames import UavfusionError
+    from uavfusion.sensors.config import sensors_from_dict
+
+    with pytest.raises(UavfusionError, match="give `accel_bias_instability_tau_s`"):
+        sensors_from_dict({"imu": {"accel_bias_tau_s": 300.0}}, "s.toml")
