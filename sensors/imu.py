@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from uavfusion.frames.config import non_negative, positive
+from uavfusion.frames.config import non_negative, positive, require
 from uavfusion.sensors import noise
 
 DEG = np.pi / 180.0
@@ -79,8 +79,6 @@ class ImuParams:
     bias_gm_from_zero: bool = False
 
     def __post_init__(self):
-        from uavfusion.frames.config import require
-
         for name in self.__dataclass_fields__:
             if name == "noise_density_convention":
                 require(self.noise_density_convention in DENSITY_CONVENTIONS, name,

@@ -49,6 +49,10 @@ def test_decimated_samples_are_interval_means_that_keep_the_delta_angle():
         assert total == pytest.approx(np.sum(m[col][: len(m["t"])] * 0.001), abs=1e-9)
     # the first sample (t = 0) has no history: it is the first dense sample
     assert sel["t"][0] == 0.0 and sel[INTERVAL][0] == pytest.approx(0.001)
+    # with a phase the first sample averages the nominal interval before it
+    ph = select(m, Selection(rate_hz=50, phase_s=0.1), rng(1), name="imu")
+    assert ph["t"][0] == pytest.approx(0.1) and ph[INTERVAL][0] == pytest.approx(0.02)
+    assert ph["gyr_z"][0] == pytest.approx(np.mean(m["gyr_z"][81:101]), abs=1e-12)
     # outages and dropout still remove decimated samples, the others keep their interval
     cut = select(m, Selection(rate_hz=50, outages=((5, 6),)), rng(1), name="imu")
     assert not np.any((cut["t"] >= 5) & (cut["t"] < 6))
