@@ -35,7 +35,7 @@ from uavfusion.datasets.logs import (
     LogData,
     ardupilot_gps_lag,
     ardupilot_local_to_geodetic,
-    captured_stdout,
+    captured_output,
     clean_time,
     derive_origin,
     finish,
@@ -59,10 +59,13 @@ PARAM_PREFIXES = ("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE", "GPS_DELAY", "
                   "EK3_PRIMARY", "EKF_POS_DELAY", "EKF_VEL_DELAY")
 
 
+#: a stamp beyond this (us since boot, about 3 years) is damage, not time
+MAX_T_US = 10**14
+
+
 def _t(m):
-    if "TimeUS" in m:
-        return int(m["TimeUS"])
-    return int(m.get("TimeMS", 0)) * 1000
+    t = int(m["TimeUS"]) if "TimeUS" in m else int(m.get("TimeMS", 0)) * 1000
+    return t if 0 <= t < MAX_T_US else -1  # -1: dropped as going backwards
 
 
 def read_dataflash(path, instance=0, core=None):
@@ -79,7 +82,7 @@ def read_dataflash(path, instance=0, core=None):
     primary = {}  # family -> Counter of PI
     msgs, params = [], {}
     n = 0
-    with captured_stdout(P, "pymavlink"):
+    with captured_output(P, "pymavlink"):
         try:
             conn = mavutil.mavlink_connection(str(path))
         except Exception as exc:
@@ -347,6 +350,7 @@ def _truth(rows, P):
     else:
         rpy = np.radians(np.column_stack([_col(sim, k)[i] for k in ("Roll", "Pitch", "Yaw")]))
         q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
+    i = i[gps_outliers({"lat": _col(sim, "Lat")[i], "lon": _col(sim, "Lng")[i]}, P, tag="truth")]
     tf = t[i].astype(float)
     lat, lon, alt = _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i]
     if sim2:

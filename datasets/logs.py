@@ -33,11 +33,25 @@ class LogData:
 
 
 def clean_time(name, t_us, problems):
-    """Indices of samples with strictly increasing time; reports what was dropped."""
+    """Indices of samples with strictly increasing time; reports what was dropped: stamps
+    far from their neighbours' (bit-rot: more than 1 s and 50 sample intervals off the
+    median of the 5 around them), then those going backwards or repeated."""
     t = np.asarray(t_us, dtype=np.int64)
     if len(t) == 0:
         return np.arange(0)
     keep = np.ones(len(t), bool)
+    if len(t) >= 5:
+        from numpy.lib.stride_tricks import sliding_window_view
+
+        med = np.median(sliding_window_view(np.pad(t.astype(float), 2, mode="edge"), 5),
+                        axis=1)
+        step = max(float(np.median(np.abs(np.diff(t.astype(float))))), 1.0)
+        wild = np.abs(t - med) > max(1e6, 50 * step)
+        if wild.any():
+            problems.append(f"{name}: {int(wild.sum())} samples with a stamp far from their "
+                            "neighbours' were skipped")
+            idx = np.flatnonzero(~wild)
+            return idx[clean_time(name, t[idx], problems)]
     run_max = np.maximum.accumulate(t)
     keep[1:] = t[1:] > run_max[:-1]
     dropped = int((~keep).sum())
@@ -204,22 +218,58 @@ def ardupilot_gps_lag(params, texts, instance=0):
     return lag, f"{zero}: {tk} = {gtype} ({name}), {lag:g} s"
 
 
-@contextlib.contextmanager
-def captured_stdout(problems, tag):
-    """Run a block with stdout captured (pymavlink and pyulog print their warnings there);
-    each distinct line goes to ``problems`` once, prefixed by ``tag``, with a count."""
-    out = io.StringIO()
+def _flush_c_stdio():
     try:
-        with contextlib.redirect_stdout(out):
-            yield
-    finally:
-        seen = {}
-        for line in out.getvalue().splitlines():
-            key = re.sub(r"\d+", "N", line.strip())
-            if key:
-                seen.setdefault(key, [line.strip(), 0])[1] += 1
-        for first, n in seen.values():
-            problems.append(f"{tag}: {first}" + (f" ({n} times)" if n > 1 else ""))
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to reach: nothing buffered there
+        pass
+
+
+@contextlib.contextmanager
+def captured_output(problems, tag, max_lines=5):
+    """Run a block with its output captured, Python's and the C extensions' (pymavlink's
+    indexer writes "bad header" lines to file descriptor 2): each kind of line (numbers
+    masked) goes to ``problems`` once, prefixed by ``tag``, with a count; past ``max_lines``
+    kinds, one line says how many more."""
+    import os
+    import sys
+    import tempfile
+
+    out = io.StringIO()
+    saved = []
+    with tempfile.TemporaryFile() as f:
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        _flush_c_stdio()
+        try:
+            for fd in (1, 2):
+                saved.append((fd, os.dup(fd)))
+                os.dup2(f.fileno(), fd)
+        except OSError:  # no such descriptors (embedded interpreters): Python's output only
+            pass
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+                yield
+        finally:
+            _flush_c_stdio()
+            for fd, dup in saved:
+                os.dup2(dup, fd)
+                os.close(dup)
+            f.seek(0)
+            text = out.getvalue() + "\n" + f.read().decode("utf-8", "replace")
+    seen = {}
+    for line in text.splitlines():
+        key = re.sub(r"0x[0-9a-fA-F]+|\d+", "N", line.strip())
+        if key:
+            seen.setdefault(key, [line.strip(), 0])[1] += 1
+    kinds = list(seen.values())
+    for first, n in kinds[:max_lines]:
+        problems.append(f"{tag}: {first}" + (f" ({n} times)" if n > 1 else ""))
+    if len(kinds) > max_lines:
+        rest = sum(n for _, n in kinds[max_lines:])
+        problems.append(f"{tag}: {rest} more lines of {len(kinds) - max_lines} other kinds")
 
 
 def gps_vs_state(gps, state, lag_s=0.0):

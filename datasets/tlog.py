@@ -9,46 +9,66 @@ set), no vertical speed (derived from the fixes' altitude); SCALED_PRESSURE in h
 (turned into an ISA altitude); ATTITUDE in rad, ATTITUDE_QUATERNION [w, x, y, z];
 GLOBAL_POSITION_INT in 1e-7 deg, mm, cm/s.  Only the first system id seen (the vehicle)
 is read.
+
+The reference is the autopilot's output on the link, GLOBAL_POSITION_INT and ATTITUDE (one
+estimator: the AHRS's), named from ``AHRS_EKF_TYPE`` where PARAM_VALUE carries it ("AHRS
+output (EKF3)"; "simulator" for 10, SITL flying on the simulator's state); a telemetry log
+has no per-core estimator messages, so ``core`` is refused.  Latencies as the DataFlash
+reader takes them (``GPS_DELAY_MS = 0``: the driver's default lag; ``EKx_HGT_DELAY``), or
+PX4's ``EKF2_*_DELAY``.
 """
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers
+from uavfusion.datasets.logs import (
+    LogData,
+    ardupilot_gps_lag,
+    captured_output,
+    clean_time,
+    finish,
+    gps_outliers,
+)
 from uavfusion.frames import UavfusionError
 from uavfusion.sensors.baro import isa_altitude
 
 TYPES = ["RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "GPS_RAW_INT", "SCALED_PRESSURE",
          "ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "SYSTEM_TIME", "HEARTBEAT",
-         "STATUSTEXT"]
+         "STATUSTEXT", "PARAM_VALUE"]
 G0 = 9.80665
 
 
-def read_tlog(path, instance=0):
+def read_tlog(path, instance=0, core=None):
     from pymavlink import mavutil
 
-    try:
-        conn = mavutil.mavlink_connection(str(path))
-    except Exception as exc:
-        raise UavfusionError(f"{path}: not a readable MAVLink telemetry log ({exc})") from None
+    if core is not None:
+        raise UavfusionError(f"{path}: --core {core}: a telemetry log carries only the "
+                             "autopilot's output, no estimator cores")
     rows = {t: [] for t in TYPES}
     log = LogData(str(path), "tlog")
     sysid, n = None, 0
-    try:
-        while True:
-            m = conn.recv_match(type=TYPES)
-            if m is None:
-                break
-            if m.get_type() == "BAD_DATA":
-                continue
-            if sysid is None and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
-                sysid = m.get_srcSystem()
-            if sysid is not None and m.get_srcSystem() != sysid:
-                continue
-            n += 1
-            rows[m.get_type()].append(m.to_dict())
-    except Exception as exc:
-        log.problems.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
+    with captured_output(log.problems, "pymavlink"):
+        try:
+            conn = mavutil.mavlink_connection(str(path))
+        except Exception as exc:
+            raise UavfusionError(f"{path}: not a readable MAVLink telemetry log "
+                                 f"({exc})") from None
+        try:
+            while True:
+                m = conn.recv_match(type=TYPES)
+                if m is None:
+                    break
+                if m.get_type() == "BAD_DATA":
+                    continue
+                if sysid is None and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    sysid = m.get_srcSystem()
+                if sysid is not None and m.get_srcSystem() != sysid:
+                    continue
+                n += 1
+                rows[m.get_type()].append(m.to_dict())
+        except Exception as exc:
+            log.problems.append(f"reading stopped after {n} messages ({type(exc).__name__}: "
+                                f"{exc})")
     if n == 0:
         raise UavfusionError(f"{path}: no MAVLink messages could be read")
     P = log.problems
@@ -57,6 +77,8 @@ def read_tlog(path, instance=0):
     if fw:
         log.meta["firmware"] = fw[0]
         log.meta["vehicle"] = fw[0].split()[0]
+    params = {r["param_id"]: float(r["param_value"]) for r in rows["PARAM_VALUE"]}
+    _latencies(log, params, texts, instance)
     st = rows["SYSTEM_TIME"]
     unix_to_boot = None
     if st:
@@ -119,7 +141,33 @@ def read_tlog(path, instance=0):
     else:
         P.append("no SCALED_PRESSURE: no baro")
     log.reference = _reference(rows, P, boot_us, col)
+    if log.reference is not None:
+        ahrs = params.get("AHRS_EKF_TYPE")
+        px4 = "EKF2_GPS_DELAY" in params or log.meta.get("vehicle") == "PX4"
+        log.meta["estimator"] = ("simulator" if ahrs == 10 else "PX4 (selected estimator "
+                                 "output)" if px4 else "AHRS output" + (
+                                     f" (EKF{ahrs:g})" if ahrs in (2, 3) else ""))
     return finish(log)
+
+
+def _latencies(log, params, texts, instance):
+    """``meta["latency_s"]`` / ``["latency_source"]`` (and the delay parameters) of the
+    autopilot on the link: PX4's ``EKF2_*_DELAY`` as they are, else ArduPilot's meaning."""
+    keep = ("AHRS_EKF_TYPE", "GPS_TYPE", "GPS_DELAY", "GPS1_", "GPS2_", "EK2_HGT_DELAY",
+            "EK3_HGT_DELAY", "EKF2_GPS_DELAY", "EKF2_BARO_DELAY", "EKF2_MAG_DELAY")
+    log.meta["parameters"] = {k: v for k, v in params.items() if k.startswith(keep)}
+    if "EKF2_GPS_DELAY" in params:
+        lat = {s: params.get(f"EKF2_{k}_DELAY", 0.0) / 1000.0
+               for s, k in (("gps", "GPS"), ("baro", "BARO"), ("mag", "MAG"))}
+        src = {s: f"EKF2_{k}_DELAY = {params.get(f'EKF2_{k}_DELAY', 0.0):g} ms"
+               for s, k in (("gps", "GPS"), ("baro", "BARO"), ("mag", "MAG"))}
+    else:
+        lag, how = ardupilot_gps_lag(params, texts, instance)
+        lat, src = {"gps": lag, "baro": 0.0, "mag": 0.0}, {"gps": how}
+        ekf = {2: "EK2_HGT_DELAY", 3: "EK3_HGT_DELAY"}.get(params.get("AHRS_EKF_TYPE"))
+        if ekf and params.get(ekf, 0) > 0:
+            lat["baro"], src["baro"] = params[ekf] / 1000.0, f"{ekf} = {params[ekf]:g} ms"
+    log.meta["latency_s"], log.meta["latency_source"] = lat, src
 
 
 def _reference(rows, P, boot_us, col):

@@ -4,13 +4,21 @@ IMU from ``sensor_combined``; GPS from ``vehicle_gps_position`` (or ``sensor_gps
 field layouts (integer ``lat``/``lon`` 1e-7 deg and ``alt`` mm in PX4 <= 1.13, float
 ``latitude_deg``/``longitude_deg``/``altitude_*_m`` from 1.14); baro from ``vehicle_air_data``
 (or the old ``sensor_combined`` baro fields); magnetometer from ``vehicle_magnetometer``
-(gauss -> tesla); the onboard EKF2 estimate from ``vehicle_attitude`` (q is [w, x, y, z]),
-``vehicle_local_position`` and ``vehicle_global_position``; in SITL logs the simulator's
+(gauss -> tesla); the onboard estimate (:func:`choose_instance`) from one EKF2 instance's
+``estimator_attitude`` (q is [w, x, y, z]), ``estimator_local_position`` and
+``estimator_global_position`` where the log has the multi-instance topics (PX4 1.12+: the
+instance ``estimator_selector_status`` selected longest, or ``core``; "PX4 EKF2 instance
+N"), else the selected output ``vehicle_attitude``, ``vehicle_local_position`` and
+``vehicle_global_position`` (named by ``SYS_MC_EST_GROUP``: "PX4 EKF2", or LPE and the Q
+attitude estimator in old logs); in SITL logs the simulator's
 true state from ``vehicle_attitude_groundtruth`` (attitude, body rates) and
 ``vehicle_global_position_groundtruth`` (position, velocity, or the velocity of
 ``vehicle_local_position_groundtruth``), on the attitude's times.  ``timestamp_sample`` is
 used where present.  Heights are ellipsoidal where the log has them (``alt_ellipsoid``); an
 AMSL altitude (reference, truth) is shifted by the GPS's own ellipsoid - AMSL offset.
+Latencies (``meta["latency_s"]``): ``EKF2_GPS_DELAY``, ``EKF2_BARO_DELAY``, ``EKF2_MAG_DELAY``
+(ms, taken as they are: 0 means none in PX4; PX4's defaults 110, 0, 0 ms where not logged),
+``LPE_GPS_DELAY`` (s) for a log flown on LPE.
 """
 
 import numpy as np
@@ -22,6 +30,8 @@ from uavfusion.frames import UavfusionError
 TOPICS = ["sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_air_data",
           "vehicle_magnetometer", "vehicle_attitude", "vehicle_local_position",
           "vehicle_global_position", "estimator_states", "estimator_status",
+          "estimator_selector_status", "estimator_attitude", "estimator_local_position",
+          "estimator_global_position",
           "vehicle_attitude_groundtruth", "vehicle_global_position_groundtruth",
           "vehicle_local_position_groundtruth"]
 
@@ -41,7 +51,12 @@ def _time(d):
     return d["timestamp"]
 
 
-def read_ulog(path, instance=0):
+#: ``SYS_MC_EST_GROUP`` -> the estimator that made ``vehicle_attitude`` and the positions
+EST_GROUP = {0: "PX4 INAV", 1: "PX4 LPE (attitude_estimator_q)", 2: "PX4 EKF2",
+             3: "PX4 attitude_estimator_q"}
+
+
+def read_ulog(path, instance=0, core=None):
     import contextlib
     import io
 
@@ -72,7 +87,10 @@ def read_ulog(path, instance=0):
     params = ulog.initial_parameters
     log.meta["parameters"] = {k: float(v) for k, v in params.items()
                               if k.startswith(("EKF2_GPS", "EKF2_BARO", "EKF2_MAG", "IMU_",
-                                               "SENS_BOARD", "MAV_TYPE", "SYS_AUTOSTART"))}
+                                               "SENS_BOARD", "MAV_TYPE", "SYS_AUTOSTART",
+                                               "SYS_MC_EST_GROUP", "EKF2_MULTI",
+                                               "LPE_GPS_DELAY"))}
+    _latencies(log.meta)
 
     sc = _get(ulog, "sensor_combined", instance)
     if sc is None:
@@ -140,15 +158,76 @@ def read_ulog(path, instance=0):
     else:
         P.append("topic vehicle_magnetometer missing: no magnetometer")
 
-    log.reference = _reference(ulog, log, P)
+    k = choose_instance(ulog, core, P, path)
+    if k is None:
+        topics = ("vehicle_attitude", "vehicle_local_position", "vehicle_global_position")
+        group = log.meta["parameters"].get("SYS_MC_EST_GROUP", 2)
+        name = EST_GROUP.get(int(group), f"PX4 (SYS_MC_EST_GROUP {group:g})")
+        sel = _get(ulog, "estimator_selector_status")
+        if sel is not None and len(sel["primary_instance"]):
+            ids = sorted({int(x) for x in sel["primary_instance"]})
+            name += (f" instance {ids[0]}" if len(ids) == 1 else
+                     f" (the selected instance: {', '.join(map(str, ids))})")
+        att, lp, gp = (_get(ulog, n) for n in topics)
+    else:
+        name = f"PX4 EKF2 instance {k}"
+        att, lp, gp = (_get(ulog, n, k) for n in ("estimator_attitude",
+                                                   "estimator_local_position",
+                                                   "estimator_global_position"))
+    log.reference = _reference(att, lp, gp, log, P)
+    if log.reference is not None:
+        log.meta["estimator"] = name
     log.truth = _truth(ulog, log, P)
     return finish(log)
 
 
-def _reference(ulog, log, P):
-    att = _get(ulog, "vehicle_attitude")
-    lp = _get(ulog, "vehicle_local_position")
-    gp = _get(ulog, "vehicle_global_position")
+def _latencies(meta):
+    """``meta["latency_s"]`` and ``meta["latency_source"]`` from the EKF2 (or LPE) delays."""
+    p = meta["parameters"]
+    lat, src = {}, {}
+    for s, k, default in (("gps", "EKF2_GPS_DELAY", 110.0), ("baro", "EKF2_BARO_DELAY", 0.0),
+                          ("mag", "EKF2_MAG_DELAY", 0.0)):
+        v = p.get(k)
+        lat[s] = (default if v is None else max(float(v), 0.0)) / 1000.0
+        src[s] = f"{k} = {v:g} ms" if v is not None else f"{k} not logged: PX4's default " \
+            f"{default:g} ms"
+    if p.get("SYS_MC_EST_GROUP") == 1 and "LPE_GPS_DELAY" in p:
+        lat["gps"] = float(p["LPE_GPS_DELAY"])
+        src["gps"] = f"LPE_GPS_DELAY = {p['LPE_GPS_DELAY']:g} s"
+    meta["latency_s"], meta["latency_source"] = lat, src
+
+
+def choose_instance(ulog, core, P, path):
+    """The EKF2 instance whose ``estimator_attitude`` and ``estimator_local_position`` give
+    the reference: ``core``, else the one ``estimator_selector_status`` had as primary the
+    longest; None where the log has no such per-instance topics (or no selector, unless
+    ``core`` asks), meaning the selected output ``vehicle_*``."""
+    have = sorted({d.multi_id for d in ulog.data_list if d.name == "estimator_attitude"}
+                  & {d.multi_id for d in ulog.data_list
+                     if d.name == "estimator_local_position"})
+    if core is not None:
+        if core not in have:
+            has = f"instances {', '.join(map(str, have))}" if have else "none"
+            raise UavfusionError(f"{path}: --core {core}: no estimator_attitude and "
+                                 f"estimator_local_position for that EKF2 instance (the log "
+                                 f"has {has})")
+        return core
+    sel = _get(ulog, "estimator_selector_status")
+    if sel is None or not have or not len(sel["primary_instance"]):
+        return None
+    t = sel["timestamp"].astype(float)
+    pi = sel["primary_instance"].astype(int)
+    dt = np.diff(np.append(t, t[-1] + (np.median(np.diff(t)) if len(t) > 1 else 1.0)))
+    share = {k: float(dt[pi == k].sum()) for k in have}
+    best = max(have, key=lambda k: share[k])
+    if len(set(pi)) > 1:
+        P.append(f"reference: the estimator selector switched between EKF2 instances "
+                 f"{', '.join(map(str, sorted(set(pi))))}; the reference is instance {best} "
+                 f"throughout (primary {share[best] / dt.sum():.0%} of the time)")
+    return best
+
+
+def _reference(att, lp, gp, log, P):
     if att is None or (lp is None and gp is None):
         P.append("no onboard estimate (vehicle_attitude and vehicle_local/global_position)")
         return None

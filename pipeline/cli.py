@@ -321,9 +321,13 @@ def cmd_import(args):
 
     store = _store(args)
     traj_id, log = import_log(args.log, store, name=args.name,
-                              allow_partial=args.allow_partial, instance=args.instance)
+                              allow_partial=args.allow_partial, instance=args.instance,
+                              core=args.core)
     for p in log.problems:
         print(f"uavfusion: warning: {args.log}: {p}", file=sys.stderr)
+    lag = log.meta["gps_latency"]
+    print(f"uavfusion: {args.log}: reference: {log.meta.get('estimator', 'none')}; GPS "
+          f"latency {lag['latency_s']:.3f} s ({lag['source']})", file=sys.stderr)
     counts = {k: len(v["t"]) for k, v in log.tables.items()}
     onboard = None
     if log.truth is not None:
@@ -334,7 +338,8 @@ def cmd_import(args):
         _print_json({"trajectory": traj_id, "samples": counts, "problems": log.problems,
                      "reference": None if log.reference is None else len(log.reference["t"]),
                      "truth": None if log.truth is None else len(log.truth["t"]),
-                     "onboard_vs_truth": onboard, "origin": log.origin})
+                     "onboard_vs_truth": onboard, "origin": log.origin,
+                     "estimator": log.meta.get("estimator"), "gps_latency": lag})
     else:
         print(traj_id)
 
@@ -408,6 +413,9 @@ def build_parser():
     sp.add_argument("log", help="log file")
     sp.add_argument("--name", help="name of the trajectory (default: the file name)")
     sp.add_argument("--instance", type=int, default=0, help="sensor instance (default 0)")
+    sp.add_argument("--core", type=int, default=None, metavar="N",
+                    help="reference from EKF core N (ArduPilot) or EKF2 instance N (PX4) "
+                         "(default: the primary)")
     sp.add_argument("--allow-partial", action="store_true",
                     help="store the log even without the minimum for fusion")
     sp.add_argument("--json", action="store_true", help="machine-readable output")

@@ -2,8 +2,13 @@
 
 Its measurements go under seed 0 (with the assumed sensor parameters a filter should start
 from in their metadata: an IMU preset (:func:`imu_preset`), the receiver's median reported
-accuracy for GPS, a loose baro bias), and the autopilot's own estimate goes in
-``reference/`` with the truth table's columns, marked ``kind = "reference"``.  A simulator's
+accuracy for GPS, a loose baro bias, the latencies the autopilot assumed), and one onboard
+estimator's output goes in ``reference/`` with the truth table's columns, marked ``kind =
+"reference"``, its metadata naming the estimator (``estimator = "EKF3 core 0"``; the
+readers choose it, ``core`` picks another core or instance).  A log with no estimator
+messages imports without a reference.  Where the log has a truth, the GPS lag is also
+estimated from the data (:func:`gps_latency_check`) and a disagreement with the assumed one
+of more than 50 ms is reported.  A simulator's
 log (PX4 or ArduPilot SITL) that holds the simulated vehicle's true state also gets a
 ``truth/`` table (``truth = "simulator"``): the filters are then scored against the truth,
 and so is the onboard estimate (``pipeline.fusion.onboard_metrics``).  Nothing is written
@@ -17,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uavfusion.datasets.logs import estimate_gps_lag, gps_vs_state
 from uavfusion.datasets.schema import TRUTH
 from uavfusion.datasets.store import table_from_columns, write_table, write_text
 from uavfusion.frames import UavfusionError
@@ -26,7 +32,10 @@ from uavfusion.sensors import baro, gps, imu, mag
 READERS = {".ulg": "ulog", ".bin": "dataflash", ".log": "dataflash", ".tlog": "tlog"}
 
 
-def read_log(path, instance=0):
+def read_log(path, instance=0, core=None):
+    """The :class:`~uavfusion.datasets.logs.LogData` of a log: sensor ``instance``, the
+    reference from estimator core (or PX4 instance) ``core`` (default: the reader's choice,
+    the primary)."""
     path = Path(path)
     if not path.is_file():
         raise UavfusionError(f"{path}: no such file")
@@ -39,14 +48,14 @@ def read_log(path, instance=0):
     if kind == "tlog":
         from uavfusion.datasets.tlog import read_tlog
 
-        return read_tlog(path, instance)
+        return read_tlog(path, instance, core)
     if kind == "dataflash":
         from uavfusion.datasets.dataflash import read_dataflash
 
-        return read_dataflash(path, instance)
+        return read_dataflash(path, instance, core)
     from uavfusion.datasets.ulog import read_ulog
 
-    return read_ulog(path, instance)
+    return read_ulog(path, instance, core)
 
 
 #: below this IMU rate (Hz) a strapdown INS cannot follow a multirotor's motion
@@ -61,7 +70,7 @@ def _check_imu_rate(log):
     imu_t = log.tables.get("imu", {}).get("t")
     if imu_t is None or len(imu_t) < 3:
         return
-    rate = 1.0 / float(np.median(np.diff(imu_t)))
+    rate = round(1.0 / float(np.median(np.diff(imu_t))), 1)  # as printed
     if rate < MIN_INS_RATE_HZ:
         log.problems.append(
             f"imu: logged at {rate:.1f} Hz, below the {MIN_INS_RATE_HZ:g} Hz an INS needs: the "
@@ -69,17 +78,43 @@ def _check_imu_rate(log):
             "SDLOG_PROFILE high rate, ArduPilot INS_LOG_BAT_MASK)")
 
 
+#: above this difference (s) between the assumed GPS lag and the data's, the import warns
+LAG_WARN_S = 0.05
+
+
 def _latencies(log):
     """Latencies (s) the autopilot was configured with, from the stamp back to the time of
-    validity: PX4's ``EKF2_GPS_DELAY``, ``EKF2_BARO_DELAY``, ``EKF2_MAG_DELAY``, ArduPilot's
-    ``GPS_DELAY_MS`` (``GPS1_DELAY_MS`` from 4.5), all in ms; 0 where the log does not say
-    (ArduPilot's 0, "the driver's default", included)."""
-    p = log.meta.get("parameters", {})
-    gps_ms = next((p[k] for k in ("EKF2_GPS_DELAY", "GPS_DELAY_MS", "GPS1_DELAY_MS")
-                   if k in p), 0.0)
-    ms = {"gps": gps_ms, "baro": p.get("EKF2_BARO_DELAY", 0.0),
-          "mag": p.get("EKF2_MAG_DELAY", 0.0)}
-    return {k: max(float(v), 0.0) / 1000.0 for k, v in ms.items()}
+    validity, as the reader found them (``meta["latency_s"]``: each autopilot's meaning of
+    its parameters); 0 for a sensor the reader says nothing of."""
+    lat = log.meta.get("latency_s", {})
+    return {k: max(float(lat.get(k, 0.0)), 0.0) for k in ("gps", "baro", "mag")}
+
+
+def gps_latency_check(log):
+    """The GPS latency used and, against each state the log has (``reference``, ``truth``),
+    the raw GPS's horizontal RMS (m) at its stamps and at stamp - latency, and the lag the
+    data show (:func:`uavfusion.datasets.logs.estimate_gps_lag`, None where the vehicle
+    hardly moved).  A problem line when the truth's lag is more than ``LAG_WARN_S`` from the
+    one used."""
+    g = log.tables.get("gps")
+    lag = _latencies(log)["gps"]
+    out = {"latency_s": lag, "source": log.meta.get("latency_source", {}).get("gps", "")}
+    if g is None or len(g["t"]) < 2:
+        return out
+    for name, state in (("reference", log.reference), ("truth", log.truth)):
+        if state is None or len(state["t"]) < 2:
+            continue
+        est = estimate_gps_lag(g, state)
+        r0, r1 = gps_vs_state(g, state, 0.0), gps_vs_state(g, state, lag)
+        out[name] = {"rmse_at_stamp_m": r0 if np.isfinite(r0) else None,
+                     "rmse_at_latency_m": r1 if np.isfinite(r1) else None,
+                     "lag_estimate_s": None if est is None else est["lag_s"]}
+    est = out.get("truth", {}).get("lag_estimate_s")
+    if est is not None and abs(est - lag) > LAG_WARN_S:
+        log.problems.append(
+            f"gps: the data show a lag of {est:.3f} s against the simulator's truth, the "
+            f"autopilot assumed {lag:.3f} s ({out['source']})")
+    return out
 
 
 def imu_preset(log):
@@ -132,12 +167,14 @@ def _assumed_params(log):
     }
 
 
-def import_log(path, store, *, name=None, allow_partial=False, instance=0):
-    """Import ``path``; returns ``(traj_id, log)``."""
-    log = read_log(path, instance)
+def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=None):
+    """Import ``path``; returns ``(traj_id, log)``; ``log.meta["gps_latency"]`` holds
+    :func:`gps_latency_check`'s result."""
+    log = read_log(path, instance, core)
     path = Path(path)
     have = {k for k, v in log.tables.items() if len(v["t"])}
     _check_imu_rate(log)
+    log.meta["gps_latency"] = gps_latency_check(log)
     if not allow_partial and ("imu" not in have or not ({"gps", "baro"} & have)):
         has = ", ".join(sorted(have)) or "nothing"
         raise UavfusionError(f"{path}: not enough for fusion (has {has}; needs an IMU and GPS "

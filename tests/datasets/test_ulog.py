@@ -205,8 +205,8 @@ def test_below_the_minimum_is_refused_unless_allow_partial(store, monkeypatch):
 
     real = importer.read_log
 
-    def no_imu(path, instance=0):
-        log = real(path, instance)
+    def no_imu(path, instance=0, core=None):
+        log = real(path, instance, core)
         log.tables.pop("imu")
         return log
 
