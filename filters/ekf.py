@@ -55,6 +55,7 @@ from uavfusion.filters.ins import (
     radii_h,
     rotvec_mul_quat,
 )
+from uavfusion.filters.model import sampling_variance
 from uavfusion.filters.segments import imu_segments, window
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
@@ -383,16 +384,16 @@ def reset_to_gps(x, P, y, R, flat):
 
 
 #: the scalars of :func:`ekf_run`, packed in one float array
-(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, O_SAMPLED,
- N_OPT) = range(12)
+(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
 #: started being rejected (NaN while they are accepted) and the number of resets
 G_REJ0, G_RESETS = 0, 1
 
 
 @njit(cache=True)
-def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t, baro_z,
-            mag_t, mag_m, fake_t, fake_p, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset):
+def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
+            baro_z, mag_t, mag_m, fake_t, fake_p, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn,
+            o_reset):
     """Run the filter over the IMU steps of one segment (no gap inside).
 
     Each measurement is fused at the first step at or after its time of validity, against
@@ -403,6 +404,8 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, ba
     lock-out clock and the reset count across chunks.  ``fake_t``: times of a fake
     horizontal position ``fake_p`` (the start, sigma ``sqrt(opts[O_NOAID])``) fused when the
     filter has no GPS, as EKF2 does without aiding, so the tilt stays observable.
+    ``q_samp`` (n, 2): the attitude and velocity variance of integrating instantaneous IMU
+    samples (:func:`uavfusion.filters.model.sampling_variance`) added at each step.
 
     Returns (status, step): 0 ok, 1 non-finite state, 2 covariance not positive definite.
     """
@@ -410,7 +413,7 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, ba
     flat = opts[O_FLAT] > 0.5
     g_flat, origin_h = opts[O_G], opts[O_H0]
     scale_q, scale_r, reset_s = opts[O_SQ], opts[O_SR], opts[O_RESET]
-    mean_imu, sampled = opts[O_MEAN] > 0.5, opts[O_SAMPLED] > 0.5
+    mean_imu = opts[O_MEAN] > 0.5
     ig, ib, im, iff = 0, 0, 0, 0
     w_ie, w_en = np.empty(3), np.empty(3)
     C = np.empty((3, 3))
@@ -492,8 +495,9 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, ba
             ea = np.exp(-dt / par[TAU_G])
             fill_qd_diag(dt, par, scale_q, qd)
             qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
-            if sampled:
-                sampling_noise(imu_f[k - 1], imu_f[k], imu_w[k - 1], imu_w[k], dt, qd)
+            for i in range(3):
+                qd[IA + i] += q_samp[k, 0]
+                qd[IV + i] += q_samp[k, 1]
             propagate_cov(P, F, dt, ea, qd, A)
             for i in range(NX):
                 if not np.isfinite(x[i]):
@@ -575,22 +579,6 @@ def ekf_run(imu_t, imu_f, imu_w, x, P, par, opts, gates, gps_t, gps_p, gps_v, ba
         if k % 100 == 0 and not _is_pd(P):
             return 2, k
     return 0, n
-
-
-@njit(cache=True)
-def sampling_noise(f0, f1, w0, w1, dt, qd):
-    """Add to ``qd`` the error of integrating point samples of the IMU (what a log that
-    keeps one sample every few tens of ms holds): the rate and specific force between two
-    samples are unknown beyond their line, so each axis' increment is uncertain by about
-    ``dt |sample difference| / sqrt(12)``; its variance, averaged over the body axes, goes
-    to each navigation axis of the attitude and the velocity."""
-    sw, sf = 0.0, 0.0
-    for i in range(3):
-        sw += (w1[i] - w0[i]) ** 2
-        sf += (f1[i] - f0[i]) ** 2
-    for i in range(3):
-        qd[IA + i] += dt * dt * sw / 36.0
-        qd[IV + i] += dt * dt * sf / 36.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -727,6 +715,7 @@ class EKF:
         fake_p = np.ascontiguousarray(x[0:3].copy())
         f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
+        q_samp = sampling_variance(t, f_m, w_m, opts[O_MEAN] > 0.5)
         # chunks of the IMU steps: x and P carry over (the loop updates them in place); a
         # chunk starts one sample early so its first prediction starts where the last ended
         step = n if on_chunk is None else max(2, int(round(chunk_s / np.median(np.diff(t)))))
@@ -746,7 +735,8 @@ class EKF:
             (ft,) = win(fake_t)
             o = slice(k0 + s0, k0 + b)
             keep = rec.row(k0 + s0)
-            status, kk = ekf_run(t[s0:b], f_m[s0:b], w_m[s0:b], x, P, par, opts, gates, gt, gp,
+            status, kk = ekf_run(t[s0:b], f_m[s0:b], w_m[s0:b], q_samp[s0:b], x, P, par, opts,
+                                 gates, gt, gp,
                                  gv, bt, bz, mt, mm, ft, fake_p, gstate, rec.x[o], rec.P[o],
                                  rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o])
             if a > 0:  # the overlap row was the last chunk's: keep its update records
@@ -842,8 +832,7 @@ def run_options(streams, cfg):
     opts[O_G], opts[O_H0] = streams.g_flat, streams.origin[2]
     opts[O_SQ], opts[O_SR] = cfg.process_noise_scale, cfg.measurement_noise_scale
     opts[O_RESET] = cfg.gps_reset_s
-    mean = bool(streams.imu.get("interval_mean", False))
-    opts[O_MEAN], opts[O_SAMPLED] = float(mean), float(not mean)
+    opts[O_MEAN] = float(bool(streams.imu.get("interval_mean", False)))
     opts[O_NOAID] = cfg.no_gps_sigma_m ** 2
     return opts
 

@@ -145,3 +145,48 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
     for name, p in (("imu", imu), ("gps", gps), ("baro", baro), ("mag", mag)):
         kw[f"{name}_latency"] = float(p.latency_s) if p is not None else 0.0
     return AssumedModel(**kw)
+
+
+#: the window (s) over which :func:`sampling_variance` averages the sample differences
+SAMPLING_WINDOW_S = 1.0
+
+
+def sampling_variance(t, acc, gyr, interval_mean):
+    """Per IMU step, the variance (rad^2, (m/s)^2 per navigation axis) of integrating
+    instantaneous IMU samples, derived from the samples themselves.
+
+    A logged IMU that keeps one filtered sample every 10-40 ms (ArduPilot's IMU message,
+    a sub-sampled PX4 log) holds the rate and specific force at the stamps, not their means
+    over the interval: vibration and maneuvers between samples alias into them.  The
+    strapdown takes the interval's mean as the average of its two end samples; when the
+    signal varies faster than the samples, each sample is off the interval mean by the
+    fast part of the signal, of variance ``E[d^2] / 2`` per axis (``d`` the difference of
+    successive samples).  Summed over many steps the trapezoid weighs every sample once, so
+    the integrated attitude (velocity) walks by ``dt^2 E[d^2] / 2`` per axis and step; summed
+    over the body axes and spread over the three navigation axes, ``dt^2 E|d|^2 / 6``.
+    ``E|d|^2`` is the mean of ``|d|^2`` over :data:`SAMPLING_WINDOW_S` around the step
+    (quiet and dynamic phases get their own).  A stream of interval means (a generation decimated by
+    integration, ``sensors.select.select_imu``) carries the mean exactly: zeros.
+
+    Parameters
+    ----------
+    t : (n,) s.  acc, gyr : (n, 3) m/s^2, rad/s.  interval_mean : bool.
+
+    Returns
+    -------
+    (n, 2) : column 0 the attitude's variance per axis (rad^2), column 1 the velocity's
+    ((m/s)^2), for the step that ends at each sample (row 0 is zero).
+    """
+    t = np.asarray(t, float)
+    n = len(t)
+    out = np.zeros((n, 2))
+    if interval_mean or n < 3:
+        return out
+    dt = np.diff(t)
+    k = max(1, int(round(SAMPLING_WINDOW_S / float(np.median(dt)))))
+    kernel = np.ones(k) / k
+    for j, x in enumerate((gyr, acc)):
+        d2 = np.sum(np.diff(np.asarray(x, float), axis=0) ** 2, axis=1)
+        pad = np.concatenate([np.full(k // 2, d2[0]), d2, np.full(k - 1 - k // 2, d2[-1])])
+        out[1:, j] = dt**2 * np.convolve(pad, kernel, mode="valid") / 6.0
+    return out

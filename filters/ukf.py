@@ -28,6 +28,7 @@ from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
 from uavfusion.filters.gpsins import baro_height, gps_fix, mag_heading, tilt_variance
 from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
+from uavfusion.filters.model import sampling_variance
 from uavfusion.frames.config import positive
 
 
@@ -225,6 +226,7 @@ class UKF:
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
         n = len(t)
         flat, g, mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
+        q_samp = sampling_variance(t, f_m, w_m, mean)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                  chi2_gate(cfg.gate_prob, 1))
         s_r = cfg.measurement_noise_scale
@@ -252,10 +254,10 @@ class UKF:
                     dt = t[k] - t[k - 1]
                     a = k if mean else k - 1
                     Q = Qs[step[k - 1]]
-                    if opts[K.O_SAMPLED] > 0.5 or par[K.Q_MB] > 0:
+                    if not mean or par[K.Q_MB] > 0:
                         qd = np.zeros(K.NS)
-                        if opts[K.O_SAMPLED] > 0.5:
-                            K.sampling_noise(f_m[k - 1], f_m[k], w_m[k - 1], w_m[k], dt, qd)
+                        qd[K.IA:K.IA + 3] = q_samp[k, 0]
+                        qd[K.IV:K.IV + 3] = q_samp[k, 1]
                         if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
                             quat_to_dcm(x[6:10], C)
                             qd[K.IMB] = (par[K.Q_MB] * abs(K.heading_rate(C, w_m[k])) * dt

@@ -155,9 +155,12 @@ def load_streams(store, traj, seed, sensors, selection=None):
     imu = tables["imu"]
     gps = tables["gps"]
     streams = base.Streams(
+        # a generation's IMU is decimated by integration (interval means); a log's samples
+        # are taken as instantaneous (ArduPilot's IMU message, PX4's logged sub-sample)
         imu=None if imu is None else dict(
             t=imu["t"], acc=np.column_stack([imu[f"acc_{a}"] for a in "xyz"]),
-            gyr=np.column_stack([imu[f"gyr_{a}"] for a in "xyz"])),
+            gyr=np.column_stack([imu[f"gyr_{a}"] for a in "xyz"]),
+            interval_mean=not traj.is_log),
         gps=None if gps is None else dict(
             t=gps["t"], pos=np.column_stack([gps["pos_n"], gps["pos_e"], gps["pos_d"]]),
             llh=np.column_stack([np.radians(gps["lat"]), np.radians(gps["lon"]), gps["alt"]]),

@@ -134,8 +134,10 @@ def test_gps_outage_error_and_covariance_grow_together(race):
 
 def test_an_overconfident_ekf_locked_out_by_its_gate_resets_to_gps(race):
     # process noise 1/100 and a 60 s outage: the first fixes after it fall outside the
-    # gate; without the reset (gps_reset_s = 0) it rejects fix after fix (measured: 258,
-    # RMSE 21 m after the outage), with it one fix is rejected, then it tracks again
+    # gate; without the reset (gps_reset_s = 0) it rejects fix after fix (measured: 229,
+    # RMSE 20 m after the outage).  The reset fires only once fixes have been rejected for
+    # gps_reset_s (not on the first rejected fix after an outage): then one reset, 26
+    # rejections (5 s at 5 Hz and the one that resets), 4.0 m over the 240 s after
     sel = {"gps": Selection(rate_hz=5.0, outages=((300.0, 360.0),))}
     after = {}
     for reset in (0.0, 5.0):
@@ -143,6 +145,8 @@ def test_an_overconfident_ekf_locked_out_by_its_gate_resets_to_gps(race):
                  selection=sel)[0].columns
         k = c["t"] > 360.0
         after[reset] = (int(np.sum(c["gps_rejected"][k])),
-                        float(np.sqrt(np.mean(c["err_pos_n"][k] ** 2 + c["err_pos_e"][k] ** 2))))
-    assert after[0.0][0] > 50 and after[0.0][1] > 10.0, after
-    assert after[5.0][0] <= 3 and after[5.0][1] < 3.0, after
+                        float(np.sqrt(np.mean(c["err_pos_n"][k] ** 2 + c["err_pos_e"][k] ** 2))),
+                        int(np.sum(c["gps_reset"])))
+    assert after[0.0][0] > 50 and after[0.0][1] > 10.0 and after[0.0][2] == 0, after
+    assert after[5.0][2] == 1, after
+    assert 5.0 * 5 <= after[5.0][0] <= 5.0 * 5 + 3 and after[5.0][1] < 5.0, after
