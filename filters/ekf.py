@@ -42,6 +42,8 @@ from uavfusion.filters.gpsins import (
     baro_height,
     field_angles,
     gps_fix,
+    level_from_gravity,
+    level_variance,
     mag_heading,
     tilt_variance,
 )
@@ -392,8 +394,7 @@ G_REJ0, G_RESETS = 0, 1
 
 @njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
-            baro_z, mag_t, mag_m, fake_t, fake_p, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn,
-            o_reset):
+            baro_z, mag_t, mag_m, level_t, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset):
     """Run the filter over the IMU steps of one segment (no gap inside).
 
     Each measurement is fused at the first step at or after its time of validity, against
@@ -401,9 +402,10 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     (:data:`N_OPT`,) holds the scalars (O_*).  A GPS fix rejected after fixes have been
     rejected continuously for more than ``opts[O_RESET]`` seconds (0: never) resets
     position and velocity to it (:func:`reset_to_gps`); ``gstate`` (2,) carries that
-    lock-out clock and the reset count across chunks.  ``fake_t``: times of a fake
-    horizontal position ``fake_p`` (the start, sigma ``sqrt(opts[O_NOAID])``) fused when the
-    filter has no GPS, as EKF2 does without aiding, so the tilt stays observable.
+    lock-out clock and the reset count across chunks.  ``level_t``: times at which a filter
+    without GPS levels with the accelerometer taken as gravity
+    (:func:`~uavfusion.filters.gpsins.level_from_gravity`, noise variance ``opts[O_NOAID]``),
+    so that its tilt stays observable.
     ``q_samp`` (n, 2): the attitude and velocity variance of integrating instantaneous IMU
     samples (:func:`uavfusion.filters.model.sampling_variance`) added at each step.
 
@@ -434,9 +436,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     Rm = np.empty((1, 1))
     h_tilt = np.empty(2)
     Hf = np.zeros((2, NS))
-    Hf[0, IP] = Hf[1, IP + 1] = -1.0
     Rf = np.zeros((2, 2))
-    Rf[0, 0] = Rf[1, 1] = opts[O_NOAID]
     yg = np.empty(6)
     yb = np.empty(1)
     yf = np.empty(2)
@@ -554,13 +554,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             o_rej[k, 2] = not ok
             o_inn[k, 7] = yb[0]
             im += 1
-        while iff < fake_t.shape[0] and fake_t[iff] <= t + 1e-9:
-            if flat:
-                yf[0], yf[1] = fake_p[0] - x[0], fake_p[1] - x[1]
-            else:
-                rn, re = radii_h(x[0], x[2])
-                yf[0] = (fake_p[0] - x[0]) * rn
-                yf[1] = (fake_p[1] - x[1]) * re * np.cos(x[0])
+        while iff < level_t.shape[0] and level_t[iff] <= t + 1e-9:
+            level_from_gravity(x, imu_f[k], yf, Hf)
+            Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, np.sqrt(opts[O_NOAID]))
             _update(x, P, yf, Hf, Rf, np.inf, flat)
             iff += 1
         for i in range(NX):
@@ -591,15 +587,16 @@ class EkfConfig(FilterConfig):
     #: once GPS fixes have been rejected for this long (s), the next rejected one resets
     #: position and velocity to it (0: never)
     gps_reset_s: float = 5.0
-    #: without GPS, the sigma (m) of the fake horizontal position that holds the start
-    no_gps_sigma_m: float = 10.0
+    #: without GPS the accelerometer levels the tilt as gravity; the vehicle's horizontal
+    #: acceleration is the noise of that measurement, this sigma (m/s^2)
+    no_gps_accel_sigma_mps2: float = 1.0
 
     def __post_init__(self):
         super().__post_init__()
         positive(self.gyro_bias_noise_scale, "gyro_bias_noise_scale")
         positive(self.accel_bias_noise_scale, "accel_bias_noise_scale")
         non_negative(self.gps_reset_s, "gps_reset_s")
-        positive(self.no_gps_sigma_m, "no_gps_sigma_m")
+        positive(self.no_gps_accel_sigma_mps2, "no_gps_accel_sigma_mps2")
 
 
 def _params(assumed, cfg):
@@ -622,7 +619,7 @@ def initial_filter_state(streams, assumed, cfg):
     """Nominal x (NX,) and P (NS, NS) from the first measurements, and the
     :func:`~uavfusion.filters.init.initial_state` they come from."""
     use_mag = "mag" in cfg.sensors
-    init = initial_state(streams, assumed, use_mag, cfg.no_gps_sigma_m)
+    init = initial_state(streams, assumed, use_mag)
     x = np.zeros(NX)
     if streams.flat:
         x[0:3] = init["pos"]
@@ -653,7 +650,7 @@ def initial_filter_state(streams, assumed, cfg):
     yaw = init["yaw"]
     c, s = np.cos(yaw), np.sin(yaw)
     Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-    lv = np.radians(cfg.init_level_sigma_deg)
+    lv = np.hypot(np.radians(cfg.init_level_sigma_deg), init["sig_level"])
     eps = Rz @ np.diag([lv**2, lv**2, init["sig_yaw"] ** 2]) @ Rz.T
     P[IA:IA + 3, IA:IA + 3] = eps
     if init["f_level"] is not None:
@@ -711,8 +708,7 @@ class EKF:
         gps_t, gps_p, gps_v = aid["gps"]
         baro_t, baro_z, _ = aid["baro"]
         mag_t, mag_m, _ = aid["mag"]
-        fake_t = fake_fix_times(sub, cfg, t)
-        fake_p = np.ascontiguousarray(x[0:3].copy())
+        level_t = levelling_times(sub, cfg, t)
         f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
         q_samp = sampling_variance(t, f_m, w_m, opts[O_MEAN] > 0.5)
@@ -732,12 +728,12 @@ class EKF:
             gt, gp, gv = win(gps_t, gps_p, gps_v)
             bt, bz = win(baro_t, baro_z)
             mt, mm = win(mag_t, mag_m)
-            (ft,) = win(fake_t)
+            (lt,) = win(level_t)
             o = slice(k0 + s0, k0 + b)
             keep = rec.row(k0 + s0)
             status, kk = ekf_run(t[s0:b], f_m[s0:b], w_m[s0:b], q_samp[s0:b], x, P, par, opts,
                                  gates, gt, gp,
-                                 gv, bt, bz, mt, mm, ft, fake_p, gstate, rec.x[o], rec.P[o],
+                                 gv, bt, bz, mt, mm, lt, gstate, rec.x[o], rec.P[o],
                                  rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o])
             if a > 0:  # the overlap row was the last chunk's: keep its update records
                 rec.restore(k0 + s0, keep)
@@ -816,9 +812,9 @@ def aiding_streams(sub, cfg, t0, t_fix0):
     return out
 
 
-def fake_fix_times(sub, cfg, t):
-    """Times of the fake horizontal position a segment over IMU times ``t`` fuses: 5 a
-    second when the filter has no GPS, else none."""
+def levelling_times(sub, cfg, t):
+    """Times at which a segment over IMU times ``t`` levels with the accelerometer taken as
+    gravity: 5 a second when the filter has no GPS, else none."""
     if "gps" in cfg.sensors and sub.gps is not None and len(sub.gps["t"]):
         return np.zeros(0)
     return np.arange(t[0], t[-1] + 1e-9, 0.2)
@@ -833,7 +829,7 @@ def run_options(streams, cfg):
     opts[O_SQ], opts[O_SR] = cfg.process_noise_scale, cfg.measurement_noise_scale
     opts[O_RESET] = cfg.gps_reset_s
     opts[O_MEAN] = float(bool(streams.imu.get("interval_mean", False)))
-    opts[O_NOAID] = cfg.no_gps_sigma_m ** 2
+    opts[O_NOAID] = cfg.no_gps_accel_sigma_mps2 ** 2
     return opts
 
 
@@ -857,9 +853,10 @@ def unaided_notes(streams, cfg):
     """What a run without GPS cannot estimate, for the summary."""
     if "gps" in cfg.sensors and streams.gps is not None and len(streams.gps["t"]):
         return []
-    return [f"no GPS: the horizontal position is unobservable (held at the start with "
-            f"{cfg.no_gps_sigma_m:g} m sigma, as EKF2 does without aiding); attitude and "
-            f"height come from the IMU, baro and magnetometer"]
+    return ["no GPS: the horizontal position and velocity are unobservable (dead reckoning "
+            "from the start, its covariance unbounded); the tilt is levelled with the "
+            "accelerometer taken as gravity, the height and heading come from the baro and "
+            "the magnetometer"]
 
 
 class Records:

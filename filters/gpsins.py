@@ -91,6 +91,9 @@ def baro_height(x, alt, flat, origin_h, late, y, H):
     H[0, IP + 2] = 1.0
     H[0, IV + 2] = -late
     H[0, IBB] = -1.0
+    if flat:  # the curvature drop grows with the horizontal offset
+        H[0, IP] = -x[0] / _A
+        H[0, IP + 1] = -x[1] / _A
 
 
 @njit(cache=True)
@@ -120,7 +123,8 @@ def mag_heading(x, m_b, dec, tan_incl, late, yaw_rate, y, H, h_tilt):
     ``h_tilt`` (2,) of a magnetometer heading (see the module docstring): the exact row is
     ``H`` plus ``h_tilt`` on ``(dtheta_N, dtheta_E)``.
 
-    ``tan_incl``: tangent of the field's inclination (down positive); ``yaw_rate`` (rad/s)
+    ``tan_incl``: tangent of the field's inclination (down positive), ``dec`` the
+    declination; ``h_tilt = tan(I) (cos, sin)(dec - b_mag)``.  ``yaw_rate`` (rad/s)
     moves the heading back by ``late`` seconds."""
     psi_m = levelled_heading(x[6:10], m_b, dec)
     y[0] = wrap(psi_m - (yaw_of(x[6:10]) - late * yaw_rate) - x[XMB])
@@ -128,8 +132,10 @@ def mag_heading(x, m_b, dec, tan_incl, late, yaw_rate, y, H, h_tilt):
         H[0, c] = 0.0
     H[0, IA + 2] = -1.0
     H[0, IMB] = -1.0
-    h_tilt[0] = tan_incl * np.cos(dec)
-    h_tilt[1] = tan_incl * np.sin(dec)
+    # the tilt turns the vertical field into the horizontal one along its azimuth, which
+    # the heading bias moves off the declination
+    h_tilt[0] = tan_incl * np.cos(dec - x[XMB])
+    h_tilt[1] = tan_incl * np.sin(dec - x[XMB])
 
 
 @njit(cache=True)
@@ -149,3 +155,40 @@ def field_angles(mag_field_n):
     m = np.asarray(mag_field_n, float)
     h = float(np.hypot(m[0], m[1]))
     return float(np.arctan2(m[1], m[0])), float(m[2] / max(h, 1e-12))
+
+
+@njit(cache=True)
+def level_from_gravity(x, f_b, y, H):
+    """Innovation ``y`` (2,) and rows ``H`` (2, NS) of the accelerometer taken as gravity:
+    the horizontal specific force in n is zero for an unaccelerated vehicle, ``y = -f_n``
+    (N, E), its acceleration the noise.  What an AHRS levels with; the INS filters fuse it
+    when they have no GPS, so that the tilt stays observable without a velocity reference.
+
+    ``f_b`` (3,): the accelerometer sample (m/s^2); the bias of ``x`` is taken out."""
+    C = np.empty((3, 3))
+    quat_to_dcm(x[6:10], C)
+    fn = np.zeros(3)
+    for i in range(3):
+        for j in range(3):
+            fn[i] += C[i, j] * (f_b[j] - x[XBA + j])
+    y[0], y[1] = -fn[0], -fn[1]
+    for r in range(2):
+        for c in range(NS):
+            H[r, c] = 0.0
+    # y = -a + f_n x dtheta + C dba: the rows N, E of [f_n x] and of C
+    H[0, IA + 1], H[0, IA + 2] = -fn[2], fn[1]
+    H[1, IA + 0], H[1, IA + 2] = fn[2], -fn[0]
+    for j in range(3):
+        H[0, IBA + j] = C[0, j]
+        H[1, IBA + j] = C[1, j]
+
+
+@njit(cache=True)
+def level_variance(f_b, g, sigma):
+    """Noise variance ((m/s^2)^2) of :func:`level_from_gravity` for the sample ``f_b``:
+    ``sigma^2`` plus ``(3 (|f| - g))^2``.  A maneuver shows in the magnitude of the specific
+    force: a coordinated turn at bank phi reads ``|f| = g / cos phi`` while its horizontal
+    specific force is ``g tan phi``, about 3 times the magnitude's departure from g at
+    30-40 deg."""
+    m = np.sqrt(f_b[0] ** 2 + f_b[1] ** 2 + f_b[2] ** 2)
+    return sigma * sigma + (3.0 * (m - g)) ** 2

@@ -15,7 +15,7 @@ from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_from_euler_zyx
 
 
-def initial_state(streams, assumed, use_mag, no_gps_sigma_h=10.0):
+def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
     """``dict(t0, pos (3,), llh (3,), vel (3,), q (4,), sig_pos (3,), sig_vel, sig_rp, sig_yaw,
     gps_t, yaw, f_level)``.
 
@@ -65,7 +65,30 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=10.0):
     speed = float(np.hypot(vel[0], vel[1]))
     have_mag = streams.mag is not None and len(streams.mag["t"]) and \
         streams.mag_field_n is not None
-    if have_mag and (use_mag or speed <= 3.0):  # no usable course: the magnetometer
+    use_mag = have_mag and (use_mag or speed <= 3.0)  # no usable course: the magnetometer
+    yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
+    sig_level = 0.0
+    acc = gps_acceleration(gps, t0, assumed.gps_vel_sigma)
+    if imu is not None and acc is not None:
+        # in flight (a restart after a gap, a log that starts in a turn) the specific force
+        # is not gravity: level with the GPS acceleration taken out
+        g = 9.80665
+        f_n = acc[0] - np.array([0.0, 0.0, g])
+        roll, pitch = level_in_motion(f, f_n, yaw)
+        if use_mag:
+            yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
+        sig_level = acc[1] / g
+    q = quat_from_euler_zyx(roll, pitch, yaw)
+    return dict(t0=t0, pos=pos, llh=llh, vel=vel, q=q, sig_pos=np.array([sig_h, sig_h, sig_v]),
+                sig_vel=sig_vel, sig_rp=sig_rp, sig_yaw=sig_yaw, gps_t=t_fix, yaw=yaw,
+                f_level=None if imu is None else f, sig_level=sig_level)
+
+
+def heading(streams, t0, roll, pitch, vel, assumed, use_mag):
+    """Initial yaw and its sigma (rad): the magnetometer's levelled heading over the first
+    half second, else the GPS course above 3 m/s, else unknown (sigma pi)."""
+    speed = float(np.hypot(vel[0], vel[1]))
+    if use_mag:
         mt = streams.mag["t"]
         a = min(int(np.searchsorted(mt, t0 - 1e-9)), len(mt) - 1)
         m = streams.mag["mag"][a:max(a + 1, int(np.searchsorted(mt, t0 + 0.5)))].mean(0)
@@ -73,17 +96,46 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=10.0):
         mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]
         my = cr * m[1] - sr * m[2]
         dec = np.arctan2(streams.mag_field_n[1], streams.mag_field_n[0])
-        yaw = float(dec - np.arctan2(my, mx))
-        sig_yaw = float(np.hypot(assumed.mag_heading_bias_init, np.radians(2.0)))
-    elif speed > 3.0:
-        yaw = float(np.arctan2(vel[1], vel[0]))  # course: heading if there is no sideslip
-        sig_yaw = float(np.hypot(assumed.gps_vel_sigma / speed, np.radians(3.0)))
-    else:
-        sig_yaw = np.pi
-    q = quat_from_euler_zyx(roll, pitch, yaw)
-    return dict(t0=t0, pos=pos, llh=llh, vel=vel, q=q, sig_pos=np.array([sig_h, sig_h, sig_v]),
-                sig_vel=sig_vel, sig_rp=sig_rp, sig_yaw=sig_yaw, gps_t=t_fix, yaw=yaw,
-                f_level=None if imu is None else f)
+        return float(dec - np.arctan2(my, mx)), float(np.hypot(assumed.mag_heading_bias_init,
+                                                              np.radians(2.0)))
+    if speed > 3.0:  # course: heading if there is no sideslip
+        return float(np.arctan2(vel[1], vel[0])), float(np.hypot(assumed.gps_vel_sigma / speed,
+                                                                np.radians(3.0)))
+    return 0.0, np.pi
+
+
+def gps_acceleration(gps, t0, sigma_v, window_s=1.0):
+    """``(a_n (3,), sigma (m/s^2))``: the GPS velocity's change over ``window_s`` from
+    ``t0``, or None where it is not above three times its noise (an unaccelerated start,
+    or too few fixes)."""
+    if gps is None or len(gps["t"]) < 2:
+        return None
+    k = np.flatnonzero((gps["t"] >= t0 - 1e-9) & (gps["t"] <= t0 + window_s + 1e-9))
+    if len(k) < 2 or gps["t"][k[-1]] - gps["t"][k[0]] < 0.3:
+        return None
+    dt = gps["t"][k[-1]] - gps["t"][k[0]]
+    a = (gps["vel"][k[-1]] - gps["vel"][k[0]]) / dt
+    sigma = np.sqrt(2.0) * max(sigma_v, 0.05) / dt
+    return (a, float(sigma)) if np.linalg.norm(a) > 3.0 * sigma else None
+
+
+def level_in_motion(f_b, f_n, yaw):
+    """Roll and pitch (rad) that rotate the body specific force ``f_b`` (3,) onto its
+    navigation-frame value ``f_n`` (3,) at heading ``yaw``: ``Ry(pitch) Rx(roll) f_b`` along
+    ``Rz(-yaw) f_n``.  With ``f_n = (0, 0, -g)`` this is :func:`level`."""
+    u = f_b / np.linalg.norm(f_b)
+    c, s = np.cos(yaw), np.sin(yaw)
+    w = np.array([c * f_n[0] + s * f_n[1], -s * f_n[0] + c * f_n[1], f_n[2]])
+    w /= np.linalg.norm(w)
+    # x of Ry(-p) w is the x of u: w_x cos p - w_z sin p = u_x
+    r_, phi = np.hypot(w[0], w[2]), np.arctan2(w[2], w[0])
+    p0 = level(f_b)[1]
+    cands = [s_ * np.arccos(np.clip(u[0] / r_, -1.0, 1.0)) - phi for s_ in (1.0, -1.0)]
+    pitch = min(cands, key=lambda p: abs(np.angle(np.exp(1j * (p - p0)))))
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    v = np.array([cp * w[0] - sp * w[2], w[1], sp * w[0] + cp * w[2]])  # Ry(-p) w
+    roll = np.arctan2(v[2], v[1]) - np.arctan2(u[2], u[1])
+    return float(np.angle(np.exp(1j * roll))), float(np.angle(np.exp(1j * pitch)))
 
 
 def level(f):

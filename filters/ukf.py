@@ -26,7 +26,14 @@ from numba import njit
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import chi2_gate, register
-from uavfusion.filters.gpsins import baro_height, gps_fix, mag_heading, tilt_variance
+from uavfusion.filters.gpsins import (
+    baro_height,
+    gps_fix,
+    level_from_gravity,
+    level_variance,
+    mag_heading,
+    tilt_variance,
+)
 from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.filters.model import sampling_variance
 from uavfusion.frames.config import positive
@@ -215,12 +222,12 @@ class UKF:
             return self._segment(sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate)
         return K.run_segments(streams, cfg, self.assumed, par, segment)
 
-    def _segment(self, sub, cfg, par, opts, scale, x, P0, init, k0, b0, rec, gstate):
+    def _segment(self, sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate):
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``)."""
         pts = MerweScaledSigmaPoints(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
         ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
         ukf.state_add = state_add
-        ukf.x, ukf.P = np.zeros(K.NS), clamp_yaw(P0, scale)
+        ukf.x, ukf.P = np.zeros(K.NS), clamp_yaw(P, scale)
         t = rec.t[k0:b0]
         f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
@@ -232,12 +239,11 @@ class UKF:
         s_r = cfg.measurement_noise_scale
         Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
         Rb = np.array([[par[K.R_B] ** 2 * s_r]])
-        Rf = np.eye(2) * opts[K.O_NOAID]
         aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"])
-        fake_t = K.fake_fix_times(sub, cfg, t)
-        fake_p = x[0:3].copy()
+        level_t = K.levelling_times(sub, cfg, t)
         ptr = dict.fromkeys(aid, 0)
-        ptr["fake"] = 0
+        ptr["level"] = 0
+        Hf = np.zeros((2, K.NS))
         # the process noise of each distinct step (to 1 ns)
         dts, step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
         Qs = np.zeros((len(dts), K.NS, K.NS))
@@ -269,7 +275,8 @@ class UKF:
                     w1 = w_m[k] - x[K.XBG:K.XBG + 3]
                 quat_to_dcm(x[6:10], C)
                 acc_n[:] = C @ (f_m[k] - x[K.XBA:K.XBA + 3])
-                acc_n[2] += g if flat else gravity(x[0], x[2])
+                g_k = g if flat else gravity(x[0], x[2])
+                acc_n[2] += g_k
                 for j, s in enumerate(("gps", "baro", "mag")):
                     at, av, av2 = aid[s]
                     while ptr[s] < len(at) and at[ptr[s]] <= t[k] + 1e-9:
@@ -307,22 +314,21 @@ class UKF:
                         if s == "gps":
                             gstate[K.G_REJ0] = np.nan
                         self._update(ukf, x, z, R, zs, zp, S, flat)
-                while ptr["fake"] < len(fake_t) and fake_t[ptr["fake"]] <= t[k] + 1e-9:
-                    ptr["fake"] += 1
+                while ptr["level"] < len(level_t) and level_t[ptr["level"]] <= t[k] + 1e-9:
+                    ptr["level"] += 1
                     z = np.empty(2)
-                    if flat:
-                        z[:] = fake_p[:2] - x[:2]
-                    else:
-                        rn, re = radii_h(x[0], x[2])
-                        z[:] = (fake_p[0] - x[0]) * rn, (fake_p[1] - x[1]) * re * np.cos(x[0])
+                    level_from_gravity(x, f_m[k], z, Hf)
+                    Rf = np.eye(2) * level_variance(f_m[k], g_k, np.sqrt(opts[K.O_NOAID]))
                     ukf.redraw()
-                    zs = -ukf.sigmas_f[:, K.IP:K.IP + 2]
+                    zs = ukf.sigmas_f @ Hf.T
                     zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)
                     self._update(ukf, x, z, Rf, zs, zp, S, flat)
                 if not record(x, ukf.x, ukf.P, flat, kk, rec.x, rec.P, rec.d):
                     raise np.linalg.LinAlgError("non-finite state or covariance")
         except np.linalg.LinAlgError:
             return 3, kk
+        K._correct(x, ukf.x, flat)  # the segment's end state, for the next one
+        P[:, :] = ukf.P
         return 0, b0
 
     @staticmethod
