@@ -197,7 +197,8 @@ def score_grid(parts, rate_hz, *, is_log=False):
     grid : dict
         ``rate_hz``, ``tolerance_s`` and per filter ``scored_at`` ("grid" or "own steps"),
         ``coverage`` (the smallest fraction over runs of the grid times in the run's span that
-        have a row) and ``note`` when a filter is not on the grid.
+        have a row) and ``note`` when a filter is off the grid or covers part of it; ``note``
+        at the top when an imported log is not scored on the grid.
     """
     tol = GRID_TOLERANCE_S
     k = (pl.col("t") * rate_hz).round().cast(pl.Int64)
@@ -226,14 +227,14 @@ def score_grid(parts, rate_hz, *, is_log=False):
         if not f["on"]:
             g["note"] = (f"no row within {tol * 1e3:g} ms of the {rate_hz:g} Hz grid: scored "
                          "at its own steps")
-        elif not use[name]:
-            g["note"] = (f"an imported log whose filters do not all have rows at "
-                         f"{LOG_GRID_COVERAGE:.0%} of the {rate_hz:g} Hz grid times: every "
-                         "filter scored at its own steps")
-        elif f["coverage"] < 0.99:
+        elif use[name] and f["coverage"] < 0.99:
             g["note"] = (f"rows at {f['coverage']:.0%} of the grid times only: scored at "
                          "those")
         grid["filters"][name] = g
+    if is_log and not log_ok:
+        grid["note"] = (f"an imported log whose filters do not all have rows at "
+                        f"{LOG_GRID_COVERAGE:.0%} of the {rate_hz:g} Hz grid times: every "
+                        "filter scored at its own steps")
     out = []
     for lf, i in zip(parts, info, strict=True):
         name = i["filter_name"][0]
@@ -592,6 +593,17 @@ def _num(v):
     return float("nan") if v is None else v
 
 
+def grid_phrase(grid):
+    """How the filters were scored, for a table header: "scored on a 10 Hz grid", "scored at
+    each filter's steps" or "scored on a 10 Hz grid, some filters at their steps"."""
+    on = [x["scored_at"] == "grid" for x in grid["filters"].values()]
+    if on and all(on):
+        return f"scored on a {grid['rate_hz']:g} Hz grid"
+    if not any(on):
+        return "scored at each filter's steps"
+    return f"scored on a {grid['rate_hz']:g} Hz grid, some filters at their steps"
+
+
 def format_table(summary):
     """The readable comparison table ``uavfusion evaluate`` prints.
 
@@ -602,13 +614,15 @@ def format_table(summary):
     resets = any(f.get("resets") is not None for f in summary["filters"])
     g = summary.get("evaluation", {}).get("score_grid")
     lines = [f"{summary['experiment']} on {summary['trajectory']} ({len(summary['seeds'])} "
-             f"seeds, errors {summary['versus']}"
-             + (f", scored on a {g['rate_hz']:g} Hz grid" if g else "") + ")",
+             f"seeds, errors {summary['versus']}" + (f", {grid_phrase(g)}" if g else "") + ")",
              "RMSE: mean over runs of each run's RMSE (m, m/s, deg)",
              f"{'filter':14} {'runs':>4} {'pos_h':>7} {'pos_3d':>7} {'vel':>7} {'yaw_deg':>8} "
              f"{'ANEES':>7} {'t-CI95':>15} {'in band':>7} {'verdict':>22} {'avail_h':>7} "
              f"{'HMI':>4}" + (f" {'resets':>6}" if resets else "")]
     cons = {c["filter"]: c for c in summary["consistency"]}
+    notes = ([f"note: {g['note']}"] if g and g.get("note") else []) + [
+        f"note: {name}: {x['note']}" for name, x in (g or {}).get("filters", {}).items()
+        if x.get("note")]
     for f in summary["filters"]:
         c = cons.get(f["filter"], {})
         ci = c.get("nees_mean_ci95")
@@ -622,6 +636,7 @@ def format_table(summary):
                      f"{f['hmi_h'] + f['hmi_v']:4d}"
                      + (f" {f.get('resets') if f.get('resets') is not None else '-':>6}"
                         if resets else ""))
+    lines.extend(notes)
     o = summary.get("onboard")
     if o:
         lines.append(f"{'onboard':14} {'':>4} {_num(o['rmse_pos_h']):7.2f} "

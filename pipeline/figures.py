@@ -195,6 +195,8 @@ def _ci(v):
 def write_report(exp_dir, summary, runs):
     """``index.html``: the tables and the figures together (RMSE: the mean over runs of
     each run's RMSE, and pooled, the square root of the mean of the runs' MSE)."""
+    from uavfusion.pipeline.evaluate import grid_phrase
+
     rows = "".join(
         "<tr>" + "".join(f"<td>{html.escape(str(v if not isinstance(v, float) else round(v, 3)))}"
                          "</td>" for v in r) + "</tr>" for r in runs.iter_rows())
@@ -237,13 +239,19 @@ def write_report(exp_dir, summary, runs):
         f"<tr><td>onboard (the autopilot's estimate)</td><td></td>"
         f"<td>{_fmt(o['rmse_pos_h'], '.3f')}</td><td></td><td>{_fmt(o['rmse_pos_3d'], '.3f')}"
         f"</td><td>{_fmt(o['rmse_vel_3d'], '.3f')}</td><td></td><td></td><td></td></tr>")
+    g = summary.get("evaluation", {}).get("score_grid")
+    grid = "" if not g else (
+        f", {html.escape(grid_phrase(g))}"
+        + (f"<br>{html.escape(g['note'])}" if g.get("note") else "") + "".join(
+            f"<br>{html.escape(name)}: {html.escape(x['note'])}"
+            for name, x in g["filters"].items() if x.get("note")))
     page = f"""<!doctype html><html><head><meta charset="utf-8">
 <title>{html.escape(summary['experiment'])}</title>
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse;font-size:12px}}
 td,th{{border:1px solid #ccc;padding:2px 6px}}img{{max-width:900px}}</style></head><body>
 <h1>{html.escape(summary['experiment'])}</h1>
 <p>trajectory {html.escape(summary['trajectory'])}, {len(summary['seeds'])} seeds, errors
-{html.escape(summary['versus'])}</p>
+{html.escape(summary['versus'])}{grid}</p>
 <h2>Filters</h2><p>RMSE: the mean over runs of each run's RMSE; pooled: the square root of
 the mean over runs of each run's MSE. MI and HMI: counts, and the horizontal rate per scored
 epoch.</p><table><tr><th>filter</th><th>runs</th><th>RMSE h (m)</th><th>pooled h (m)</th>

@@ -115,6 +115,7 @@ def test_grid_fallbacks():
     out, grid = score_grid([_run("ekf", 0, np.sort(jitter)), _run("kf", 0, np.arange(50) * 0.2)],
                            10.0, is_log=True)
     assert {g["scored_at"] for g in grid["filters"].values()} == {"own steps"}
+    assert "imported log" in grid["note"] and not any("note" in g for g in grid["filters"].values())
     assert all(lf.collect()["scored"].all() for lf in out)
 
 
