@@ -56,7 +56,8 @@ AHRS_EKF_TYPE = {2: "EKF2", 3: "EKF3"}
 PARAM_PREFIXES = ("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE", "GPS_DELAY", "GPS1_",
                   "GPS2_", "FRAME_CLASS", "COMPASS_DEC", "EK2_HGT_DELAY", "EK3_HGT_DELAY",
                   "EK2_ENABLE", "EK3_ENABLE", "EK2_IMU_MASK", "EK3_IMU_MASK", "EK2_PRIMARY",
-                  "EK3_PRIMARY", "EKF_POS_DELAY", "EKF_VEL_DELAY")
+                  "EK3_PRIMARY", "EKF_POS_DELAY", "EKF_VEL_DELAY", "EK2_GPS_DELAY",
+                  "EK3_GPS_DELAY")
 
 
 #: a stamp beyond this (us since boot, about 3 years) is damage, not time

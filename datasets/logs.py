@@ -177,16 +177,17 @@ AP_UBLOX_TYPES = (2, 17, 18)
 
 
 def ardupilot_gps_lag(params, texts, instance=0):
-    """The GPS lag (s) an ArduPilot EKF assumed, and where it comes from: ``AP_GPS::get_lag``.
+    """The GPS lag (s) an ArduPilot EKF assumed, and where it comes from (``AP_GPS::get_lag``).
+
     ``GPS_DELAY_MS`` (``GPS1_DELAY_MS`` from 4.5; ``GPS_DELAY_MS2`` / ``GPS2_DELAY_MS`` for
-    the second receiver) when above 0 (3.2-3.3, before those existed: the EKF's
-    ``EKF_POS_DELAY``); at 0 (the default) the driver's own lag for the
-    receiver: u-blox 0.12 s for the 7, M8, M9, M10 and F9 generations and 0.22 s for the 5
-    and 6 or a generation not yet known, SBF 0.08 s, Unicore 0.14 s, MSP and ExternalAHRS
-    0.11 s, NMEA, DroneCAN and the others 0.2 s.  The receiver is the ``GPS_TYPE`` (auto, 1:
-    the driver the autopilot says it detected in its messages); with no parameters at all,
-    ArduPilot's 0.1 s floor (``lag_sec = 0.1`` before any driver answers) is not used: 0.2 s,
-    the backend default, is assumed and said so."""
+    the second receiver) when above 0; before those existed (3.2-3.5) the EKF's own
+    ``EKF_POS_DELAY``, ``EK2_GPS_DELAY`` or ``EK3_GPS_DELAY`` (plain ms).  At 0, the
+    default, the driver's own lag for the receiver: u-blox 0.12 s for the 7, M8, M9, M10 and
+    F9 generations, 0.22 s for the 5 and 6 or a generation not known; SBF 0.08 s, Unicore
+    0.14 s, MSP and ExternalAHRS 0.11 s, NMEA, DroneCAN and the others 0.2 s (the backend
+    default).  The receiver is the one ``GPS_TYPE`` names, or for auto (1) the driver the
+    autopilot says it detected in its messages.  With no GPS parameters at all, 0.2 s.
+    """
     n = instance + 1
     names = ((f"GPS{n}_DELAY_MS", "GPS_DELAY_MS") if n == 1 else
              (f"GPS{n}_DELAY_MS", "GPS_DELAY_MS2"))
@@ -194,8 +195,10 @@ def ardupilot_gps_lag(params, texts, instance=0):
         if params.get(k, 0) > 0:
             return params[k] / 1000.0, f"{k} = {params[k]:g} ms"
     delay_name = next((k for k in names if k in params), None)
-    if delay_name is None and "EKF_POS_DELAY" in params:  # 3.2-3.3: the EKF's own delay
-        return params["EKF_POS_DELAY"] / 1000.0, f"EKF_POS_DELAY = {params['EKF_POS_DELAY']:g} ms"
+    if delay_name is None:  # 3.2-3.5, before GPS_DELAY_MS: the EKF's own delay parameter
+        for k in ("EK3_GPS_DELAY", "EK2_GPS_DELAY", "EKF_POS_DELAY"):
+            if k in params:
+                return params[k] / 1000.0, f"{k} = {params[k]:g} ms"
     tk = next((k for k in ((f"GPS{n}_TYPE", "GPS_TYPE") if n == 1 else
                            (f"GPS{n}_TYPE", "GPS_TYPE2")) if k in params), None)
     if tk is None and delay_name is None:
@@ -285,13 +288,18 @@ def gps_vs_state(gps, state, lag_s=0.0):
     return float(np.sqrt(np.mean(dn ** 2 + de ** 2)))
 
 
+#: above this horizontal RMS (m) at the best shift the GPS and the state are not one track
+MAX_LAG_FIT_M = 50.0
+
+
 def estimate_gps_lag(gps, state, max_lag_s=0.5, step_s=0.005, min_speed_mps=1.0):
     """The GPS lag the data show: the shift in [0, ``max_lag_s``] that minimises the
     horizontal RMS between the fixes and ``state`` (a truth) interpolated at stamp - lag.
     Only fixes whose lagged time lies in the state's span for every shift count.  Returns
     ``{"lag_s", "rmse_at_stamp_m", "rmse_at_lag_m", "fixes"}``, or None where it is not
-    observable: fewer than 20 fixes, or a state moving at under ``min_speed_mps`` RMS (a
-    hover: every shift fits as well)."""
+    observable: fewer than 20 fixes, a state moving at under ``min_speed_mps`` RMS (a
+    hover: every shift fits as well), or fixes more than ``MAX_LAG_FIT_M`` from the state at
+    the best shift (not the same track: a scrubbed or damaged log)."""
     tg = np.asarray(gps["t"], float)
     ts = np.asarray(state["t"], float)
     k = (tg - max_lag_s >= ts[0]) & (tg <= ts[-1])
@@ -304,5 +312,7 @@ def estimate_gps_lag(gps, state, max_lag_s=0.5, step_s=0.005, min_speed_mps=1.0)
     lags = np.arange(0.0, max_lag_s + step_s / 2, step_s)
     rms = np.array([gps_vs_state(sub, state, lag) for lag in lags])
     j = int(np.argmin(rms))
+    if not rms[j] < MAX_LAG_FIT_M:
+        return None
     return {"lag_s": float(lags[j]), "rmse_at_stamp_m": float(rms[0]),
             "rmse_at_lag_m": float(rms[j]), "fixes": int(k.sum())}

@@ -1,0 +1,319 @@
+"""The reference of an imported log: one named estimator's own position, velocity and
+attitude (consistent with each other), the GPS latency each autopilot meant, and the GPS lag
+the data show where a simulator's truth is logged.  Real logs are read in place from
+../shared/realdata (skipped, saying why, when absent); DataFlash text logs written here test
+the choices (cores, origin, fallbacks) on known numbers."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import REALDATA
+
+from uavfusion.datasets.logs import ardupilot_gps_lag, estimate_gps_lag
+from uavfusion.datasets.store import read_columns, read_metadata
+from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.cli import main
+from uavfusion.pipeline.importer import gps_latency_check, import_log, read_log
+
+AP, PX4 = REALDATA / "ardupilot", REALDATA / "px4"
+
+#: log -> (the estimator the reference must come from, the GPS latency (s) the autopilot
+#: assumed, or None for PX4 logs, whose EKF2_GPS_DELAY was already read as it is)
+LOGS = {
+    AP / "real_copter_3.3_loiter_acro_crash.bin": ("EKF1", 0.200),  # EKF_POS_DELAY
+    AP / "real_copter_4.6_truncated_80k.bin": ("EKF3 core 0", 0.120),  # u-blox M8
+    AP / "real_plane_4.6_launch_crash_gps_loss.bin": ("EKF3 core 0", 0.200),  # DroneCAN
+    AP / "real_plane_ground_ekf2_ekf3.BIN": ("EKF3 core 0", 0.120),  # AHRS_EKF_TYPE 3
+    AP / "sitl_copter_4.1_mission_sim_truth.BIN": ("EKF3 core 0", 0.220),  # u-blox, no HW
+    AP / "sitl_copter_hover.BIN": ("EKF3 core 0", 0.220),
+    AP / "sitl_copter_hover.tlog": ("AHRS output (EKF3)", 0.200),  # receiver not named
+    AP / "sitl_quadplane_transition.tlog": ("simulator", 0.200),  # AHRS_EKF_TYPE 10
+    PX4 / "real_quad_bench_multi_ekf.ulg": ("PX4 EKF2 instance 0", None),
+    PX4 / "real_quad_corrupt_msg_id.ulg": ("PX4 EKF2", None),
+    PX4 / "real_quad_mission_esc_status.ulg": ("PX4 EKF2", None),
+    PX4 / "real_vtol_ground_sample_small.ulg": ("PX4 EKF2", None),
+    PX4 / "sitl_quad_position.ulg": ("PX4 EKF2", None),
+}
+SITL41 = AP / "sitl_copter_4.1_mission_sim_truth.BIN"
+
+
+def needs(path):
+    return pytest.mark.skipif(not path.is_file(), reason=f"{path} is not here (the shared "
+                              "realdata folder is not beside the checkout)")
+
+
+def integration_misfit(ref, window_s=10.0):
+    """|integral of v dt - change of position| (m, 3-D) over consecutive windows."""
+    t = ref["t"]
+    p = np.column_stack([ref[c] for c in ("pos_n", "pos_e", "pos_d")])
+    v = np.column_stack([ref[c] for c in ("vel_n", "vel_e", "vel_d")])
+    out, t0 = [], t[0]
+    while t0 + window_s <= t[-1]:
+        k = (t >= t0) & (t <= t0 + window_s)
+        if k.sum() > 5:
+            dp = np.sum(0.5 * (v[k][1:] + v[k][:-1]) * np.diff(t[k])[:, None], axis=0)
+            out.append(np.linalg.norm(dp - (p[k][-1] - p[k][0])))
+        t0 += window_s
+    return np.array(out)
+
+
+@pytest.mark.parametrize("path", list(LOGS), ids=lambda p: p.name)
+def test_reference_is_one_named_estimator_consistent_with_itself(path, store, capsys):
+    # was: POS/ATT (the AHRS output) with XKF1 core 0's velocity, no name; no reference at
+    # all for the 3.3 log (no POS).  The velocity of one estimator integrates to its own
+    # position: median misfit over 10 s windows 0.2-1.6 m on these logs (the 3.3 EKF1's
+    # height drifts 1-3 m per window; a crash or an EKF reset makes single windows 30-55 m)
+    if not path.is_file():
+        pytest.skip(f"{path} is not here (the shared realdata folder is not beside the "
+                    "checkout)")
+    name, _ = LOGS[path]
+    main(["--store", str(store.root), "import", str(path), "--json", "--allow-partial"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["estimator"] == name
+    traj_id = out["trajectory"]
+    meta = read_metadata(store.reference_path(traj_id))
+    assert meta["estimator"] == name
+    ref = read_columns(store.reference_path(traj_id))
+    if np.isfinite(ref["vel_n"]).all():
+        misfit = integration_misfit(ref)
+        if len(misfit) >= 3:
+            assert np.median(misfit) < 2.5, misfit
+
+
+@pytest.mark.parametrize("path", [p for p, (_, lag) in LOGS.items() if lag is not None],
+                         ids=lambda p: p.name)
+def test_ardupilot_gps_latency_is_what_the_autopilot_assumed_not_zero(path, store):
+    # GPS_DELAY_MS = 0 means the driver's default lag (AP_GPS::get_lag), not none: every
+    # ArduPilot log imported with latency 0 before
+    if not path.is_file():
+        pytest.skip(f"{path} is not here")
+    from uavfusion.pipeline import fusion as F
+
+    traj_id, log = import_log(path, store, allow_partial=True)
+    lag = LOGS[path][1]
+    assert log.meta["gps_latency"]["latency_s"] == pytest.approx(lag)
+    traj = F.load_trajectory(store, traj_id)
+    _, assumed, _ = F.load_streams(store, traj, 0, ("imu", "gps", "baro"))
+    assert assumed.gps_latency == pytest.approx(lag)  # what the filters are given
+
+
+@pytest.mark.parametrize("path, at_stamp, at_lag", [
+    (AP / "real_copter_3.3_loiter_acro_crash.bin", 0.75, 0.47),
+    (SITL41, 0.84, 0.50),
+    (AP / "sitl_quadplane_transition.tlog", 2.69, 0.32)], ids=lambda p: getattr(p, "name", p))
+def test_raw_gps_moved_back_by_the_latency_meets_the_reference(path, at_stamp, at_lag, store):
+    # the raw GPS's horizontal RMS against the onboard estimate, at its stamps and at stamp -
+    # latency (measured: 0.75 -> 0.47 m, 0.84 -> 0.50 m, 2.69 -> 0.32 m)
+    if not path.is_file():
+        pytest.skip(f"{path} is not here")
+    _, log = import_log(path, store)
+    r = log.meta["gps_latency"]["reference"]
+    assert r["rmse_at_stamp_m"] == pytest.approx(at_stamp, abs=0.05)
+    assert r["rmse_at_latency_m"] == pytest.approx(at_lag, abs=0.05)
+
+
+@needs(SITL41)
+def test_sitl_gps_lag_from_the_truth_is_what_the_data_show(store, capsys):
+    # the simulator's truth (SIM; no SIM2 in 4.1: its positions differenced) against the
+    # GPS: the positions fit best 0.205 s back (1.23 m at the stamps, 0.013 m there); the
+    # velocities, a separate channel, fit best 0.20 s back.  ArduPilot assumed 0.22 s (a
+    # u-blox of unknown generation): within 50 ms, so no warning
+    main(["--store", str(store.root), "import", str(SITL41), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert read_metadata(store.truth_path(out["trajectory"]))["truth"] == "simulator"
+    lag = out["gps_latency"]
+    est = lag["truth"]["lag_estimate_s"]
+    log = read_log(SITL41)
+    g, tr = log.tables["gps"], log.truth
+    shifts = np.arange(0.0, 0.5, 0.005)
+    vel_rms = []
+    for s in shifts:
+        tg = g["t"] - s
+        k = (tg > tr["t"][0]) & (tg < tr["t"][-1])
+        e = [np.interp(tg[k], tr["t"], tr[c]) - g[c][k] for c in ("vel_n", "vel_e")]
+        vel_rms.append(np.sqrt(np.mean(e[0] ** 2 + e[1] ** 2)))
+    assert abs(est - shifts[int(np.argmin(vel_rms))]) < 0.05, (est, lag)
+    assert lag["truth"]["rmse_at_latency_m"] < 0.2 * lag["truth"]["rmse_at_stamp_m"], lag
+    assert not any("the data show a lag" in p for p in out["problems"])
+
+
+def test_lag_estimate_and_warning_on_a_known_delay():
+    # a 12 m/s circle, fixes 0.13 s late with 0.3 m noise (seed 3): the estimate finds the
+    # delay; a latency 0.2 s is more than 50 ms off and is reported
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 60.0, 0.01)
+    w = 12.0 / 40.0
+    truth = {"t": t, "pos_n": 40 * np.sin(w * t), "pos_e": 40 * (1 - np.cos(w * t)),
+             "vel_n": 12 * np.cos(w * t), "vel_e": 12 * np.sin(w * t)}
+    tg = np.arange(1.0, 60.0, 0.2)
+    gps = {"t": tg, "pos_n": 40 * np.sin(w * (tg - 0.13)) + rng.normal(0, 0.3, len(tg)),
+           "pos_e": 40 * (1 - np.cos(w * (tg - 0.13))) + rng.normal(0, 0.3, len(tg))}
+    est = estimate_gps_lag(gps, truth)
+    assert est["lag_s"] == pytest.approx(0.13, abs=0.01)
+    assert est["rmse_at_lag_m"] < 0.5 < 1.0 < est["rmse_at_stamp_m"]
+    hover = {**truth, "pos_n": 0 * t, "pos_e": 0 * t, "vel_n": 0 * t, "vel_e": 0 * t}
+    assert estimate_gps_lag(gps, hover) is None  # unobservable when nothing moves
+
+    class Log:
+        tables = {"gps": gps}
+        reference = None
+        meta = {"latency_s": {"gps": 0.2}, "latency_source": {"gps": "GPS_DELAY_MS = 200"}}
+        problems = []
+    Log.truth = truth
+    assert gps_latency_check(Log)["truth"]["lag_estimate_s"] == pytest.approx(0.13, abs=0.01)
+    assert any("lag of 0.13" in p and "assumed 0.200 s" in p for p in Log.problems)
+
+
+def test_ardupilot_gps_lag_semantics():
+    # AP_GPS::get_lag: a set GPS_DELAY_MS wins; 0 is the driver's default by receiver
+    hw = ["u-blox 1 HW: 00080000 SW: EXT CORE 3.01 (db0c89)"]
+    assert ardupilot_gps_lag({"GPS_TYPE": 2, "GPS_DELAY_MS": 0}, hw)[0] == 0.12
+    assert ardupilot_gps_lag({"GPS_TYPE": 2, "GPS_DELAY_MS": 0}, [])[0] == 0.22
+    assert ardupilot_gps_lag({"GPS_TYPE": 2, "GPS_DELAY_MS": 0},
+                             ["u-blox 1 HW: 00040007 SW: 7.03"])[0] == 0.22  # u-blox 6
+    assert ardupilot_gps_lag({"GPS_TYPE": 2, "GPS_DELAY_MS": 80}, hw)[0] == 0.08
+    assert ardupilot_gps_lag({"GPS1_TYPE": 9, "GPS1_DELAY_MS": 0}, [])[0] == 0.2  # DroneCAN
+    assert ardupilot_gps_lag({"GPS1_TYPE": 10, "GPS1_DELAY_MS": 0}, [])[0] == 0.08  # SBF
+    assert ardupilot_gps_lag({"GPS_TYPE": 1, "GPS_DELAY_MS": 0},
+                             ["GPS 1: detected as u-blox at 230400 baud"])[0] == 0.22
+    assert ardupilot_gps_lag({"GPS_TYPE": 2, "EKF_POS_DELAY": 200}, [])[0] == 0.2  # 3.3
+    lag, how = ardupilot_gps_lag({"GPS_TYPE2": 2, "GPS_DELAY_MS2": 150}, [], instance=1)
+    assert lag == 0.15 and "GPS_DELAY_MS2" in how
+
+
+# -- DataFlash text logs written here ------------------------------------------------------
+LAT0, LON0, ALT0 = 47.0, 8.0, 500.0
+M_PER_DEG = 111318.84502145034  # ArduPilot's LOCATION_SCALING_FACTOR x 1e7
+
+
+def text_log(path, *, seconds=30.0, cores=(), primary=0, orgn=True, pos_att=False,
+             params=()):
+    """A DataFlash text log of a 5 m/s flight north: IMU 100 Hz, GPS 5 Hz (u-blox M8),
+    baro 10 Hz; ``cores``: XKF1 (with the C column) for those EKF3 cores, core c's position
+    offset 0.5 c m east and its roll c deg, XKF4 naming ``primary``; ORGN at (LAT0, LON0,
+    ALT0 + 1) when ``orgn``; POS/ATT on the true track when ``pos_att``."""
+    L = ["FMT, 128, 89, FMT, BBnNZ, Type,Length,Name,Format,Columns",
+         "FMT, 129, 45, IMU, QBffffff, TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ",
+         "FMT, 130, 66, GPS, QBBIHBfddffff, "
+         "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ",
+         "FMT, 131, 20, BARO, QBff, TimeUS,I,Alt,Press",
+         "FMT, 132, 80, PARM, QNf, TimeUS,Name,Value",
+         "FMT, 133, 70, MSG, QZ, TimeUS,Message",
+         "FMT, 134, 60, XKF1, QBffffffffff, TimeUS,C,Roll,Pitch,Yaw,VN,VE,VD,PN,PE,PD,OH",
+         "FMT, 135, 20, XKF4, QBb, TimeUS,C,PI",
+         "FMT, 136, 30, ORGN, QBddf, TimeUS,Type,Lat,Lng,Alt",
+         "FMT, 137, 30, POS, Qddf, TimeUS,Lat,Lng,Alt",
+         "FMT, 138, 30, ATT, Qfff, TimeUS,Roll,Pitch,Yaw",
+         "MSG, 1000, ArduCopter V4.4.4 (test)",
+         "MSG, 1000, u-blox 1 HW: 00080000 SW: EXT CORE 3.01",
+         "PARM, 1000, GPS_TYPE, 2", "PARM, 1000, GPS_DELAY_MS, 0",
+         *(f"PARM, 1000, {k}, {v}" for k, v in params)]
+    if orgn:
+        L.append(f"ORGN, 1000, 0, {LAT0:.9f}, {LON0:.9f}, {ALT0 + 1.0}")
+    rows = []
+    for k in range(int(seconds * 100)):
+        t = 1_000_000 + k * 10_000
+        n = 5.0 * k / 100
+        rows.append(f"IMU, {t}, 0, 0.001, -0.002, 0.0005, 0.01, -0.02, -9.81")
+        if k % 10 == 0:
+            rows.append(f"BARO, {t}, 0, 1.0, 101000.0")
+            for c in cores:
+                rows.append(f"XKF1, {t}, {c}, {float(c)}, 0.0, 0.0, 5.0, 0.0, 0.0, {n:.3f}, "
+                            f"{0.5 * c}, -1.0, {ALT0 + 1.0}")
+                rows.append(f"XKF4, {t}, {c}, {primary}")
+            if pos_att:
+                rows.append(f"POS, {t}, {LAT0 + n / M_PER_DEG:.9f}, {LON0:.9f}, {ALT0}")
+                rows.append(f"ATT, {t}, 2.0, 0.0, 0.0")
+        if k % 20 == 0:
+            rows.append(f"GPS, {t + 1}, 0, 3, {t // 1000}, 2300, 10, 0.8, "
+                        f"{LAT0 + n / M_PER_DEG:.9f}, {LON0:.9f}, {ALT0}, 5.0, 0.0, 0.0")
+    path.write_text("\n".join(L + rows) + "\n")
+    return path
+
+
+def test_ekf_core_origin_and_choice_on_a_written_log(tmp_path, store):
+    # two EKF3 cores, XKF4 says core 1 is primary: the default is core 1, --core 0 the other;
+    # positions are metres from ORGN (type 0), not from the first fix; velocity and attitude
+    # come from the same core's XKF1
+    path = text_log(tmp_path / "two_cores.log", cores=(0, 1), primary=1)
+    log = read_log(path)
+    assert log.meta["estimator"] == "EKF3 core 1"
+    ref = log.reference
+    assert np.degrees(np.median(ref["roll"])) == pytest.approx(1.0, abs=1e-6)
+    n = (ref["t"] + log.meta["t0_boot_s"] - 1.0) * 5.0
+    lat = LAT0 + n / M_PER_DEG
+    np.testing.assert_allclose(ref["lat"], lat, atol=2e-8)  # ~2 mm
+    lon_m = (ref["lon"] - LON0) * M_PER_DEG * np.cos(np.radians(LAT0))
+    np.testing.assert_allclose(lon_m, 0.5, atol=0.01)  # core 1: 0.5 m east of the origin
+    np.testing.assert_allclose(ref["alt"], ALT0 + 2.0, atol=1e-6)  # ORGN alt - PD
+    np.testing.assert_allclose(ref["vel_n"], 5.0)
+    assert read_log(path, core=0).meta["estimator"] == "EKF3 core 0"
+    with pytest.raises(UavfusionError, match="--core 3: the log has EKF3 cores 0, 1"):
+        read_log(path, core=3)
+    # the GPS latency: GPS_DELAY_MS = 0 with a u-blox M8 is 0.12 s
+    traj_id, log = import_log(path, store)
+    assert log.meta["gps_latency"]["latency_s"] == 0.12
+    assert read_metadata(store.reference_path(traj_id))["estimator"] == "EKF3 core 1"
+
+
+def test_origin_derived_from_the_gps_where_the_log_has_none(tmp_path):
+    # no ORGN: the origin that puts the EKF's positions on the fixes, said in the problems
+    log = read_log(text_log(tmp_path / "no_orgn.log", cores=(0,), orgn=False))
+    assert any("no EKF origin (ORGN); derived" in p for p in log.problems)
+    g, ref = log.tables["gps"], log.reference
+    # the fixes (stamped 0.12 s after the EKF at the same place) against the reference
+    d = np.interp(g["t"] - 0.12, ref["t"], ref["pos_n"]) - g["pos_n"]
+    assert np.sqrt(np.mean(d[5:-5] ** 2)) < 0.7  # 0.6 m: the lag the fixes do not have
+
+
+def test_fallbacks_without_ekf_messages(tmp_path, store, capsys):
+    # POS/ATT only: the AHRS output, 'simulator' when AHRS_EKF_TYPE is 10; nothing at all:
+    # the log still imports, without a reference
+    log = read_log(text_log(tmp_path / "ahrs.log", pos_att=True))
+    assert log.meta["estimator"] == "AHRS (POS/ATT)" and np.isnan(log.reference["vel_n"]).all()
+    sim = read_log(text_log(tmp_path / "sim.log", pos_att=True,
+                            params=[("AHRS_EKF_TYPE", 10)]))
+    assert sim.meta["estimator"] == "simulator"
+    both = read_log(text_log(tmp_path / "sim_ekf.log", pos_att=True, cores=(0,),
+                             params=[("AHRS_EKF_TYPE", 10)]))
+    assert both.meta["estimator"] == "EKF3 core 0"
+    assert any("AHRS_EKF_TYPE = 10" in p for p in both.problems)
+    bare = text_log(tmp_path / "bare.log")
+    main(["--store", str(store.root), "import", str(bare), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["estimator"] is None and out["reference"] is None
+    assert not store.reference_path(out["trajectory"]).exists()
+    assert set(store.sensors(out["trajectory"], 0)) == {"imu", "gps", "baro"}
+    assert out["gps_latency"]["latency_s"] == 0.12
+
+
+def test_bad_dataflash_one_clear_line_nothing_on_stdout(tmp_path, capfd):
+    # pymavlink prints ('bad header ...', from its C indexer too) must not reach the user
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(np.random.default_rng(0).integers(0, 256, 8000, dtype=np.uint8)
+                     .tobytes())
+    st = tmp_path / "st"
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(st), "import", str(junk)])
+    assert exc.value.code == 2
+    out, err = capfd.readouterr()
+    assert out == "" and err.count("\n") == 1 and "junk.bin" in err, (out[:300], err[:300])
+    assert not st.exists()
+
+
+def test_imu_rate_message_does_not_contradict_itself(tmp_path, store):
+    # 50 Hz (median step 20.0004 ms) was reported as 'logged at 50.0 Hz, below the 50 Hz'
+    path = text_log(tmp_path / "imu50.log", cores=(0,))
+    text = path.read_text().splitlines()
+    keep = [s for s in text if not s.startswith("IMU,") or int(s.split(",")[1]) % 20_000 == 0]
+    out = []
+    for s in keep:  # stretch the IMU steps by 0.4 us: 49.999 Hz
+        if s.startswith("IMU,"):
+            f = s.split(", ")
+            f[1] = str(int(f[1]) + int(f[1]) // 50_000)
+            s = ", ".join(f)
+        out.append(s)
+    path.write_text("\n".join(out) + "\n")
+    _, log = import_log(path, store)
+    assert not any(p.startswith("imu: logged at 50.0 Hz") for p in log.problems), log.problems
