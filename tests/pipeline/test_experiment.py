@@ -320,6 +320,28 @@ def test_adding_a_filter_runs_only_the_new_jobs(small, tmp_path):
     assert len(rep.done) == 4 and len(rep.skipped) == 8
 
 
+def test_an_overconfident_filter_fails_the_per_epoch_band(small, tmp_path):
+    # a process noise 100 times too small: NEES far above its dof at most epochs; the EKF
+    # as configured stays inside its per-epoch band at >= 90 % of them
+    import shutil
+
+    _, store, _, _, _, _ = small
+    other = Store(tmp_path / "over")
+    shutil.copytree(store.root, other.root)  # the other filters' runs are done there
+    f = tmp_path / "over.toml"
+    f.write_text(SMALL.replace('name = "small"', 'name = "small_over"')
+                 + '\n[[filter]]\nname = "ekf_mistuned"\ntype = "ekf"\n'
+                 "process_noise_scale = 0.01\n")
+    exp = load_experiment(f)
+    rep = run_experiment(exp, other, workers=1, progress=False)
+    summary, _ = evaluate(exp, other, rep.traj_id, figures=False)
+    c = {x["filter"]: x for x in summary["consistency"]}
+    assert c["ekf"]["nees_epoch_fraction"] >= 0.9 and c["ekf"]["nees_consistent"]
+    bad = c["ekf_mistuned"]
+    assert bad["nees_epoch_fraction"] < 0.5 and bad["nees_epochs_above"] > 0.4
+    assert bad["nees_verdict"] == "overconfident" and bad["nees_mean_ci95"][0] > 9
+
+
 def test_runs_made_by_other_code_are_stale(small, tmp_path):
     # a run's metadata carries the hash of the code that made it; a resumed experiment
     # re-runs what other code made rather than mixing two versions' numbers
