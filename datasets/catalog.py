@@ -30,7 +30,7 @@ def describe(store, traj_id, detail=False):
     if detail:
         info["metadata"] = {k: v for k, v in meta.items() if k in ("earth", "source", "vehicle",
                                                                     "firmware", "board",
-                                                                    "truth")}
+                                                                    "truth", "estimator")}
         gens = []
         for seed in seeds:
             sensors = {}

@@ -232,7 +232,7 @@ def text_log(path, *, seconds=30.0, cores=(), primary=0, orgn=True, pos_att=Fals
     return path
 
 
-def test_ekf_core_origin_and_choice_on_a_written_log(tmp_path, store):
+def test_ekf_core_origin_and_choice_on_a_written_log(tmp_path, store, capsys):
     # two EKF3 cores, XKF4 says core 1 is primary: the default is core 1, --core 0 the other;
     # positions are metres from ORGN (type 0), not from the first fix; velocity and attitude
     # come from the same core's XKF1
@@ -255,6 +255,9 @@ def test_ekf_core_origin_and_choice_on_a_written_log(tmp_path, store):
     traj_id, log = import_log(path, store)
     assert log.meta["gps_latency"]["latency_s"] == 0.12
     assert read_metadata(store.reference_path(traj_id))["estimator"] == "EKF3 core 1"
+    capsys.readouterr()
+    main(["--store", str(store.root), "datasets", "show", traj_id])
+    assert "estimator: EKF3 core 1" in capsys.readouterr().out
 
 
 def test_origin_derived_from_the_gps_where_the_log_has_none(tmp_path):
