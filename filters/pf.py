@@ -36,6 +36,11 @@ duplicates (the demo's 20 seeds: 1.53 m against 1.46 m; 8 racetrack seeds 1.50 a
 1.45 m).  Every random draw comes from the Generator the run passes in (derived from
 trajectory, seed and filter id by the fusion pipeline).
 
+The first GPS fix initializes the cloud and is not fused again.  A PF locked out by its
+gate resets to a fix as the KF does (``gps_reset_s``, :mod:`uavfusion.filters.kinematic`)
+and re-draws its cloud around the reset state.  The output's velocity is local-level NED
+at the estimated position, as the KF's.
+
 This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
 built yet).  The particle cloud (each particle's position mean) and weights of every step
 are kept when ``keep_particles`` is set on the filter (the pipeline does when the run is
