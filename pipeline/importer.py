@@ -13,8 +13,9 @@ log (PX4 or ArduPilot SITL) that holds the simulated vehicle's true state also g
 ``truth/`` table (``truth = "simulator"``): the filters are then scored against the truth,
 and so is the onboard estimate (``pipeline.fusion.onboard_metrics``).  Nothing is written
 unless the log has the minimum for fusion (an IMU, and GPS or baro), or ``--allow-partial``;
-the files are written atomically and the trajectory's TOML last, so a failed import leaves
-nothing.
+every table is built before the first is written, each file is written atomically, the
+trajectory's TOML last, and a write that fails takes back the files already written, so a
+failed import leaves nothing.
 """
 
 import hashlib
@@ -189,6 +190,7 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=
     base = {"trajectory": traj_id, "source": str(path.name), "format": log.format,
             "origin": list(log.origin), **{k: v for k, v in log.meta.items()
                                            if k not in ("origin",)}}
+    tables = []  # (path, table): all built before anything is written
     for sensor, cols in log.tables.items():
         if not len(cols["t"]):
             continue
@@ -200,17 +202,28 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=
                 "preset": preset}
         if sensor == "gps":
             cols = {k: v for k, v in cols.items() if k != "speed_sigma"}
-        write_table(store.measurement_path(traj_id, 0, sensor), table_from_columns(cols, meta))
+        tables.append((store.measurement_path(traj_id, 0, sensor),
+                       table_from_columns(cols, meta)))
     if log.reference is not None:
-        write_table(store.reference_path(traj_id), table_from_columns(
+        tables.append((store.reference_path(traj_id), table_from_columns(
             {k: log.reference[k] for k in TRUTH}, {**base, "kind": "reference",
-                                                   "earth": "wgs84"}))
+                                                   "earth": "wgs84"})))
     if log.truth is not None and len(log.truth["t"]) >= 2:
-        write_table(store.truth_path(traj_id), table_from_columns(
+        tables.append((store.truth_path(traj_id), table_from_columns(
             {k: log.truth[k] for k in TRUTH}, {**base, "kind": "truth", "truth": "simulator",
-                                               "earth": "wgs84"}))
-    write_text(store.spec_path(traj_id), dump_toml({
+                                               "earth": "wgs84"})))
+    spec = dump_toml({
         "name": label, "kind": "log", "source": str(path.name), "format": log.format,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "origin": list(log.origin),
-        "problems": log.problems}))
+        "problems": log.problems})
+    written = []
+    try:
+        for p, table in tables:
+            write_table(p, table)
+            written.append(Path(p))
+        write_text(store.spec_path(traj_id), spec)
+    except BaseException:  # nothing half-written: take back what this import wrote
+        for p in written:
+            p.unlink(missing_ok=True)
+        raise
     return traj_id, log

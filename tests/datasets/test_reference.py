@@ -320,3 +320,17 @@ def test_imu_rate_message_does_not_contradict_itself(tmp_path, store):
     path.write_text("\n".join(out) + "\n")
     _, log = import_log(path, store)
     assert not any(p.startswith("imu: logged at 50.0 Hz") for p in log.problems), log.problems
+
+
+def test_a_failed_write_leaves_nothing_half_written(tmp_path, store, monkeypatch):
+    # the trajectory's TOML, written last, fails (a full disk): the tables already written
+    # are taken back (they stayed before)
+    from uavfusion.pipeline import importer
+
+    def full_disk(path, text):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(importer, "write_text", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        import_log(text_log(tmp_path / "disk.log", cores=(0,)), store)
+    assert [p for p in store.root.rglob("*") if p.is_file()] == []
