@@ -16,7 +16,7 @@ import pytest
 from uavfusion.datasets.store import Store
 from uavfusion.filters.base import Streams
 from uavfusion.filters.kf import KF, KfConfig
-from uavfusion.filters.kinematic import GpsReset, local_level_output
+from uavfusion.filters.kinematic import GpsReset, local_level_output, reset_to_fix
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.filters.pf import PF, PfConfig
 from uavfusion.pipeline.flight import simulate
@@ -94,6 +94,7 @@ def _check_reset_timing(res, reset_s=5.0):
 def test_recovers_from_an_outage_in_a_turn(kind, outage, turn):
     store, traj_id = turn
     sel = {"gps": Selection(rate_hz=5.0, outages=(outage,))}
+    after_reset = []
     for seed in SEEDS:
         res = run_fusion(store, traj_id, seed, {"type": kind, **FAST.get(kind, {})},
                          selection=sel, write=False)
@@ -104,6 +105,15 @@ def test_recovers_from_an_outage_in_a_turn(kind, outage, turn):
         k = (c["t"] > c["t"][-1] - 5.0) & np.isfinite(c["gps_nis"])
         assert np.mean(c["gps_rejected"][k]) < 0.2, (seed, np.mean(c["gps_rejected"][k]))
         _check_reset_timing(res)
+        if "gps_reset" in res.output.extras:
+            k = np.flatnonzero(res.output.extras["gps_reset"])
+            assert len(k) >= 1
+            w = (c["t"] >= c["t"][k[0]]) & (c["t"] < c["t"][k[0]] + 3.0)
+            after_reset.append(np.nanmean(c["nees_pos"][w]))
+    if after_reset:
+        # the reset's covariance is the fix's: neither over- nor far under-confident (dof 3;
+        # measured 1.7-5.1 per seed, 4 seeds)
+        assert 0.5 < np.mean(after_reset) < 9.0, after_reset
 
 
 @pytest.mark.parametrize("kind", FILTERS)
@@ -143,6 +153,31 @@ def test_gps_reset_clock_starts_at_the_first_rejection():
     never = GpsReset(0.0)
     never.rejected(0.0)
     assert not never.rejected(1e6)
+
+
+def test_reset_covariance_is_a_fresh_start_from_the_fix():
+    # dp = w - de: the position carries the fix's white noise and the GPS-error state's
+    # error, so P_pp = R_p + sigma_gm^2 and P_pe = -sigma_gm^2; velocity R_v; the baro bias
+    # keeps its estimate and variance, uncorrelated with the reset states
+    am = dataclasses.replace(_exact_assumed(), gps_gm_h=1.5, gps_gm_v=2.5)
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((10, 10))
+    x, P = rng.standard_normal(10), A @ A.T
+    z = rng.standard_normal(6)
+    Rg = np.diag([2.25, 2.25, 9.0, 0.01, 0.01, 0.01])
+    xr, Pr = reset_to_fix(x, P, z, Rg, am)
+    np.testing.assert_array_equal(xr[:6], z)
+    np.testing.assert_array_equal(xr[6:9], 0.0)
+    assert xr[9] == x[9] and Pr[9, 9] == P[9, 9]
+    gm2 = np.array([1.5, 1.5, 2.5]) ** 2
+    np.testing.assert_allclose(Pr[:3, :3], np.diag(gm2) + Rg[:3, :3])
+    np.testing.assert_allclose(Pr[:3, 6:9], -np.diag(gm2))
+    np.testing.assert_allclose(Pr[6:9, 6:9], np.diag(gm2))
+    np.testing.assert_allclose(Pr[3:6, 3:6], Rg[3:6, 3:6])
+    np.testing.assert_array_equal(Pr[3:6, [0, 1, 2, 6, 7, 8, 9]], 0.0)
+    np.testing.assert_array_equal(Pr[9, :9], 0.0)
+    np.testing.assert_array_equal(Pr, Pr.T)
+    assert np.all(np.linalg.eigvalsh(Pr) > 0)
 
 
 # -- the IMU-free filters' output frame and first fix ---------------------------------------
