@@ -62,25 +62,108 @@ PARAM_PREFIXES = ("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE", "GPS_DELAY", "
 
 #: a stamp beyond this (us since boot, about 3 years) is damage, not time
 MAX_T_US = 10**14
+#: struct codes of pymavlink's DataFlash format characters -> numpy
+NP_CODES = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4",
+            "f": "<f4", "d": "<f8", "q": "<i8", "Q": "<u8", "e": "<f2", "4s": "S4",
+            "16s": "S16", "64s": "S64"}
 
 
-def _t(m):
-    t = int(m["TimeUS"]) if "TimeUS" in m else int(m.get("TimeMS", 0)) * 1000
-    return t if 0 <= t < MAX_T_US else -1  # -1: dropped as going backwards
+def _times(c):
+    """Boot time (us, int64) of each row of a message's columns; -1 where the stamp is
+    damaged (dropped later as going backwards)."""
+    if "TimeUS" in c:
+        t = np.asarray(c["TimeUS"], float)
+    else:
+        t = np.asarray(c.get("TimeMS", np.zeros(_n(c))), float) * 1000.0
+    ok = (t >= 0) & (t < MAX_T_US)
+    return np.where(ok, t, -1).astype(np.int64)
+
+
+def _n(c):
+    return len(next(iter(c.values()))) if c else 0
+
+
+def _sub(c, k):
+    """Rows ``k`` (mask or indices) of a message's columns."""
+    return {f: v[k] for f, v in c.items()}
+
+
+def _decode_binary(conn, names):
+    """``{name: {field: array}}`` for the numeric fields of the messages ``names``, decoded
+    with numpy at the offsets pymavlink's indexer found (its per-message decoding cost
+    ~50 us a message), scaled as pymavlink scales them (the format character's multiplier:
+    centi-units, 1e-7 degrees).  Messages cut by the end of the file are left out."""
+    from pymavlink.DFReader import FORMAT_TO_STRUCT
+
+    data = np.frombuffer(conn.data_map, np.uint8)
+    out = {}
+    for name in names:
+        tid = conn.name_to_id.get(name)
+        if tid is None or not conn.offsets[tid]:
+            continue
+        fmt = conn.formats[tid]
+        codes = [FORMAT_TO_STRUCT[ch][0] for ch in fmt.format]
+        if any(cd not in NP_CODES for cd in codes) or len(codes) != len(fmt.columns):
+            continue
+        dtype = np.dtype([(col, NP_CODES[cd]) for col, cd in zip(fmt.columns, codes, strict=True)])
+        if dtype.itemsize != fmt.len - 3:
+            continue
+        offs = np.asarray(conn.offsets[tid], np.int64)
+        offs = offs[offs + fmt.len <= len(data)]
+        raw = data[offs[:, None] + 3 + np.arange(dtype.itemsize)]
+        rec = np.ascontiguousarray(raw).view(dtype).ravel()
+        cols = {}
+        for col, ch, cd in zip(fmt.columns, fmt.format, codes, strict=True):
+            if cd.endswith("s"):
+                continue
+            mul = FORMAT_TO_STRUCT[ch][1]
+            v = rec[col]
+            cols[col] = v.astype(float) * mul if mul is not None else (
+                v.astype(np.int64) if v.dtype.kind in "iu" and v.dtype.itemsize == 8 else v)
+        out[name] = cols
+    return out
+
+
+def _decode_rows(conn, names, P):
+    """The same from pymavlink's messages one by one (text logs): numeric fields only."""
+    rows, n = {}, 0
+    try:
+        while True:
+            m = conn.recv_match(type=list(names))
+            if m is None:
+                break
+            n += 1
+            rows.setdefault(m.get_type(), []).append(m.to_dict())
+    except Exception as exc:  # a truncated or damaged tail: keep what was read
+        P.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
+    out = {}
+    for name, rs in rows.items():
+        keys = [k for k, v in rs[0].items() if isinstance(v, (int, float)) and k != "mavpackettype"]
+        out[name] = {k: np.array([r.get(k, np.nan) for r in rs], float) for k in keys}
+        for k in ("TimeUS", "TimeMS"):
+            if k in out[name]:
+                out[name][k] = out[name][k].astype(np.int64)
+    return out
+
+
+def _instance(cols, names, instance):
+    """The columns of sensor ``instance``: the ``I`` column from 4.1, else the message
+    named for it (IMU, IMU2, IMU3)."""
+    c = cols.get(names[0])
+    if c is not None and "I" in c:
+        return _sub(c, np.asarray(c["I"]) == instance)
+    if instance < len(names) and names[instance] in cols:
+        return cols[names[instance]]
+    return {}
 
 
 def read_dataflash(path, instance=0, core=None):
-    from pymavlink import mavutil
+    from pymavlink import DFReader, mavutil
 
     log = LogData(str(path), "dataflash")
     P = log.problems
-    types = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + list(
-        EKF_STATUS) + ["ATT", "POS", "AHR2", "ORGN", "GPA", "VER", "MSG", "PARM", "SIM",
-                       "SIM2"]
-    rows = {k: [] for k in ("imu", "gps", "baro", "mag", "att", "pos", "ahr2", "orgn", "gpa",
-                            "sim", "sim2")}
-    ekf = {}  # (family, core) -> rows
-    primary = {}  # family -> Counter of PI
+    bulk = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + list(
+        EKF_STATUS) + ["ATT", "POS", "AHR2", "ORGN", "GPA", "SIM", "SIM2"]
     msgs, params = [], {}
     n = 0
     with captured_output(P, "pymavlink"):
@@ -88,48 +171,47 @@ def read_dataflash(path, instance=0, core=None):
             conn = mavutil.mavlink_connection(str(path))
         except Exception as exc:
             raise UavfusionError(f"{path}: not a readable DataFlash log ({exc})") from None
-        try:
+        if isinstance(conn, DFReader.DFReader_binary):
+            cols = _decode_binary(conn, bulk)
+        else:
+            cols = _decode_rows(conn, bulk, P)
+            conn.rewind()
+        n = sum(_n(c) for c in cols.values())
+        try:  # the few text messages, through pymavlink
             while True:
-                m = conn.recv_match(type=types)
+                m = conn.recv_match(type=["PARM", "MSG", "VER"])
                 if m is None:
                     break
                 n += 1
-                t = m.get_type()
                 d = m.to_dict()
+                t = m.get_type()
                 if t == "PARM":
                     params[d["Name"]] = d["Value"]
-                    continue
-                if t == "MSG":
+                elif t == "MSG":
                     msgs.append(d.get("Message", ""))
-                    continue
-                if t == "VER":
+                else:
                     log.meta.update({k: str(v) for k, v in d.items()
                                      if k in ("FWS", "GH", "APJ", "BU", "FV")})
-                    continue
-                if t in EKF_TYPES:
-                    fam, c = EKF_TYPES[t]
-                    ekf.setdefault((fam, int(d.get("C", c))), []).append(d)
-                    continue
-                if t in EKF_STATUS:
-                    if "PI" in d:
-                        primary.setdefault(EKF_STATUS[t], Counter())[int(d["PI"])] += 1
-                    continue
-                for sensor, names in SENSOR_TYPES.items():
-                    if t in names:
-                        inst = d.get("I", names.index(t))
-                        if inst == instance:
-                            rows[sensor].append(d)
-                        break
-                else:
-                    if t == "GPA":
-                        if d.get("I", 0) == instance:
-                            rows["gpa"].append(d)
-                    else:
-                        rows[t.lower()].append(d)
-        except Exception as exc:  # a truncated or damaged tail: keep what was read
+        except Exception as exc:
             P.append(f"reading stopped after {n} messages ({type(exc).__name__}: {exc})")
     if n == 0:
         raise UavfusionError(f"{path}: no DataFlash messages could be read")
+    rows = {s: _instance(cols, names, instance) for s, names in SENSOR_TYPES.items()}
+    gpa = cols.get("GPA", {})
+    rows["gpa"] = _sub(gpa, np.asarray(gpa["I"]) == instance) if "I" in gpa else gpa
+    for k in ("ATT", "POS", "AHR2", "ORGN", "SIM", "SIM2"):
+        rows[k.lower()] = cols.get(k, {})
+    ekf, primary = {}, {}
+    for t, (fam, c0) in EKF_TYPES.items():
+        c = cols.get(t)
+        if not c:
+            continue
+        core_of = np.asarray(c["C"], int) if "C" in c else np.full(_n(c), c0)
+        for k in np.unique(core_of):
+            ekf[(fam, int(k))] = _sub(c, core_of == k)
+    for t, fam in EKF_STATUS.items():
+        if "PI" in cols.get(t, {}):
+            primary.setdefault(fam, Counter()).update(int(x) for x in cols[t]["PI"])
     fw = [s for s in msgs if s.startswith(("ArduCopter", "ArduPlane", "ArduRover", "ArduSub",
                                            "Rover", "Blimp", "APM:"))]
     if fw:
@@ -140,7 +222,7 @@ def read_dataflash(path, instance=0, core=None):
     if "COMPASS_DEC" in params:  # radians, set by the autopilot from its field tables
         log.meta["declination_deg"] = float(np.degrees(params["COMPASS_DEC"]))
     for sensor in SENSOR_TYPES:
-        if not rows[sensor]:
+        if not _n(rows[sensor]):
             P.append(f"no {sensor.upper()} messages (instance {instance})")
     log.tables.update(_sensors(rows, P, instance))
     lag, how = ardupilot_gps_lag(params, msgs, instance)
@@ -153,6 +235,7 @@ def read_dataflash(path, instance=0, core=None):
             log.meta["latency_s"]["baro"] = params[k] / 1000.0
             log.meta["latency_source"]["baro"] = f"{k} = {params[k]:g} ms"
     ahrs = params.get("AHRS_EKF_TYPE")
+    ahr2 = rows["ahr2"]
     if family is not None:
         name = "EKF1" if family == "EKF1" else f"{family} core {c}"
         log.reference = _ekf_reference(ekf[(family, c)], rows["orgn"], log.tables.get("gps"),
@@ -160,9 +243,9 @@ def read_dataflash(path, instance=0, core=None):
         if ahrs == 10:
             P.append(f"AHRS_EKF_TYPE = 10: the autopilot flew on the simulator's state (POS and "
                      f"ATT are the simulator's); the reference is {name}")
-    elif rows["ahr2"] and any(r.get("Lat") for r in rows["ahr2"]):
+    elif _n(ahr2) and np.any((ahr2.get("Lat", 0) != 0) | (ahr2.get("Lng", 0) != 0)):
         name = "DCM (AHR2)"
-        log.reference = _ahr2_reference(rows["ahr2"], P)
+        log.reference = _ahr2_reference(ahr2, P)
     else:
         name = "simulator" if ahrs == 10 else "AHRS (POS/ATT)"
         log.reference = _pos_att_reference(rows["pos"], rows["att"], P)
@@ -179,7 +262,7 @@ def choose_estimator(ekf, primary, params, core, path):
     family ``AHRS_EKF_TYPE`` names (2: EKF2, 3: EKF3) where it was logged, else EKF3, EKF2,
     EKF1 in that order; the core ``core``, else the one most often primary (``PI``), else the
     lowest.  A ``core`` the log does not have raises, naming those it has."""
-    families = {f for f, c in ekf if len(ekf[(f, c)]) >= 2}
+    families = {f for f, c in ekf if _n(ekf[(f, c)]) >= 2}
     if not families:
         if core is not None:
             raise UavfusionError(f"{path}: --core {core}: the log has no EKF messages (XKF1, "
@@ -188,7 +271,7 @@ def choose_estimator(ekf, primary, params, core, path):
     want = AHRS_EKF_TYPE.get(int(params.get("AHRS_EKF_TYPE", -1)))
     family = want if want in families else next(f for f in ("EKF3", "EKF2", "EKF1")
                                                  if f in families)
-    cores = sorted(c for f, c in ekf if f == family and len(ekf[(f, c)]) >= 2)
+    cores = sorted(c for f, c in ekf if f == family and _n(ekf[(f, c)]) >= 2)
     if core is not None:
         if core not in cores:
             raise UavfusionError(f"{path}: --core {core}: the log has {family} core"
@@ -200,26 +283,27 @@ def choose_estimator(ekf, primary, params, core, path):
     return family, (best[0] if best else cores[0])
 
 
-def _col(rows, key, scale=1.0):
-    return np.array([r[key] for r in rows], float) * scale
+def _col(c, key, scale=1.0):
+    return np.asarray(c[key], float) * scale
 
 
 def _sensors(rows, P, instance):
     out = {}
-    if rows["imu"]:
+    if _n(rows["imu"]):
         r = rows["imu"]
-        t = np.array([_t(x) for x in r], np.int64)
+        t = _times(r)
         i = clean_time("imu", t, P)
         out["imu"] = {"t_us": t[i], **{f"gyr_{a}": _col(r, f"Gyr{a.upper()}")[i] for a in "xyz"},
                       **{f"acc_{a}": _col(r, f"Acc{a.upper()}")[i] for a in "xyz"}}
-    if rows["gps"]:
-        r = [x for x in rows["gps"] if x.get("Status", 0) >= 3]
-        if len(r) < len(rows["gps"]):
-            P.append(f"gps: {len(rows['gps']) - len(r)} samples without a 3D fix were skipped")
-        if r:
+    if _n(rows["gps"]):
+        r0 = rows["gps"]
+        fix = np.asarray(r0.get("Status", np.zeros(_n(r0))), float) >= 3
+        if not fix.all():
+            P.append(f"gps: {int((~fix).sum())} samples without a 3D fix were skipped")
+        r = _sub(r0, fix)
+        if fix.any():
             # 3.2-3.3: TimeMS is the GPS time of week there, T the boot time in ms
-            t = np.array([int(x["T"]) * 1000 if "T" in x and "TimeUS" not in x else _t(x)
-                          for x in r], np.int64)
+            t = (_times({"TimeMS": r["T"]}) if "T" in r and "TimeUS" not in r else _times(r))
             i = clean_time("gps", t, P)
             spd, crs = _col(r, "Spd")[i], np.radians(_col(r, "GCrs")[i])
             hdop = _col(r, "HDop")[i]
@@ -227,27 +311,27 @@ def _sensors(rows, P, instance):
                  "alt": _col(r, "Alt")[i], "vel_n": spd * np.cos(crs),
                  "vel_e": spd * np.sin(crs), "vel_d": _col(r, "VZ")[i],
                  "eph": 2.0 * hdop, "epv": 3.0 * hdop, "speed_sigma": np.full(len(i), 0.3)}
-            if rows["gpa"]:
+            if _n(rows["gpa"]):
                 ga = rows["gpa"]
-                tg = np.array([_t(x) for x in ga], float)
+                tg = _times(ga).astype(float)
                 g["eph"] = np.interp(g["t_us"].astype(float), tg, _col(ga, "HAcc"))
                 g["epv"] = np.interp(g["t_us"].astype(float), tg, _col(ga, "VAcc"))
                 g["speed_sigma"] = np.interp(g["t_us"].astype(float), tg, _col(ga, "SAcc"))
             keep = gps_outliers(g, P)
             out["gps"] = {k: v[keep] for k, v in g.items()}
-    if rows["baro"]:
+    if _n(rows["baro"]):
         r = rows["baro"]
-        t = np.array([_t(x) for x in r], np.int64)
+        t = _times(r)
         i = clean_time("baro", t, P)
-        if "AltAMSL" in r[0]:
+        if "AltAMSL" in r:
             alt = _col(r, "AltAMSL")[i]
         else:
             g0 = out["gps"]["alt"][0] if "gps" in out and len(out["gps"]["alt"]) else 0.0
             alt = _col(r, "Alt")[i] + g0  # above the ground calibration -> AMSL-ish
         out["baro"] = {"t_us": t[i], "alt": alt, "pressure": _col(r, "Press")[i]}
-    if rows["mag"]:
+    if _n(rows["mag"]):
         r = rows["mag"]
-        t = np.array([_t(x) for x in r], np.int64)
+        t = _times(r)
         i = clean_time("mag", t, P)
         out["mag"] = {"t_us": t[i], **{f"mag_{a}": _col(r, f"Mag{a.upper()}", 1e-7)[i]
                                        for a in "xyz"}}
@@ -272,9 +356,9 @@ def _state(t, lat, lon, alt, v_n, rpy, P):
 
 def _ekf_reference(e, orgn, gps, lag_s, P):
     """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin."""
-    t = np.array([_t(x) for x in e], np.int64)
+    t = _times(e)
     i = clean_time("reference", t, P)
-    e = [e[j] for j in i]
+    e = _sub(e, i)
     t = t[i]
     ned = np.column_stack([_col(e, k) for k in ("PN", "PE", "PD")])
     moving = np.flatnonzero((ned[:, 0] != 0) | (ned[:, 1] != 0))
@@ -284,10 +368,13 @@ def _ekf_reference(e, orgn, gps, lag_s, P):
     if moving[0] > 0:  # no horizontal position yet (no origin, no GPS): not an estimate
         P.append(f"reference: the EKF had no horizontal position for its first "
                  f"{(t[moving[0]] - t[0]) / 1e6:.1f} s (PN = PE = 0): those rows are left out")
-        e, t, ned = e[moving[0]:], t[moving[0]:], ned[moving[0]:]
-    org = [r for r in orgn if r.get("Type", 0) == 0 and (r.get("Lat") or r.get("Lng"))]
-    if org:
-        origin = (float(org[0]["Lat"]), float(org[0]["Lng"]), float(org[0]["Alt"]))
+        e, t, ned = _sub(e, slice(moving[0], None)), t[moving[0]:], ned[moving[0]:]
+    org = np.flatnonzero((np.asarray(orgn.get("Type", np.zeros(_n(orgn)))) == 0)
+                         & ((orgn.get("Lat", 0) != 0) | (orgn.get("Lng", 0) != 0))) \
+        if _n(orgn) else []
+    if len(org):
+        j = org[np.argmin(_times(orgn)[org])]
+        origin = tuple(float(orgn[k][j]) for k in ("Lat", "Lng", "Alt"))
     else:
         origin = None if gps is None or not len(gps["t_us"]) else derive_origin(
             t, ned, gps, lag_s)
@@ -305,24 +392,24 @@ def _ekf_reference(e, orgn, gps, lag_s, P):
 
 def _ahr2_reference(a, P):
     """ArduPilot's DCM (``AHR2``): position and attitude, no velocity."""
-    a = [r for r in a if r.get("Lat") or r.get("Lng")]
-    t = np.array([_t(x) for x in a], np.int64)
+    a = _sub(a, (a["Lat"] != 0) | (a["Lng"] != 0))
+    t = _times(a)
     i = clean_time("reference", t, P)
-    a = [a[j] for j in i]
+    a = _sub(a, i)
     rpy = np.radians(np.column_stack([_col(a, k) for k in ("Roll", "Pitch", "Yaw")]))
     return _state(t[i], _col(a, "Lat"), _col(a, "Lng"), _col(a, "Alt"),
-                  np.full((len(a), 3), np.nan), rpy, P)
+                  np.full((len(i), 3), np.nan), rpy, P)
 
 
 def _pos_att_reference(pos, att, P):
     """The AHRS output: ``POS`` position with ``ATT`` attitude (degrees) interpolated onto
     its times; no velocity."""
-    if not pos or not att:
+    if not _n(pos) or not _n(att):
         return None
-    t = np.array([_t(x) for x in pos], np.int64)
+    t = _times(pos)
     i = clean_time("reference", t, P)
     t = t[i]
-    ta = np.array([_t(x) for x in att], np.int64)
+    ta = _times(att)
     ia = clean_time("attitude", ta, P)
     ta = ta[ia].astype(float)
     rpy = np.radians(np.column_stack([_col(att, k)[ia] for k in ("Roll", "Pitch", "Yaw")]))
@@ -335,18 +422,18 @@ def _pos_att_reference(pos, att, P):
 def _truth(rows, P):
     """The simulator's true state (SITL logs only), or None."""
     sim, sim2 = rows["sim"], rows["sim2"]
-    if len(sim) < 3:
+    if _n(sim) < 3:
         return None
-    t = np.array([_t(x) for x in sim], np.int64)
+    t = _times(sim)
     i = clean_time("truth", t, P)
-    if sim2:
-        t2 = np.array([_t(x) for x in sim2], np.int64)
+    if _n(sim2):
+        t2 = _times(sim2)
         i2 = clean_time("truth velocity", t2, P)
         i = i[(t[i] >= t2[i2][0]) & (t[i] <= t2[i2][-1])]
     if len(i) < 3:
         P.append("truth: the simulator's SIM and SIM2 do not overlap in time")
         return None
-    if "Q1" in sim[0]:  # [w, x, y, z]
+    if "Q1" in sim:  # [w, x, y, z]
         q = np.column_stack([_col(sim, f"Q{k}")[i] for k in (2, 3, 4, 1)])
     else:
         rpy = np.radians(np.column_stack([_col(sim, k)[i] for k in ("Roll", "Pitch", "Yaw")]))
@@ -354,7 +441,7 @@ def _truth(rows, P):
     i = i[gps_outliers({"lat": _col(sim, "Lat")[i], "lon": _col(sim, "Lng")[i]}, P, tag="truth")]
     tf = t[i].astype(float)
     lat, lon, alt = _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i]
-    if sim2:
+    if _n(sim2):
         v = np.column_stack([np.interp(tf, t2[i2].astype(float), _col(sim2, k)[i2])
                              for k in ("VN", "VE", "VD")])
     else:  # no SIM2 (ArduPilot <= 4.1): the velocity of SIM's own positions
