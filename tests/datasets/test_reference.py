@@ -334,3 +334,31 @@ def test_a_failed_write_leaves_nothing_half_written(tmp_path, store, monkeypatch
     with pytest.raises(OSError, match="No space"):
         import_log(text_log(tmp_path / "disk.log", cores=(0,)), store)
     assert [p for p in store.root.rglob("*") if p.is_file()] == []
+
+
+def test_px4_multi_ekf_instance_from_the_selector_or_core(tmp_path):
+    # estimator_selector_status had instance 0 primary 67 % of this bench log (then 1, 2):
+    # the reference is instance 0's own estimator_attitude / estimator_local_position
+    # throughout, not vehicle_* (which switch with the selector); --core 2 takes instance 2
+    # (its yaw median -126.5 deg against instance 0's -125.1)
+    from pathlib import Path
+
+    from pyulog import ULog
+    from scipy.spatial.transform import Rotation
+
+    bench = Path(__file__).resolve().parents[1] / "data" / "real_quad_bench_multi_ekf.ulg"
+    u = ULog(str(bench), message_name_filter_list=["estimator_attitude"])
+    yaw = {}
+    for d in u.data_list:
+        q = np.column_stack([d.data[f"q[{k}]"] for k in (1, 2, 3, 0)])
+        yaw[d.multi_id] = np.median(Rotation.from_quat(q).as_euler("ZYX")[:, 0])
+    for core, name in ((None, "PX4 EKF2 instance 0"), (2, "PX4 EKF2 instance 2")):
+        log = read_log(bench, core=core)
+        assert log.meta["estimator"] == name
+        k = 0 if core is None else core
+        assert np.median(log.reference["yaw"]) == pytest.approx(yaw[k], abs=np.radians(0.3))
+    assert abs(yaw[0] - yaw[2]) > np.radians(1.0)
+    assert any("selector switched between EKF2 instances 0, 1, 2" in p
+               for p in read_log(bench).problems)
+    with pytest.raises(UavfusionError, match=r"--core 7: .* \(the log has instances 0, 1, 2, 3\)"):
+        read_log(bench, core=7)
