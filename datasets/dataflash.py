@@ -433,12 +433,12 @@ def _truth(rows, P):
     if len(i) < 3:
         P.append("truth: the simulator's SIM and SIM2 do not overlap in time")
         return None
+    i = i[gps_outliers({"lat": _col(sim, "Lat")[i], "lon": _col(sim, "Lng")[i]}, P, tag="truth")]
     if "Q1" in sim:  # [w, x, y, z]
         q = np.column_stack([_col(sim, f"Q{k}")[i] for k in (2, 3, 4, 1)])
     else:
         rpy = np.radians(np.column_stack([_col(sim, k)[i] for k in ("Roll", "Pitch", "Yaw")]))
         q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
-    i = i[gps_outliers({"lat": _col(sim, "Lat")[i], "lon": _col(sim, "Lng")[i]}, P, tag="truth")]
     tf = t[i].astype(float)
     lat, lon, alt = _col(sim, "Lat")[i], _col(sim, "Lng")[i], _col(sim, "Alt")[i]
     if _n(sim2):

@@ -70,8 +70,9 @@ def clean_time(name, t_us, problems):
 
 
 def finish(log, t0_us=None):
-    """Rebase every table on one clock (s from the first kept sample) and set the origin
-    (the first GPS fix) and the NED positions of GPS and reference."""
+    """Rebase every table on one clock (s from the first kept sample), set the origin (the
+    first GPS fix) and the NED positions of GPS, reference and truth, and drop their
+    isolated position spikes (:func:`state_spikes`)."""
     firsts = [c["t_us"][0] for c in log.tables.values() if len(c["t_us"])]
     states = [c for c in (log.reference, log.truth) if c is not None]
     firsts += [c["t_us"][0] for c in states if len(c["t_us"])]
@@ -90,9 +91,33 @@ def finish(log, t0_us=None):
     for c in ([gps] if gps is not None else []) + [c for c in states if len(c["t"])]:
         p = E.geodetic_to_ned(np.radians(c["lat"]), np.radians(c["lon"]), c["alt"], *o)
         c["pos_n"], c["pos_e"], c["pos_d"] = p[:, 0], p[:, 1], p[:, 2]
+    for tag, c in (("gps", gps), ("reference", log.reference), ("truth", log.truth)):
+        if c is not None and len(c["t"]) >= 3:
+            keep = state_spikes(c, log.problems, tag)
+            if len(keep) < len(c["t"]):
+                for k in list(c):
+                    c[k] = np.asarray(c[k])[keep]
     log.meta["origin"] = list(log.origin)
     log.meta["t0_boot_s"] = t0 / 1e6  # the log's boot clock at t = 0
     return log
+
+
+def state_spikes(c, problems, tag, limit_m=50.0, v_max_mps=100.0):
+    """Indices of a table's rows (``t`` s, ``pos_*`` m: GPS, reference, truth) without
+    isolated position spikes (bit-rot: a 460 m fix between two 0.2 s apart): a row more than
+    ``limit_m`` + ``v_max_mps`` x the time around it from both neighbours while they agree
+    with each other.  A step (an EKF reset, a GPS jump that stays) is kept."""
+    p = np.column_stack([c["pos_n"], c["pos_e"], c["pos_d"]])
+    t = np.asarray(c["t"], float)
+    lim = limit_m + v_max_mps * (t[2:] - t[:-2])
+    d_prev = np.linalg.norm(p[1:-1] - p[:-2], axis=1)
+    d_next = np.linalg.norm(p[2:] - p[1:-1], axis=1)
+    d_skip = np.linalg.norm(p[2:] - p[:-2], axis=1)
+    spike = np.zeros(len(t), bool)
+    spike[1:-1] = (d_prev > lim) & (d_next > lim) & (d_skip < lim)
+    if spike.any():
+        problems.append(f"{tag}: {int(spike.sum())} isolated position spikes were skipped")
+    return np.flatnonzero(~spike)
 
 
 def simulator_truth(t_us, lat_deg, lon_deg, alt, v_n, q_xyzw, w_b=None):

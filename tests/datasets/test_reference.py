@@ -362,3 +362,24 @@ def test_px4_multi_ekf_instance_from_the_selector_or_core(tmp_path):
                for p in read_log(bench).problems)
     with pytest.raises(UavfusionError, match=r"--core 7: .* \(the log has instances 0, 1, 2, 3\)"):
         read_log(bench, core=7)
+
+
+@needs(AP / "sitl_copter_hover.BIN")
+def test_bit_rotten_dataflash_imports_what_it_can(tmp_path, store, capfd):
+    # 300 random bytes over the second half of the first 1.5 MB (seed 1): a stamp beyond
+    # int64 crashed the import (OverflowError); now wild stamps, isolated position spikes
+    # (a 447 m one in SIM) and pymavlink's 'bad header' lines (1085 of them, on file
+    # descriptor 2) become a few problem lines, and the GPS still meets the truth
+    data = np.frombuffer((AP / "sitl_copter_hover.BIN").read_bytes()[:1_500_000],
+                         np.uint8).copy()
+    rng = np.random.default_rng(1)
+    data[rng.integers(600_000, len(data), 300)] = rng.integers(0, 256, 300, dtype=np.uint8)
+    rot = tmp_path / "rot.bin"
+    rot.write_bytes(data.tobytes())
+    main(["--store", str(store.root), "import", str(rot), "--json"])
+    out, err = capfd.readouterr()
+    res = json.loads(out)
+    assert "bad header" not in err.replace("pymavlink: bad header", "")
+    assert sum(p.startswith("pymavlink:") for p in res["problems"]) <= 6
+    assert res["estimator"] == "EKF3 core 0"
+    assert res["gps_latency"]["truth"]["rmse_at_latency_m"] < 0.2, res["gps_latency"]
