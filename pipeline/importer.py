@@ -168,6 +168,12 @@ def _assumed_params(log):
     }
 
 
+def _plain(d):
+    """A params dict with numpy scalars as Python numbers (TOML has no numpy: a preset
+    holding ``np.float64`` values dumped as ``np.float64(...)``, an unreadable config)."""
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in d.items()}
+
+
 def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=None):
     """Import ``path``; returns ``(traj_id, log)``; ``log.meta["gps_latency"]`` holds
     :func:`gps_latency_check`'s result."""
@@ -196,7 +202,7 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=
             continue
         spec = params[sensor]
         preset = imu_preset(log) if sensor == "imu" else ""
-        toml = dump_toml({"sensor": sensor, "preset": preset, "params": to_dict(spec)})
+        toml = dump_toml({"sensor": sensor, "preset": preset, "params": _plain(to_dict(spec))})
         meta = {**base, "kind": "measurements", "seed": 0, "sensor": sensor,
                 "config": toml, "config_hash": hashlib.sha256(toml.encode()).hexdigest()[:12],
                 "preset": preset}
