@@ -11,6 +11,7 @@ local-level NED frame at the estimated position (:mod:`uavfusion.filters.kinemat
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -33,6 +34,7 @@ from uavfusion.frames.config import non_negative, positive
 class KfConfig(FilterConfig):
     type: str = "kf"
     sensors: tuple = ("gps", "baro")
+    fusable: ClassVar[tuple] = ("gps", "baro")  #: no IMU, no magnetometer
     accel_psd: float = 2.0  #: white-acceleration PSD (m^2/s^3): how hard the vehicle maneuvers
     #: GPS fixes rejected without a break for this long (s), counted from the first
     #: rejected one after the last accepted fix, reset position and velocity to the next

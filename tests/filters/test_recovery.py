@@ -105,9 +105,10 @@ def test_recovers_from_an_outage_in_a_turn(kind, outage, turn):
         k = (c["t"] > c["t"][-1] - 5.0) & np.isfinite(c["gps_nis"])
         assert np.mean(c["gps_rejected"][k]) < 0.2, (seed, np.mean(c["gps_rejected"][k]))
         _check_reset_timing(res)
-        if "gps_reset" in res.output.extras:
-            k = np.flatnonzero(res.output.extras["gps_reset"])
+        k = np.flatnonzero(res.output.extras.get("gps_reset", []))
+        if kind in ("kf", "pf"):  # a constant-velocity model cannot follow the turn blind
             assert len(k) >= 1
+        if len(k):  # an INS coasts through the outage: it needs no reset
             w = (c["t"] >= c["t"][k[0]]) & (c["t"] < c["t"][k[0]] + 3.0)
             after_reset.append(np.nanmean(c["nees_pos"][w]))
     if after_reset:

@@ -221,14 +221,18 @@ def test_gps_resets_are_counted_when_the_estimates_have_them(small, tmp_path):
             tt = t.column("t").to_numpy()
             # two resets after skip_s (one off the 10 Hz grid), one before it
             reset = np.isin(np.round(tt * 100), [300, 1203, 2500])
+            if "gps_reset" in t.column_names:  # the filters store their own (none here)
+                assert not np.any(t.column("gps_reset").to_numpy())
+                t = t.drop_columns(["gps_reset"])
             pq.write_table(t.append_column("gps_reset", pa.array(reset)), f)
     summary, r = evaluate(exp, other, report.traj_id, figures=False)
     f = {x["filter"]: x for x in summary["filters"]}
-    assert f["ekf"]["resets"] == 2 * len(exp.seeds) and f["kf"]["resets"] is None
+    assert f["ekf"]["resets"] == 2 * len(exp.seeds) and f["kf"]["resets"] == 0  # none here
     assert r.filter(pl.col("filter_name") == "ekf")["resets"].to_list() == [2] * 4
     assert "resets" in format_table(summary)
-    assert "resets" not in format_table(evaluate(exp, store, report.traj_id,
-                                                 figures=False)[0])
+    # every filter counts its resets now: none in the unmodified runs
+    plain = evaluate(exp, store, report.traj_id, figures=False)[0]
+    assert [x["resets"] for x in plain["filters"]] == [0, 0]
 
 
 def test_integrity_counts_follow_their_definitions(small):
@@ -438,10 +442,10 @@ skip_s = 1
 [[filter]]
 name = "ekf"
 type = "ekf"
+sensors = ["imu", "gps", "baro"]
 [[filter]]
 name = "ekf_mag"
 type = "ekf"
-sensors = ["imu", "gps", "baro", "mag"]
 [[filter]]
 name = "kf"
 type = "kf"
@@ -450,7 +454,8 @@ type = "kf"
 
 def test_experiment_on_an_imported_log(tmp_path, capsys):
     # a log's measurements are its own: no [sensors] needed, seed 0 only; filters with and
-    # without the magnetometer side by side (the one without has no mag NIS)
+    # without the magnetometer side by side (the one without has no mag NIS); a filter that
+    # names no sensors fuses all the log has that it can (ekf_mag: the magnetometer too)
     from conftest import ROOT
 
     from uavfusion.frames import UavfusionError
