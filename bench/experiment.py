@@ -31,7 +31,7 @@ from uavfusion.pipeline.evaluate import evaluate
 from uavfusion.pipeline.experiment import load_experiment
 from uavfusion.pipeline.generate import generate_seeds
 from uavfusion.pipeline.montecarlo import run_experiment
-from uavfusion.pipeline.simulate import load_spec, simulate_to_store
+from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"
 

@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 
 from uavfusion.datasets.store import Store, file_size, table_from_columns
 from uavfusion.pipeline.generate import FLOAT32, generate_seed, generate_seeds
-from uavfusion.pipeline.simulate import load_truth, simulate_to_store
-from uavfusion.pipeline.spec import load_spec
+from uavfusion.pipeline.truth.simulate import load_truth, simulate_to_store
+from uavfusion.pipeline.truth.spec import load_spec
 from uavfusion.sensors.config import default_config
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"

@@ -12,8 +12,8 @@ from uavfusion.datasets.store import Store
 from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
 from uavfusion.pipeline.recording import make_recorder
-from uavfusion.pipeline.simulate import simulate_to_store
-from uavfusion.pipeline.spec import load_spec
+from uavfusion.pipeline.truth.simulate import simulate_to_store
+from uavfusion.pipeline.truth.spec import load_spec
 from uavfusion.sensors.config import default_config
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"

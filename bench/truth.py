@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from machine import Steal
 
-from uavfusion.pipeline import flight
-from uavfusion.pipeline.spec import load_spec
-from uavfusion.pipeline.trajectory import compile_phases, profile
+from uavfusion.pipeline.truth import flight
+from uavfusion.pipeline.truth.spec import load_spec
+from uavfusion.pipeline.truth.trajectory import compile_phases, profile
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"
 

@@ -27,7 +27,7 @@ def _print_json(obj):
 def cmd_simulate(args):
     import time
 
-    from uavfusion.pipeline.simulate import load_spec, simulate_to_store
+    from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     spec = load_spec(args.spec)
     store = _store(args)

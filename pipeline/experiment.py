@@ -210,7 +210,7 @@ def experiment_from_dict(data, source, base_dir):
         raise UavfusionError(f"`trajectory` in {source} must be a spec file or a trajectory id")
     traj_id = traj
     if traj.endswith(".toml"):
-        from uavfusion.pipeline.spec import load_spec
+        from uavfusion.pipeline.truth.spec import load_spec
 
         p = Path(traj)
         if not p.is_absolute():

@@ -21,7 +21,7 @@ from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
 from uavfusion.frames.config import build
-from uavfusion.pipeline.errors import (
+from uavfusion.pipeline.estimation_errors import (
     ERROR_COLUMNS,
     EVALUATED_COLUMNS,
     error_columns,
@@ -263,8 +263,8 @@ class FusionResult:
 
 
 #: the modules whose code makes a run's numbers: the filters, what they are fed, the errors
-CODE_MODULES = ("filters", "pipeline/fusion.py", "pipeline/errors.py", "sensors/select.py",
-                "sensors/config.py", "frames")
+CODE_MODULES = ("filters", "pipeline/fusion.py", "pipeline/estimation_errors.py",
+                "sensors/select.py", "sensors/config.py", "frames")
 
 
 @functools.cache

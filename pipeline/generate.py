@@ -15,7 +15,7 @@ import numpy as np
 from uavfusion.datasets.store import Store, read_metadata, table_from_columns, write_table
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
-from uavfusion.pipeline.simulate import load_truth
+from uavfusion.pipeline.truth.simulate import load_truth
 
 #: columns stored as float32 (their noise is far above float32's resolution); the rest,
 #: time and geodetic coordinates, stay float64

@@ -178,7 +178,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
                    progress=True, evaluate=True):
     """Simulate if needed, generate every seed, run every job, then evaluate."""
     from uavfusion.pipeline.generate import generate_seeds
-    from uavfusion.pipeline.simulate import load_spec, simulate_to_store
+    from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     t0 = time.perf_counter()
     if exp.trajectory.endswith(".toml"):

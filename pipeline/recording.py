@@ -203,7 +203,7 @@ def record_fusion(rec, res, traj, streams, particles_every=1):
 
 def record_run(rec, res, traj, streams, particles_every=1):
     """What is logged once a run is over: paths, GPS fixes, events, the PF cloud."""
-    from uavfusion.pipeline.errors import truth_at
+    from uavfusion.pipeline.estimation_errors import truth_at
 
     rr = rec.rr
     c, out = res.columns, res.output
@@ -232,7 +232,7 @@ def record_run(rec, res, traj, streams, particles_every=1):
 
 def record_steps(rec, c, out, traj, streams, first_step):
     """The per-step entities of the rows ``c`` (estimates columns) and ``out``."""
-    from uavfusion.pipeline.errors import truth_at
+    from uavfusion.pipeline.estimation_errors import truth_at
 
     t = c["t"]
     step = first_step + np.arange(len(t))

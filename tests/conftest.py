@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from uavfusion.pipeline.flight import simulate
-from uavfusion.pipeline.spec import load_spec
+from uavfusion.pipeline.truth.flight import simulate
+from uavfusion.pipeline.truth.spec import load_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"

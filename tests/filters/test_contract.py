@@ -14,8 +14,8 @@ from uavfusion.datasets.store import Store
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.fusion import filter_registry, make_filter, run_fusion
 from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
-from uavfusion.pipeline.spec import spec_from_toml
+from uavfusion.pipeline.truth.simulate import simulate_to_store
+from uavfusion.pipeline.truth.spec import spec_from_toml
 from uavfusion.sensors.config import sensors_from_dict
 
 BENCH = """

@@ -15,7 +15,7 @@ from uavfusion.filters.base import Streams
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.pipeline.fusion import make_filter, run_fusion
 from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import Selection, default_config
 from uavfusion.sensors.imu import PRESETS, ImuParams
 
@@ -133,7 +133,7 @@ def _point_sampled_streams(rate_hz, seed):
 
 @pytest.mark.parametrize("kind", INS)
 def test_a_25hz_instantaneous_imu_keeps_the_filter_consistent(kind):
-    from uavfusion.pipeline.errors import errors_vs_truth, nees
+    from uavfusion.pipeline.estimation_errors import errors_vs_truth, nees
     from uavfusion.sensors import baro, gps
 
     imu = ImuParams(**PRESETS["consumer"])

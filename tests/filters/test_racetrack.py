@@ -12,7 +12,7 @@ from scipy.stats import chi2
 from uavfusion.datasets.store import Store
 from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import Selection, default_config
 
 SEEDS = list(range(20))

@@ -19,11 +19,11 @@ from uavfusion.filters.kf import KF, KfConfig
 from uavfusion.filters.kinematic import GpsReset, local_level_output, reset_to_fix
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.filters.pf import PF, PfConfig
-from uavfusion.pipeline.flight import simulate
 from uavfusion.pipeline.fusion import filter_registry, run_fusion
 from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
-from uavfusion.pipeline.spec import spec_from_toml
+from uavfusion.pipeline.truth.flight import simulate
+from uavfusion.pipeline.truth.simulate import simulate_to_store
+from uavfusion.pipeline.truth.spec import spec_from_toml
 from uavfusion.sensors.config import Selection, default_config
 
 TURN = """

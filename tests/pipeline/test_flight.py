@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from uavfusion.filters.ins import strapdown
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import attitude_error
-from uavfusion.pipeline.trajectory import compile_phases
+from uavfusion.pipeline.truth.trajectory import compile_phases
 
 POS, VEL = ("pos_n", "pos_e", "pos_d"), ("vel_n", "vel_e", "vel_d")
 QUAT, ACC, GYR = ("q_x", "q_y", "q_z", "q_w"), ("acc_x", "acc_y", "acc_z"), ("gyr_x", "gyr_y",
@@ -164,7 +164,7 @@ def test_landing_touches_down_on_the_runway():
 
 
 def test_midpoint_forces_are_exact_for_cubics():
-    from uavfusion.pipeline.flight import with_midpoints
+    from uavfusion.pipeline.truth.flight import with_midpoints
 
     t = np.arange(40) * 0.1
     y = np.column_stack([t**3 - 2 * t, 0.5 * t**2, np.ones_like(t)])
@@ -176,7 +176,7 @@ def test_midpoint_forces_are_exact_for_cubics():
 def test_kernel_simpson_is_scipys_rule():
     from scipy.integrate import cumulative_simpson
 
-    from uavfusion.pipeline.kinematics import cumulative_simpson as kernel
+    from uavfusion.pipeline.truth.kinematics import cumulative_simpson as kernel
 
     y = np.random.default_rng(2).normal(size=(4, 101))
     for n in (2, 3, 4, 100, 101):

@@ -11,7 +11,7 @@ from uavfusion.datasets.store import read_columns, read_metadata, table_from_col
 from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import default_config
 
 
@@ -119,7 +119,7 @@ def test_gps_latency_is_fused_at_the_time_of_validity(tmp_path):
     # same for every sensor) to stamp - latency, as a delayed-horizon filter fuses them
     from uavfusion.datasets.store import Store
     from uavfusion.pipeline import fusion as F
-    from uavfusion.pipeline.errors import errors_vs_truth
+    from uavfusion.pipeline.estimation_errors import errors_vs_truth
     from uavfusion.sensors.config import sensors_from_dict
 
     runs = {}

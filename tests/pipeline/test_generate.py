@@ -9,7 +9,7 @@ from conftest import EXAMPLES, simulated
 from uavfusion.datasets.store import read_columns, read_metadata
 from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.generate import generate_seed, generate_seeds
-from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import default_config, load_sensor_file, sensors_from_dict
 
 

@@ -18,7 +18,7 @@ from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
 from uavfusion.pipeline.recording import make_recorder
-from uavfusion.pipeline.simulate import simulate_to_store
+from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import default_config
 
 

@@ -8,8 +8,8 @@ from conftest import EXAMPLES, simulated
 
 from uavfusion.datasets.store import read_columns, read_metadata
 from uavfusion.pipeline.cli import main
-from uavfusion.pipeline.simulate import simulate_to_store
-from uavfusion.pipeline.spec import spec_from_toml
+from uavfusion.pipeline.truth.simulate import simulate_to_store
+from uavfusion.pipeline.truth.spec import spec_from_toml
 
 
 def run(capsys, *argv):

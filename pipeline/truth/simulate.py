@@ -7,8 +7,8 @@ from uavfusion.datasets.store import (
     write_table,
     write_text,
 )
-from uavfusion.pipeline.flight import simulate
-from uavfusion.pipeline.spec import load_spec, spec_from_toml
+from uavfusion.pipeline.truth.flight import simulate
+from uavfusion.pipeline.truth.spec import load_spec, spec_from_toml
 
 
 def simulate_to_store(spec, store, *, force=False):

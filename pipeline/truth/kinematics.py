@@ -1,6 +1,6 @@
 """Numba kernels that evaluate the compiled phases of a trajectory sample by sample.
 
-:func:`uavfusion.pipeline.trajectory.profile` calls them in order:
+:func:`uavfusion.pipeline.truth.trajectory.profile` calls them in order:
 
 1. :func:`ramps` -- per sample, the phase's nonic ramps of airspeed ``V``, path angle
    ``gamma``, path bank ``phi`` and single-axis rotation ``alpha`` with their first two
@@ -13,7 +13,7 @@
 4. :func:`earth_terms` -- on the rotating Earth, the specific force, the inertial body rate
    ``omega_ib_b`` and its derivative; then :func:`inverse_dynamics` gives ``F_b`` and ``M_b``.
 
-The equations are those written out in :mod:`uavfusion.pipeline.trajectory`; one loop per
+The equations are those written out in :mod:`uavfusion.pipeline.truth.trajectory`; one loop per
 stage instead of tens of whole-array numpy expressions (5x faster on 660k samples and no
 large temporaries).  All angles in rad, SI units.
 """

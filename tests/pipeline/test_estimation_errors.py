@@ -1,9 +1,9 @@
-"""Errors against the truth and their NEES (pipeline.errors) against numpy and scipy."""
+"""Errors against the truth and their NEES (pipeline.estimation_errors) against numpy and scipy."""
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from uavfusion.pipeline.errors import error_columns, nees, rotation_error, truth_at
+from uavfusion.pipeline.estimation_errors import error_columns, nees, rotation_error, truth_at
 
 
 def test_nees_equals_a_numpy_solve_and_takes_the_pseudo_inverse_when_singular():

@@ -13,7 +13,7 @@ frame is the path frame turned by the accumulated single-axis rotations: ``C_nb 
 :func:`profile` evaluates the flight on any time grid (vectorized): position, velocity,
 acceleration, attitude, body rates and their derivatives, the specific force and, by inverse
 dynamics for the vehicle's mass and inertia, the forces ``F_b`` (N) and moments ``M_b`` (N m)
-that :mod:`uavfusion.pipeline.flight` integrates forward.
+that :mod:`uavfusion.pipeline.truth.flight` integrates forward.
 """
 
 from dataclasses import dataclass
@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.pipeline import kinematics as K
+from uavfusion.pipeline.truth import kinematics as K
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(96)
 AXES = {"roll": 0, "pitch": 1, "yaw": 2}
@@ -245,7 +245,7 @@ def profile(spec, t, phases=None, g_ref=None):
     """Evaluate the kinematic profile and the inverse dynamics on the time grid ``t``.
 
     The equations are in the module docstring; the sample-by-sample work runs in the numba
-    kernels of :mod:`uavfusion.pipeline.kinematics`.
+    kernels of :mod:`uavfusion.pipeline.truth.kinematics`.
 
     Parameters
     ----------

@@ -22,8 +22,8 @@ from numba import njit
 from uavfusion.filters.ins import gravity_s2
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
-from uavfusion.pipeline.kinematics import geodetic_to_ned
-from uavfusion.pipeline.trajectory import compile_phases, profile
+from uavfusion.pipeline.truth.kinematics import geodetic_to_ned
+from uavfusion.pipeline.truth.trajectory import compile_phases, profile
 
 TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
                  "q_x", "q_y", "q_z", "q_w", "roll", "pitch", "yaw",
