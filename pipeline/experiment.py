@@ -38,6 +38,7 @@ from uavfusion.frames.config import (
     require,
     to_dict,
 )
+from uavfusion.pipeline.seeds import parse_seeds
 from uavfusion.sensors.config import SELECT_KEYS, Selection, SensorsConfig, sensor_from_table
 
 TOP = {"name", "trajectory", "seeds", "sensors", "filter", "evaluation", "record"}
@@ -144,8 +145,6 @@ def _seeds(value, source):
             raise UavfusionError(f"`seeds` in {source}: a list of whole numbers, got {value!r}")
         seeds, root_ = value, None
     elif isinstance(value, str):
-        from uavfusion.pipeline.cli import parse_seeds
-
         seeds, root_ = parse_seeds(value), None
     else:
         raise UavfusionError(f"`seeds` in {source}: give {{count = N, root = R}}, a list or "
