@@ -70,6 +70,7 @@ from scipy import stats
 
 from uavfusion.datasets.store import read_metadata, write_atomic
 from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.scoring import grid_phrase, protection_levels
 
 DOFS = {"gps": 6, "baro": 1, "mag": 1}
 
@@ -256,21 +257,6 @@ def _rms(expr):
 def _mean(expr):
     """Mean with NaN (a NIS between updates, a NEES of a singular block) left out."""
     return expr.fill_nan(None).mean()
-
-
-def protection_levels(lf, ev):
-    """``lf`` with ``hpl`` and ``vpl`` (m) for the integrity risk of ``ev``:
-    ``HPL = sqrt(-2 ln IR) sigma_major`` with ``sigma_major`` the major semi-axis of the
-    N-E position covariance (``pos_n_std``, ``pos_e_std`` (m), ``pos_ne_cov`` (m^2), zero
-    when absent), ``VPL = z(IR / 2) pos_d_std``.  The one HPL of the counts and the
-    Stanford figure."""
-    kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
-    kv = float(stats.norm.isf(ev.integrity_risk / 2))
-    names = lf.collect_schema().names()
-    a, b = pl.col("pos_n_std") ** 2, pl.col("pos_e_std") ** 2
-    c = pl.col("pos_ne_cov") if "pos_ne_cov" in names else pl.lit(0.0)
-    major = ((a + b) / 2 + (((a - b) / 2) ** 2 + c**2).sqrt()).sqrt()
-    return lf.with_columns((kh * major).alias("hpl"), (kv * pl.col("pos_d_std")).alias("vpl"))
 
 
 def per_run(parts, ev):
@@ -592,17 +578,6 @@ def _f(v):
 def _num(v):
     """A number to format: NaN for None (a summary read back from JSON)."""
     return float("nan") if v is None else v
-
-
-def grid_phrase(grid):
-    """How the filters were scored, for a table header: "scored on a 10 Hz grid", "scored at
-    each filter's steps" or "scored on a 10 Hz grid, some filters at their steps"."""
-    on = [x["scored_at"] == "grid" for x in grid["filters"].values()]
-    if on and all(on):
-        return f"scored on a {grid['rate_hz']:g} Hz grid"
-    if not any(on):
-        return "scored at each filter's steps"
-    return f"scored on a {grid['rate_hz']:g} Hz grid, some filters at their steps"
 
 
 def format_table(summary):

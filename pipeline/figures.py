@@ -162,7 +162,7 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     ax.legend(fontsize=8)
     out["nees"] = "figures/" + _save(fig, d / "nees.png")
 
-    from uavfusion.pipeline.evaluate import protection_levels
+    from uavfusion.pipeline.scoring import protection_levels
 
     ev = exp.evaluation
     s = protection_levels(lf, ev).select("e_h", "hpl").collect()  # the counts' HPL
@@ -195,7 +195,7 @@ def _ci(v):
 def write_report(exp_dir, summary, runs):
     """``index.html``: the tables and the figures together (RMSE: the mean over runs of
     each run's RMSE, and pooled, the square root of the mean of the runs' MSE)."""
-    from uavfusion.pipeline.evaluate import grid_phrase
+    from uavfusion.pipeline.scoring import grid_phrase
 
     rows = "".join(
         "<tr>" + "".join(f"<td>{html.escape(str(v if not isinstance(v, float) else round(v, 3)))}"

@@ -11,13 +11,13 @@ from scipy import stats
 from uavfusion.pipeline.evaluate import (
     epoch_band,
     holm,
-    protection_levels,
     score_grid,
     t_interval,
     verdict,
 )
 from uavfusion.pipeline.experiment import Evaluation
 from uavfusion.pipeline.jsonout import dumps
+from uavfusion.pipeline.scoring import protection_levels
 
 
 def _strict(text):

@@ -1,0 +1,92 @@
+"""The package's import graph (every import, module level or inside a function): no cycle,
+and the CLI imported by no module of the package."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("frames", "sensors", "filters", "datasets", "pipeline", "examples")
+
+
+def modules():
+    """``{dotted name: path}`` of every module of the package."""
+    out = {}
+    for pkg in PACKAGES:
+        for f in sorted((ROOT / pkg).rglob("*.py")):
+            parts = f.relative_to(ROOT).with_suffix("").parts
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(("uavfusion", *parts))] = f
+    return out
+
+
+def import_graph():
+    """``{module: set of modules it imports}``, within the package."""
+    mods = modules()
+    graph = {}
+    for name, path in mods.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                # `from pkg import mod` imports the module pkg.mod when there is one
+                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in mods
+                           else node.module for a in node.names]
+            else:
+                continue
+            deps.update(t for t in targets if t in mods and t != name)
+        graph[name] = deps
+    return graph
+
+
+def cycles(graph):
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_import_graph_has_no_cycle():
+    assert cycles(import_graph()) == []
+
+
+def test_the_cli_is_imported_by_no_module():
+    graph = import_graph()
+    users = sorted(m for m, deps in graph.items() if "uavfusion.pipeline.cli" in deps)
+    assert users == []
+
+
+@pytest.mark.parametrize("low,high", [("uavfusion.frames", "uavfusion.sensors"),
+                                      ("uavfusion.frames", "uavfusion.pipeline")])
+def test_lower_layers_import_nothing_above(low, high):
+    graph = import_graph()
+    up = sorted(m for m, deps in graph.items() if m.startswith(low)
+                for d in deps if d.startswith(high))
+    assert up == []
