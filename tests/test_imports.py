@@ -1,10 +1,8 @@
 """The package's import graph (every import, module level or inside a function): no cycle,
-and the CLI imported by no module of the package."""
+the CLI imported by no module of the package, no import upward in DESIGN's layering."""
 
 import ast
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("frames", "sensors", "filters", "datasets", "pipeline", "examples")
@@ -83,10 +81,15 @@ def test_the_cli_is_imported_by_no_module():
     assert users == []
 
 
-@pytest.mark.parametrize("low,high", [("uavfusion.frames", "uavfusion.sensors"),
-                                      ("uavfusion.frames", "uavfusion.pipeline")])
-def test_lower_layers_import_nothing_above(low, high):
-    graph = import_graph()
-    up = sorted(m for m, deps in graph.items() if m.startswith(low)
-                for d in deps if d.startswith(high))
+#: DESIGN's layering, lowest first: frames <- sensors, filters <- datasets <- pipeline
+LAYER = {"frames": 0, "examples": 0, "sensors": 1, "filters": 1, "datasets": 2, "pipeline": 3}
+
+
+def test_no_package_imports_upward_or_sideways():
+    up = []
+    for m, deps in import_graph().items():
+        for d in deps:
+            a, b = m.split(".")[1], d.split(".")[1]
+            if LAYER[b] > LAYER[a] or (LAYER[b] == LAYER[a] and a != b):
+                up.append(f"{m} -> {d}")
     assert up == []
