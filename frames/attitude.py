@@ -31,17 +31,6 @@ def quat_to_dcm(q_nb):
     return Rotation.from_quat(q_nb).as_matrix()
 
 
-def dcm_to_quat(C_nb):
-    """``C_nb`` ``(n, 3, 3)`` to ``q_nb`` ``(n, 4)`` scalar-last, ``w >= 0``."""
-    q = Rotation.from_matrix(C_nb).as_quat()
-    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
-
-
-def attitude_error(q_est, q_true):
-    """Small-angle attitude error ``(n, 3)`` (rad): rotation vector of ``C_true^T C_est``."""
-    return (Rotation.from_quat(q_true).inv() * Rotation.from_quat(q_est)).as_rotvec()
-
-
 def wrap_pi(angle):
     """Wrap angles (rad) into [-pi, pi)."""
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi

@@ -430,13 +430,7 @@ def build_parser():
     sp = dadd("rm", cmd_datasets_rm, "remove a trajectory (or one seed) from the store")
     sp.add_argument("id", help="trajectory id (or unique prefix)")
     sp.add_argument("--seed", type=int, help="remove only this seed")
-
-    for extra in _EXTRA_COMMANDS:
-        extra(add)
     return p
-
-
-_EXTRA_COMMANDS = []  # later stages register (add) -> None functions here
 
 
 def main(argv=None):

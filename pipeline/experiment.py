@@ -22,7 +22,6 @@
 stored with the experiment.  Everything is validated before any job runs.
 """
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -251,7 +250,3 @@ def find_experiment(store, name):
     if len(hits) > 1:
         raise UavfusionError(f"`{name}` is ambiguous: {', '.join(x.name for x in hits)}")
     return load_experiment(hits[0] / "experiment.toml")
-
-
-def with_seeds(exp, seeds):
-    return dataclasses.replace(exp, seeds=tuple(seeds))

@@ -195,12 +195,6 @@ def _events(res, streams, sel_rate=5.0):
     return np.asarray(times)[order], [texts[i] for i in order], [levels[i] for i in order]
 
 
-def record_fusion(rec, res, traj, streams, particles_every=1):
-    """Write one fusion run (a :class:`FusionResult`) into ``rec``."""
-    record_steps(rec, res.columns, res.output, traj, streams, 0)
-    record_run(rec, res, traj, streams, particles_every)
-
-
 def record_run(rec, res, traj, streams, particles_every=1):
     """What is logged once a run is over: paths, GPS fixes, events, the PF cloud."""
     from uavfusion.pipeline.estimation_errors import truth_at

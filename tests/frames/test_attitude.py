@@ -43,13 +43,6 @@ def test_closed_forms_match_scipy():
     np.testing.assert_allclose(A.rotate_T(ref.as_matrix(), v), ref.inv().apply(v), atol=1e-12)
 
 
-def test_attitude_error_small_angle():
-    q = A.euler_to_quat(np.array([0.1]), np.array([0.2]), np.array([0.3]))
-    dq = Rotation.from_rotvec([[1e-3, -2e-3, 5e-4]])
-    q_est = (Rotation.from_quat(q) * dq).as_quat()
-    np.testing.assert_allclose(A.attitude_error(q_est, q), dq.as_rotvec(), atol=1e-12)
-
-
 def test_fast_euler_matches_scipy_everywhere_and_at_the_gimbal_lock():
     rng = np.random.default_rng(3)
     q = Rotation.random(20000, random_state=rng).as_quat()

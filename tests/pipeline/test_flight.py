@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.filters.ins import strapdown
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import attitude_error
+from uavfusion.pipeline.estimation_errors import rotation_error
 from uavfusion.pipeline.truth.trajectory import compile_phases
 
 POS, VEL = ("pos_n", "pos_e", "pos_d"), ("vel_n", "vel_e", "vel_d")
@@ -108,7 +108,7 @@ def test_strapdown_of_truth_imu_stays_within_1m_over_racetrack_landing():
     err = np.linalg.norm(p - stack(truth, *POS), axis=1)
     assert truth["t"][-1] > 600
     assert err.max() < 1.0, err.max()
-    att = np.linalg.norm(attitude_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
+    att = np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
     assert att.max() < 1e-5, att.max()
 
 
@@ -117,7 +117,7 @@ def test_6dof_integration_of_forces_reproduces_the_profile():
         _, truth, forces, prof = simulated(name)
         assert np.abs(stack(truth, *POS) - prof["pos_n"]).max() < 0.01
         assert np.abs(stack(truth, *VEL) - prof["v_n"]).max() < 1e-4
-        assert np.abs(attitude_error(stack(truth, *QUAT), prof["q_nb"])).max() < 1e-6
+        assert np.abs(rotation_error(stack(truth, *QUAT), prof["q_nb"])).max() < 1e-6
         # and the forces are what the vehicle needs: F = m f
         spec = simulated(name)[0]
         np.testing.assert_allclose(stack(forces, "F_x", "F_y", "F_z") / spec.vehicle.mass_kg,
