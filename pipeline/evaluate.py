@@ -80,9 +80,10 @@ def _key(col="t"):
 
 
 def _truth_frame(store, traj_id):
-    path = store.truth_path(traj_id)
-    if not path.is_file():
-        path = store.reference_path(traj_id)
+    path = store.scoring_path(traj_id)
+    if path is None:
+        raise UavfusionError(f"{traj_id} has no truth and no reference to score against "
+                             f"in {store.root}")
     cols = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pitch", "yaw"]
     have = pl.read_parquet_schema(path)
     # read once and joined from memory by every run (a scan per run decoded it 100 times)
@@ -528,8 +529,7 @@ def evaluate(exp, store, traj_id, *, figures=True):
     lf = combined(parts)
     exp_dir = store.root / "experiments" / exp.exp_id
     exp_dir.mkdir(parents=True, exist_ok=True)
-    meta_ref = read_metadata(store.truth_path(traj_id) if store.truth_path(traj_id).is_file()
-                             else store.reference_path(traj_id))
+    meta_ref = read_metadata(store.scoring_path(traj_id))
     versus = {"reference": "vs onboard estimator"}.get(meta_ref.get("kind"), "vs truth")
     if meta_ref.get("truth") == "simulator":
         versus = "vs simulator truth"

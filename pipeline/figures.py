@@ -37,8 +37,8 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     d = exp_dir / "figures"
     d.mkdir(parents=True, exist_ok=True)
     out = {}
-    truth_path = store.truth_path(traj_id)
-    truth = read_columns(truth_path if truth_path.is_file() else store.reference_path(traj_id))
+    truth_path = store.scoring_path(traj_id)
+    truth = read_columns(truth_path)
     seed = exp.seeds[0]
 
     fig = plt.figure(figsize=(7, 6))
@@ -56,7 +56,7 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
         b = read_columns(bp, ["t", "alt"])
         fig, ax = plt.subplots(figsize=(8, 4))
         ax.plot(truth["t"], truth["alt"], "k-", lw=2, label="simulator truth" if
-                truth_path.is_file() else "onboard estimate")
+                truth_path == store.truth_path(traj_id) else "onboard estimate")
         ax.plot(b["t"], b["alt"], ".", ms=2, label="baro measurement")
         ax.set_xlabel("t (s)")
         ax.set_ylabel("altitude (m)")
