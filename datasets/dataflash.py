@@ -44,6 +44,7 @@ from uavfusion.datasets.logs import (
 )
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_pi
 
 SENSOR_TYPES = {"imu": ("IMU", "IMU2", "IMU3"), "gps": ("GPS", "GPS2"),
                 "baro": ("BARO", "BAR2", "BAR3"), "mag": ("MAG", "MAG2", "MAG3")}
@@ -346,7 +347,7 @@ def _state(t, lat, lon, alt, v_n, rpy, P):
     ref = {"t_us": t, "lat": lat, "lon": lon, "alt": alt, "vel_n": v_n[:, 0],
            "vel_e": v_n[:, 1], "vel_d": v_n[:, 2], "q_x": q[:, 0], "q_y": q[:, 1],
            "q_z": q[:, 2], "q_w": q[:, 3], "roll": rpy[:, 0], "pitch": rpy[:, 1],
-           "yaw": (rpy[:, 2] + np.pi) % (2 * np.pi) - np.pi}
+           "yaw": wrap_pi(rpy[:, 2])}
     for a in "xyz":
         ref[f"acc_{a}"] = np.full(len(t), np.nan)
         ref[f"gyr_{a}"] = np.full(len(t), np.nan)

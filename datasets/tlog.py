@@ -30,6 +30,7 @@ from uavfusion.datasets.logs import (
     gps_outliers,
 )
 from uavfusion.frames import UavfusionError
+from uavfusion.frames.attitude import wrap_pi
 from uavfusion.sensors.baro import isa_altitude
 
 TYPES = ["RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "GPS_RAW_INT", "SCALED_PRESSURE",
@@ -195,7 +196,7 @@ def _reference(rows, P, boot_us, col):
            "vel_e": col(gp, "vy", 0.01)[i], "vel_d": col(gp, "vz", 0.01)[i],
            "q_x": q[:, 0], "q_y": q[:, 1], "q_z": q[:, 2], "q_w": q[:, 3],
            "roll": ang[:, 0], "pitch": ang[:, 1],
-           "yaw": (ang[:, 2] + np.pi) % (2 * np.pi) - np.pi}
+           "yaw": wrap_pi(ang[:, 2])}
     for a in "xyz":
         ref[f"acc_{a}"] = np.full(len(t), np.nan)
         ref[f"gyr_{a}"] = np.full(len(t), np.nan)

@@ -12,7 +12,7 @@ from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
 from uavfusion.filters.ekf import cholesky
-from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast
+from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast, wrap_pi
 
 QUAT = ("q_x", "q_y", "q_z", "q_w")
 #: the errors (estimate - truth) the estimates table carries for the evaluation
@@ -79,7 +79,7 @@ def error_columns(t, err, rpy, tr, reference_t=None):
     times ``reference_t``) NaN where none is within :data:`REFERENCE_TOLERANCE_S`."""
     e = np.column_stack([err[:, :6], rpy - np.column_stack([tr["roll"], tr["pitch"],
                                                             tr["yaw"]])])
-    e[:, 6:] = (e[:, 6:] + np.pi) % (2 * np.pi) - np.pi
+    e[:, 6:] = wrap_pi(e[:, 6:])
     if reference_t is not None:
         tt = reference_t
         j = np.clip(np.searchsorted(tt, t), 1, len(tt) - 1)
