@@ -6,15 +6,10 @@ are linear given a particle's velocity path, so each particle carries them as a 
 filter (the marginalized particle filter of Schon, Gustafsson and Nordlund 2005).  The
 models are shared, so one covariance serves every particle and only the means differ: a
 particle is 10 numbers, a column of ``Z`` (10, N), and the step runs in numba along the
-particles (62 us an IMU step on the 100 Hz racetrack, bench/fusion.py).
-
-Sampling the position instead fails here: GPS (position + error) and baro (bias - down)
-cannot tell a vertical offset of the position from their errors, so it stays fixed along
-each particle's path and is lost a little at every resampling (measured on
-racetrack_landing with 2,000 particles: vertical spread 0.5 m against the KF's 1.3 m,
-position NEES 20 against 3; before that, with the error taken as white, NEES 178).  With
-the velocity sampled, 8 racetrack seeds give NEES 5.1 (the KF 4.7, dof 6) and horizontal
-RMSE 1.46 m (the KF 1.29 m: the Monte Carlo error of 2,000 particles).
+particles.  The position is not sampled: GPS (position + error) and baro (bias - down)
+cannot tell a vertical offset of the position from their errors, so a sampled offset would
+stay fixed along each particle's path and be lost a little at every resampling
+(docs/DESIGN.md, Filters, has the measurements behind these choices).
 
 Proposal:
 
@@ -23,28 +18,25 @@ Proposal:
   velocity drawn from the joint posterior given ``z_k`` (Doucet, Godsill and Andrieu 2000),
   the linear states conditioned on the draw;
 * ``"bootstrap"``: the velocity drawn from the prediction, weighted by
-  ``p(z_k | velocity, past)`` with the linear states marginalized, then their Kalman update.
-  Degenerate here: GPS velocity (0.1 m/s) is far narrower than the drawn velocities'
-  spread (4 racetrack seeds: horizontal RMSE 2.2 m and NEES 11.5 against 1.5 m and 5.1).
+  ``p(z_k | velocity, past)`` with the linear states marginalized, then their Kalman update
+  (degenerate when the GPS velocity is much narrower than the drawn velocities' spread).
 
 When the effective sample size falls below ``resample_threshold * particles`` they are
 resampled (systematic by default, the algorithms of filterpy.monte_carlo on the run's own
 Generator), roughened with the Liu-West shrinkage kernel and mapped to the weighted cloud's
-mean and covariance (:func:`_resample` says why).  Without the kernel (``roughening = 0``)
-the PF is 20 % faster and a little worse, the velocity drawn anew at every step parting the
-duplicates (the demo's 20 seeds: 1.53 m against 1.46 m; 8 racetrack seeds 1.50 against
-1.45 m).  Every random draw comes from the Generator the run passes in (derived from
-trajectory, seed and filter id by the fusion pipeline).
+mean and covariance (:func:`_resample`).  With ``roughening = 0`` there is no kernel and the
+velocity drawn anew at every step parts the duplicates.  Every random draw comes from the
+Generator the run passes in (derived from trajectory, seed and filter id by the fusion
+pipeline).
 
 The first GPS fix initializes the cloud and is not fused again.  A PF locked out by its
 gate resets to a fix as the KF does (``gps_reset_s``, :mod:`uavfusion.filters.kinematic`)
 and re-draws its cloud around the reset state.  The output's velocity is local-level NED
 at the estimated position, as the KF's.
 
-This PF is not driven by the IMU: it has no attitude (the IMU-driven particle filter is not
-built yet).  The particle cloud (each particle's position mean) and weights of every step
-are kept when ``keep_particles`` is set on the filter (the pipeline does when the run is
-recorded; ~24 kB a step for 2,000 particles).
+This PF is not driven by the IMU: it has no attitude.  The particle cloud (each particle's
+position mean) and weights of every step are kept when ``keep_particles`` is set on the
+filter (the pipeline does when the run is recorded), as float32: 16 bytes a particle a step.
 """
 
 from dataclasses import dataclass
@@ -205,13 +197,10 @@ def _resample(Z, w, resampler, h, rng):
 
     The roughening is the Liu-West shrinkage kernel on the rows jointly,
     ``Z <- a Z + (1 - a) mean + h L eps`` with ``a = sqrt(1 - h^2)``: it gives duplicates
-    room and keeps the velocity / linear-state correlations.  Plain roughening inflates the
-    cloud at every resampling (measured on the linear benchmark: NEES 198 with K = 0.2,
-    collapse; drift to 14 m RMSE with K = 1).  The kernel keeps the moments only in
-    expectation, and the ~2,500 resamplings of a racetrack flight lose some of the spread:
-    with the kernel alone, 4 seeds gave vertical RMSE 1.53 m and NEES 5.4 (the KF: 1.39 m,
-    4.8).  A last affine map therefore sets the cloud's sample mean and covariance to the
-    weighted cloud's (unbiased) ones: 1.27 m and NEES 4.7.
+    room and keeps the velocity / linear-state correlations (plain roughening inflates the
+    cloud at every resampling).  The kernel keeps the moments only in expectation, so a
+    last affine map sets the cloud's sample mean and covariance to the weighted cloud's
+    (unbiased) ones.
     """
     N = len(w)
     m, C = _moments(Z, w)

@@ -1,8 +1,8 @@
 """Rerun recordings of fusion runs and of generations: a thin, columnar layer.
 
-Every entity is sent with ``send_columns`` (one call per entity and run, about 0.25 us a
-row, against 40-180 us for a ``log`` call per row), so recording every filter step costs
-little.  Entities (world in NED, ``ViewCoordinates.RIGHT_HAND_Z_DOWN``):
+Every entity is sent with ``send_columns`` (one call per entity and run, not a ``log``
+call per row), so recording every filter step costs little.  Entities (world in NED,
+``ViewCoordinates.RIGHT_HAND_Z_DOWN``):
 
 ==============================  ==================================================
 ``world/truth/path``            the truth trajectory (static line strip)

@@ -13,9 +13,9 @@
 4. :func:`earth_terms` -- on the rotating Earth, the specific force, the inertial body rate
    ``omega_ib_b`` and its derivative; then :func:`inverse_dynamics` gives ``F_b`` and ``M_b``.
 
-The equations are those written out in :mod:`uavfusion.pipeline.truth.trajectory`; one loop per
-stage instead of tens of whole-array numpy expressions (5x faster on 660k samples and no
-large temporaries).  All angles in rad, SI units.
+The equations are those written out in :mod:`uavfusion.pipeline.truth.trajectory`; one
+loop per stage instead of tens of whole-array numpy expressions (no large temporaries).
+All angles in rad, SI units.
 """
 
 import numpy as np

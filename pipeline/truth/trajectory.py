@@ -54,7 +54,7 @@ def smoothstep(u):
 
     Four vanishing derivatives keep the moments (which follow the angular acceleration)
     twice continuously differentiable across phase boundaries, so the forward RK4
-    integration keeps its fourth order there (a quintic ramp cost ~1 m over 10 minutes).
+    integration keeps its fourth order there (a quintic ramp does not: docs/DESIGN.md).
     """
     u = np.clip(u, 0.0, 1.0)
     v = 1.0 - u
