@@ -5,7 +5,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from uavfusion.datasets.schema import expected_columns
-from uavfusion.datasets.store import file_size, read_metadata
+from uavfusion.datasets.store import file_size, metadata_or_reason, read_metadata, reason_of
 
 
 def _t_range(path):
@@ -48,31 +48,47 @@ def describe_all(store):
     return [describe(store, t) for t in store.trajectories()]
 
 
-def verify(store, traj_ids):
-    """Re-read every Parquet file of the trajectories; return (problems, files checked)."""
-    problems, checked = [], 0
+def check(store, traj_ids):
+    """Re-read every Parquet file of the trajectories.
+
+    Returns ``(findings, files checked)``; each finding is a dict ``{"trajectory", "path",
+    "problem", "unreadable"}`` with ``unreadable`` the reason a file cannot be read (None
+    for a readable file with a schema or metadata problem, and for a missing table).
+    """
+    found, checked = [], 0
     for traj_id in traj_ids:
         files = [store.truth_path(traj_id), store.forces_path(traj_id),
                  store.reference_path(traj_id)]
         files = [f for f in files if f.is_file()]
         if not files and not store.is_log(traj_id):  # a log may have neither
-            problems.append(f"{traj_id}: no truth or reference table")
+            found.append({"trajectory": traj_id, "path": None, "unreadable": None,
+                          "problem": f"{traj_id}: no truth or reference table"})
         for sub in ("measurements", "estimates"):
             d = store.root / sub / f"trajectory={traj_id}"
             files += sorted(d.rglob("*.parquet")) if d.is_dir() else []
         for f in files:
             checked += 1
-            problems += [f"{f}: {p}" for p in _check_file(Path(f), traj_id)]
-    return problems, checked
+            meta, bad = metadata_or_reason(f)
+            if bad is None:
+                try:
+                    table = pq.read_table(f)
+                except Exception as exc:  # any failure to read is a finding, not an error
+                    bad = reason_of(exc)
+            problems = [f"unreadable ({bad})"] if bad else _check_file(table, meta, traj_id)
+            found += [{"trajectory": traj_id, "path": Path(f), "unreadable": bad,
+                       "problem": f"{f}: {p}"} for p in problems]
+    return found, checked
 
 
-def _check_file(path, traj_id):
+def verify(store, traj_ids):
+    """Re-read every Parquet file of the trajectories; return (problems, files checked)."""
+    found, checked = check(store, traj_ids)
+    return [f["problem"] for f in found], checked
+
+
+def _check_file(table, meta, traj_id):
+    """The schema and metadata problems of a readable file (its table and metadata)."""
     out = []
-    try:
-        table = pq.read_table(path)
-    except Exception as exc:  # any failure to read is a problem to report, not to raise
-        return [f"unreadable ({type(exc).__name__}: {exc})"]
-    meta = read_metadata(path)
     if meta.get("trajectory") != traj_id:
         out.append(f"metadata trajectory is {meta.get('trajectory')!r}, expected {traj_id!r}")
     kind = meta.get("kind")

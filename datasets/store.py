@@ -15,6 +15,7 @@ reader never sees half a file and an interrupted write leaves nothing behind.
 
 import json
 import os
+import re
 import shutil
 import tempfile
 import tomllib
@@ -39,9 +40,32 @@ def package_version():
         return "0+unknown"
 
 
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
+
+
 def default_root(store=None):
-    """The store root: ``store`` if given, else ``$UAVFUSION_STORE``, else ``./uavfusion-store``."""
-    return Path(store or os.environ.get("UAVFUSION_STORE") or DEFAULT_STORE)
+    """The store root: ``store`` if given, else ``$UAVFUSION_STORE``, else ``./uavfusion-store``.
+
+    A ``file://`` URI is its local path; any other ``scheme://`` root (``s3://``,
+    ``gs://``, ``http://``, ...) is refused rather than taken as a local folder named
+    ``s3:``.
+    """
+    if isinstance(store, Path):
+        return store
+    value = str(store or os.environ.get("UAVFUSION_STORE") or DEFAULT_STORE)
+    m = _SCHEME.match(value)
+    if m is None:
+        return Path(value)
+    if m.group(1).lower() == "file":
+        from urllib.parse import unquote, urlsplit
+
+        parts = urlsplit(value)
+        if parts.netloc in ("", "localhost") and parts.path:
+            return Path(unquote(parts.path))
+        raise UavfusionError(f"store `{value}`: a file:// URI names a local path "
+                             "(file:///abs/dir); only local directories are supported yet")
+    raise UavfusionError(f"store `{value}`: only local directories are supported yet, not "
+                         f"`{m.group(1)}://` (object stores are a later part of issue 17)")
 
 
 def table_from_columns(columns, metadata=None, float32=()):
@@ -100,7 +124,11 @@ def write_text(path, text):
 
 def read_metadata(path):
     """The ``uavfusion.*`` key-value metadata of a Parquet file (JSON values decoded)."""
-    meta = pq.read_schema(path).metadata or {}
+    return _decode_metadata(pq.read_schema(path).metadata)
+
+
+def _decode_metadata(meta):
+    meta = meta or {}
     out = {}
     for k, v in meta.items():
         k = k.decode()
@@ -111,6 +139,45 @@ def read_metadata(path):
             except ValueError:
                 out[k[10:]] = v
     return out
+
+
+def reason_of(exc):
+    """A short reason from a reader's exception (its first sentence)."""
+    text = str(exc).strip().split("\n")[0].split(". Either")[0].rstrip(".")
+    return text or type(exc).__name__
+
+
+def metadata_or_reason(path):
+    """``(metadata, None)`` of a readable Parquet file, ``(None, reason)`` otherwise.
+
+    Reads the footer and decodes the ``uavfusion.*`` metadata (what a resumed run
+    checks of each stored file): a truncated, empty or overwritten file gives its reason
+    here rather than a traceback later.
+    """
+    try:
+        schema = pq.read_schema(path)
+    except FileNotFoundError:
+        return None, "no such file"
+    except Exception as exc:  # any failure to read is the answer, not an error
+        return None, reason_of(exc)
+    try:
+        return _decode_metadata(schema.metadata), None
+    except Exception as exc:  # as above
+        return None, f"bad uavfusion metadata: {reason_of(exc)}"
+
+
+def unreadable(path, full=False):
+    """Why a Parquet file of the store cannot be read, or None if it can.
+
+    The footer and metadata only (cheap), or with ``full`` every column decoded too (what
+    ``datasets verify`` checks)."""
+    _, reason = metadata_or_reason(path)
+    if reason is None and full:
+        try:
+            pq.read_table(path)
+        except Exception as exc:  # as above
+            reason = reason_of(exc)
+    return reason
 
 
 def read_columns(path, columns=None):

@@ -92,6 +92,21 @@ def cmd_datasets_verify(args):
 
     store = _store(args)
     ids = [store.resolve(args.id)] if args.id else store.trajectories()
+    if args.repair:
+        from uavfusion.pipeline.repair import repair
+
+        out = repair(store, ids)
+        left = out["not_repaired"] + out["problems"]
+        if args.json:
+            _print_json(out)
+        else:
+            for line in out["repaired"] + left:
+                print(line)
+            print(f"{out['checked_files']} files checked, {len(out['repaired'])} repaired, "
+                  f"{len(left)} problems left")
+        if left:
+            sys.exit(1)
+        return
     problems, checked = verify(store, ids)
     if args.json:
         _print_json({"checked_files": checked, "problems": problems})
@@ -427,6 +442,10 @@ def build_parser():
     sp.add_argument("--seed", type=int, default=None, help="seed to record (default first)")
     sp = dadd("verify", cmd_datasets_verify, "re-read every file and check schema and metadata")
     sp.add_argument("id", nargs="?", help="trajectory id (default: all)")
+    sp.add_argument("--repair", action="store_true",
+                    help="re-simulate or regenerate unreadable files where they are "
+                         "deterministic, delete unreadable estimates (the next run re-runs "
+                         "them); one line per file")
     sp = dadd("rm", cmd_datasets_rm, "remove a trajectory (or one seed) from the store")
     sp.add_argument("id", help="trajectory id (or unique prefix)")
     sp.add_argument("--seed", type=int, help="remove only this seed")

@@ -12,7 +12,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from uavfusion.datasets.store import Store, read_metadata, table_from_columns, write_table
+from uavfusion.datasets.store import Store, metadata_or_reason, table_from_columns, write_table
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.truth.simulate import load_truth
@@ -47,13 +47,21 @@ def generate_seed(truth, traj_id, seed, config, sensors=None):
     return out
 
 
-def _todo(store, traj_id, seed, config, force):
-    """Sensors of this seed to (re)generate; raises if one is there from another config."""
+def _todo(store, traj_id, seed, config, force, healed):
+    """Sensors of this seed to (re)generate; raises if one is there from another config.
+
+    A file that cannot be read (truncated, empty, a bad footer) is generated again from its
+    seed, bit-identical to what it held (``healed`` gets a line naming it)."""
     todo = []
     for spec in config.sensors:
         path = store.measurement_path(traj_id, seed, spec.name)
         if path.is_file() and not force:
-            have = read_metadata(path).get("config_hash")
+            meta, bad = metadata_or_reason(path)
+            if bad is not None:
+                healed.append(f"regenerating {path}: unreadable ({bad})")
+                todo.append(spec.name)
+                continue
+            have = meta.get("config_hash")
             if have == spec.config_hash:
                 continue
             raise UavfusionError(
@@ -89,11 +97,14 @@ def _work(traj_id, seed, config, sensors):
     return seed
 
 
-def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, progress=False):
+def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, progress=False,
+                   healed=None):
     """Generate and store the given seeds; returns ``{"generated": [...], "skipped": [...]}``.
 
     Everything is validated before the first file is written (rates against the truth
-    rate, conflicting earlier generations).
+    rate, conflicting earlier generations).  Unreadable files of the seeds are generated
+    again, with one line each appended to the list ``healed`` (or, without a list, printed
+    on stderr or above the bar).
     """
     if store.is_log(traj_id):
         raise UavfusionError(f"{traj_id} is an imported log: its measurements are the log's "
@@ -107,10 +118,16 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
         if r is not None and r > dense * (1 + 1e-9):
             raise UavfusionError(f"`rate_hz` {r} of [{spec.name}] is above the truth rate "
                                  f"{dense:g} Hz of {traj_id}")
-    plan = {s: _todo(store, traj_id, s, config, force) for s in seeds}
+    lines = []
+    plan = {s: _todo(store, traj_id, s, config, force, lines) for s in seeds}
     jobs = [s for s in seeds if plan[s]]
     skipped = [s for s in seeds if not plan[s]]
     bar = Bar(progress, len(jobs), f"generating {traj_id}", unit="seeds")
+    if healed is None:
+        for line in lines:
+            bar.log(line)
+    else:
+        healed += lines
     if workers <= 1 or len(jobs) <= 1:
         for s in jobs:
             write_seed(store, traj_id, s, config, truth, plan[s])

@@ -15,7 +15,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
-from uavfusion.datasets.store import Store, read_metadata, write_text
+from uavfusion.datasets.store import Store, metadata_or_reason, write_text
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 
@@ -40,6 +40,7 @@ class RunReport:
     done: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
     failed: list = field(default_factory=list)  # (key, message)
+    healed: list = field(default_factory=list)  # one line per damaged file re-made or re-run
     seconds: float = 0.0
     job_seconds: list = field(default_factory=list)  # each job's time in its worker (s)
 
@@ -72,8 +73,11 @@ def _job(root, traj_id, seed, table, selection, record):
         return False, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
 
 
-def plan(exp, store, traj_id):
-    """All jobs of the experiment and whether each is already done."""
+def plan(exp, store, traj_id, notes=None):
+    """All jobs of the experiment and whether each is already done.
+
+    A job whose estimates file cannot be read (truncated, empty, a bad footer or
+    metadata) is to do again; ``notes``, a list, gets one line for each such file."""
     from uavfusion.pipeline.fusion import (
         code_key,
         generation_key,
@@ -94,10 +98,12 @@ def plan(exp, store, traj_id):
             job = Job(seed, name, table, fid, exp.record.wants(seed, first, name))
             jobs.append(job)
             path = store.estimates_path(traj_id, seed, fid)
-            if path.is_file():
+            meta, bad = metadata_or_reason(path) if path.is_file() else (None, None)
+            if bad is not None and notes is not None:
+                notes.append(f"re-running {path}: unreadable ({bad})")
+            if meta is not None:
                 if seed not in gens:
                     gens[seed] = generation_key(store, traj_id, seed)
-                meta = read_metadata(path)
                 if meta.get("generation") == gens[seed] and meta.get("code") == code_key() and (
                         not job.record or _recording(store, traj_id, job).is_file()):
                     continue
@@ -174,10 +180,19 @@ def executor(kind="local", workers=None, scheduler=None):
     raise UavfusionError(f"unknown executor `{kind}` (local or dask)")
 
 
+def _say(lines):
+    """Damaged files re-made or re-run: one line each on stderr (the JSON stays on stdout)."""
+    import sys
+
+    for line in lines:
+        print(line, file=sys.stderr)
+
+
 def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler=None,
                    progress=True, evaluate=True):
     """Simulate if needed, generate every seed, run every job, then evaluate."""
     from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.repair import heal_trajectory
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     t0 = time.perf_counter()
@@ -187,14 +202,19 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
         traj_id = store.resolve(exp.trajectory)
     if not store.has_trajectory(traj_id):
         raise UavfusionError(f"no truth for {traj_id}")
+    report = RunReport(exp.exp_id, traj_id)
+    report.healed += heal_trajectory(store, traj_id)
     exp.check_trajectory(store, traj_id)
     exp_dir = store.root / "experiments" / exp.exp_id
     write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     if not store.is_log(traj_id):
         generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
-                       progress=progress)
-    jobs, todo = plan(exp, store, traj_id)
-    report = RunReport(exp.exp_id, traj_id)
+                       progress=progress, healed=report.healed)
+    _say(report.healed)
+    notes = []
+    jobs, todo = plan(exp, store, traj_id, notes)
+    _say(notes)
+    report.healed += notes
     report.skipped = [j.key for j in jobs if j not in todo]
     if todo:
         ex, close = executor(executor_kind, workers, scheduler)

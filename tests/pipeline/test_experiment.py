@@ -14,7 +14,7 @@ from conftest import EXAMPLES
 from polars.testing import assert_frame_equal
 from scipy import stats
 
-from uavfusion.datasets.store import Store, read_columns
+from uavfusion.datasets.store import Store, read_columns, read_metadata
 from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.evaluate import evaluate
 from uavfusion.pipeline.experiment import load_experiment
@@ -487,3 +487,151 @@ def test_experiment_on_an_imported_log(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert expect in err and "bad.toml" in err and "\n" not in err
         assert sorted((store.root / "experiments").iterdir()) == before
+
+
+# -- a damaged store heals ----------------------------------------------------------------
+RUN_COLS = ["filter_name", "seed", "rmse_pos_h", "rmse_pos_3d", "mean_nees", "mi_h"]
+
+
+def _copy(small, tmp_path, name):
+    import shutil
+
+    exp, store, report, _, runs, f = small
+    other = Store(tmp_path / name)
+    shutil.copytree(store.root, other.root)
+    return exp, other, report.traj_id, runs, f
+
+
+def _truncate(path, keep=0.5):
+    data = path.read_bytes()
+    path.write_bytes(data[:int(len(data) * keep)])
+
+
+def _columns(path):
+    """A Parquet file's column data (not its bytes): name -> numpy array."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    return {c: t.column(c).to_numpy() for c in t.column_names}
+
+
+def _same_columns(a, b):
+    assert list(a) == list(b)
+    for c in a:
+        assert a[c].dtype == b[c].dtype and a[c].tobytes() == b[c].tobytes(), c
+
+
+def test_a_truncated_estimates_file_is_re_run_on_resume(small, tmp_path, capsys):
+    # today: "Parquet magic bytes not found in footer" from pyarrow, out of plan()
+    exp, store, traj_id, runs, _ = _copy(small, tmp_path, "trunc")
+    row = runs.filter((pl.col("filter_name") == "ekf") & (pl.col("seed") == 9)).row(
+        0, named=True)
+    f = store.estimates_path(traj_id, 9, row["filter_id"])
+    _truncate(f)
+    capsys.readouterr()
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert rep.done == [f"seed=9/filter={row['filter_id']}"] and len(rep.skipped) == 7
+    assert not rep.failed
+    line = f"re-running {f}: unreadable (Parquet magic bytes not found in footer)"
+    assert rep.healed == [line]
+    assert capsys.readouterr().err.strip().splitlines() == [line]
+    _, other = evaluate(exp, store, rep.traj_id, figures=False)
+    assert_frame_equal(other.select(RUN_COLS), runs.select(RUN_COLS), check_exact=True)
+
+
+def test_an_empty_estimates_file_is_re_run_via_the_cli(small, tmp_path, capsys):
+    exp, store, traj_id, runs, f = _copy(small, tmp_path, "empty")
+    row = runs.filter((pl.col("filter_name") == "kf") & (pl.col("seed") == 7)).row(
+        0, named=True)
+    est = store.estimates_path(traj_id, 7, row["filter_id"])
+    est.write_bytes(b"")
+    capsys.readouterr()
+    main(["--store", str(store.root), "run", str(f), "--workers", "1", "--json"])
+    out = capsys.readouterr()
+    assert json.loads(out.out)["jobs"]["done"] == 1
+    assert out.err.strip() == (f"re-running {est}: unreadable (Parquet file size is 0 "
+                               "bytes)")
+
+
+def test_an_unreadable_generation_is_regenerated_bit_identical(small, tmp_path):
+    exp, store, traj_id, runs, _ = _copy(small, tmp_path, "gen")
+    imu, gps = store.measurement_path(traj_id, 8, "imu"), store.measurement_path(traj_id, 10,
+                                                                                 "gps")
+    before = {p: (_columns(p), read_metadata(p)) for p in (imu, gps)}
+    _truncate(imu, 0.9)
+    gps.write_bytes(b"PAR1" + b"\0" * 64)  # a bad footer
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert [h.split(":")[0] for h in rep.healed] == [f"regenerating {imu}",
+                                                     f"regenerating {gps}"]
+    for p, (cols, meta) in before.items():
+        _same_columns(_columns(p), cols)
+        assert read_metadata(p) == meta
+    # the same generation: its config hash unchanged, every job's estimates still current
+    assert not rep.done and len(rep.skipped) == 8
+    _, other = evaluate(exp, store, rep.traj_id, figures=False)
+    assert_frame_equal(other.select(RUN_COLS), runs.select(RUN_COLS), check_exact=True)
+
+
+def test_an_unreadable_truth_is_re_simulated(small, tmp_path):
+    exp, store, traj_id, runs, _ = _copy(small, tmp_path, "truth")
+    truth = store.truth_path(traj_id)
+    cols = _columns(truth)
+    _truncate(truth, 0.3)
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert rep.healed == [f"re-simulating {truth}: unreadable (Parquet magic bytes not found "
+                          "in footer)"]
+    _same_columns(_columns(truth), cols)
+    assert not rep.done and len(rep.skipped) == 8
+
+
+def test_datasets_verify_repair_end_to_end(small, tmp_path, capsys):
+    exp, store, traj_id, runs, _ = _copy(small, tmp_path, "repair")
+    st = str(store.root)
+    row = runs.filter((pl.col("filter_name") == "ekf") & (pl.col("seed") == 10)).row(
+        0, named=True)
+    est = store.estimates_path(traj_id, 10, row["filter_id"])
+    baro = store.measurement_path(traj_id, 7, "baro")
+    forces = store.forces_path(traj_id)
+    originals = {p: _columns(p) for p in (baro, forces)}
+    baro_hash = read_metadata(baro)["config_hash"]
+    _truncate(est)
+    baro.write_bytes(b"")
+    _truncate(forces, 0.8)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # without --repair: a report, nothing changed
+        main(["--store", st, "datasets", "verify"])
+    assert exc.value.code == 1
+    out = capsys.readouterr().out
+    assert out.count("unreadable") == 3 and "3 problems" in out
+    assert est.stat().st_size > 0 and baro.stat().st_size == 0
+
+    main(["--store", st, "datasets", "verify", "--repair"])  # no SystemExit: all repaired
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 4 and lines[-1].endswith("3 repaired, 0 problems left")
+    assert sorted(x.split(":")[0] for x in lines[:3]) == sorted([
+        f"deleted {est}", f"regenerated {baro} from seed 7 (baro config {baro_hash})",
+        f"re-simulated {forces} from {store.spec_path(traj_id)}"])
+    assert not est.exists()
+    for p, cols in originals.items():
+        _same_columns(_columns(p), cols)
+    main(["--store", st, "datasets", "verify"])
+    assert "0 problems" in capsys.readouterr().out
+    assert not list(store.root.rglob("*.tmp"))
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert rep.done == [f"seed=10/filter={row['filter_id']}"] and len(rep.skipped) == 7
+    _, other = evaluate(exp, store, rep.traj_id, figures=False)
+    assert_frame_equal(other.select(RUN_COLS), runs.select(RUN_COLS), check_exact=True)
+
+
+@pytest.mark.parametrize("uri", ["s3://b/x", "gs://bucket/prefix", "http://host/store"])
+def test_an_object_store_uri_is_refused_in_one_line(small, tmp_path, capsys, monkeypatch,
+                                                    uri):
+    *_, f = small
+    monkeypatch.chdir(tmp_path)
+    before = sorted(tmp_path.iterdir())
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", uri, "run", str(f), "--workers", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and uri in err and "only local directories" in err
+    assert sorted(tmp_path.iterdir()) == before  # no folder named `s3:` or any other

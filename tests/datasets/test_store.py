@@ -1,0 +1,171 @@
+"""The store: roots it refuses, unreadable files named with their reason, repairs that
+regenerate bit-identical data from a seed or say in one line why they cannot."""
+
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from conftest import EXAMPLES, ROOT
+
+from uavfusion.datasets.store import Store, default_root, read_metadata, unreadable
+from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.cli import main
+
+
+# -- store roots --------------------------------------------------------------------------
+@pytest.mark.parametrize("uri", ["s3://b/x", "S3://b/x", "gs://bucket/p", "http://host/s",
+                                 "https://host/s", "az://c/p", "file://otherhost/x"])
+def test_a_root_with_a_scheme_is_refused(uri):
+    with pytest.raises(UavfusionError) as exc:
+        Store(uri)
+    msg = str(exc.value)
+    assert uri in msg and "only local directories are supported yet" in msg
+    assert "\n" not in msg
+
+
+def test_local_roots_and_file_uris_are_accepted(tmp_path, monkeypatch):
+    assert Store(f"file://{tmp_path}/s").root == tmp_path / "s"
+    assert Store(f"file://localhost{tmp_path}/a%20b").root == tmp_path / "a b"
+    assert Store("rel/dir").root == Path("rel/dir")
+    assert Store(tmp_path / "p").root == tmp_path / "p"
+    monkeypatch.setenv("UAVFUSION_STORE", "s3://bucket/prefix")
+    with pytest.raises(UavfusionError, match="s3://bucket/prefix"):
+        default_root()
+    assert default_root("local") == Path("local")  # --store wins over the environment
+
+
+@pytest.mark.parametrize("argv", [["--store", "s3://b/x", "datasets", "list"],
+                                  ["datasets", "verify", "--repair", "--store", "gs://b/x"],
+                                  ["--store", "s3://b/x", "simulate", str(EXAMPLES /
+                                                                          "turn.toml")]])
+def test_the_cli_refuses_an_object_store_in_one_line(tmp_path, monkeypatch, capsys, argv):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("uavfusion: error: store `") and "\n" not in err
+    assert "only local directories" in err
+    assert list(tmp_path.iterdir()) == []  # no folder named `s3:`
+
+
+# -- unreadable files ---------------------------------------------------------------------
+@pytest.fixture
+def table_file(tmp_path):
+    p = tmp_path / "t.parquet"
+    t = pa.table({"t": [0.0, 0.01, 0.02]}).replace_schema_metadata(
+        {b"uavfusion.kind": b'"truth"'})
+    pq.write_table(t, p)
+    return p
+
+
+def test_unreadable_names_the_reason(table_file):
+    p = table_file
+    assert unreadable(p) is None and unreadable(p, full=True) is None
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    assert unreadable(p) == "Parquet magic bytes not found in footer"
+    p.write_bytes(b"")
+    assert unreadable(p) == "Parquet file size is 0 bytes"
+    p.write_bytes(data[:-8] + b"\0\0\0\0PAR1")  # a footer length of zero
+    assert unreadable(p) and "\n" not in unreadable(p)
+    assert unreadable(p.with_name("none.parquet")) == "no such file"
+
+
+def test_unreadable_metadata_is_a_reason_too(tmp_path):
+    p = tmp_path / "m.parquet"
+    pq.write_table(pa.table({"t": [0.0]}).replace_schema_metadata(
+        {b"uavfusion.kind": b"\xff\xfe"}), p)
+    assert unreadable(p).startswith("bad uavfusion metadata: 'utf-8' codec can't decode")
+
+
+# -- repairs ------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """A short simulated flight with seeds 0-1 of a tactical IMU and 2 of the consumer one."""
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
+    from uavfusion.sensors.config import sensors_from_dict
+
+    store = Store(tmp_path_factory.mktemp("gen") / "store")
+    traj_id, _ = simulate_to_store(load_spec(EXAMPLES / "turn.toml"), store)
+    tactical = sensors_from_dict({"imu": {"preset": "tactical"}, "gps": {}}, "t")
+    generate_seeds(store, traj_id, [0, 1], tactical)
+    generate_seeds(store, traj_id, [2], sensors_from_dict({"imu": {}, "gps": {}}, "c"))
+    return store, traj_id
+
+
+def _copy(generated, tmp_path):
+    import shutil
+
+    store, traj_id = generated
+    other = Store(tmp_path / "copy")
+    shutil.copytree(store.root, other.root)
+    return other, traj_id
+
+
+def _column_bytes(path):
+    t = pq.read_table(path)
+    return {c: t.column(c).to_numpy().tobytes() for c in t.column_names}
+
+
+def test_repair_regenerates_from_the_config_of_the_other_seeds(generated, tmp_path, capsys):
+    store, traj_id = _copy(generated, tmp_path)
+    store.remove_seed(traj_id, 2)  # the other config
+    p = store.measurement_path(traj_id, 1, "imu")
+    cols, meta = _column_bytes(p), read_metadata(p)
+    assert meta["preset"] == "tactical"
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 3])
+    main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines == [f"regenerated {p} from seed 1 (imu config {meta['config_hash']}): was "
+                     "unreadable (Parquet magic bytes not found in footer)",
+                     "6 files checked, 1 repaired, 0 problems left"]
+    assert _column_bytes(p) == cols and read_metadata(p) == meta
+    assert p.read_bytes() == data  # the writer is deterministic: the very same file
+
+
+def test_repair_names_what_it_cannot_tell(generated, tmp_path, capsys):
+    # no estimates of seed 0 say which IMU config it held, and the other seeds disagree
+    # (seed 1 tactical, seed 2 consumer): named, not guessed
+    store, traj_id = _copy(generated, tmp_path)
+    p = store.measurement_path(traj_id, 0, "imu")
+    p.write_bytes(b"")
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    assert exc.value.code == 1
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines == [f"cannot regenerate {p}: unreadable (Parquet file size is 0 bytes); no "
+                     "estimates of seed 0 name its `imu` config and the other seeds hold 2 "
+                     f"configs of it; run `uavfusion generate {traj_id} --seeds 0 --sensors "
+                     "FILE`", "8 files checked, 0 repaired, 1 problems left"]
+    assert p.stat().st_size == 0
+
+
+def test_an_imported_log_is_named_with_its_fix(tmp_path, capsys):
+    from uavfusion.pipeline.importer import import_log
+
+    store = Store(tmp_path / "s")
+    traj_id, _ = import_log(ROOT / "tests" / "data" / "real_vtol_ground_sample_small.ulg",
+                            store)
+    p = store.measurement_path(traj_id, 0, "gps")
+    data = p.read_bytes()
+    p.write_bytes(data[:100])
+    exp = tmp_path / "log.toml"
+    exp.write_text(f'name = "log"\ntrajectory = "{traj_id}"\nseeds = [0]\n'
+                   '[[filter]]\nname = "ekf"\ntype = "ekf"\n')
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "run", str(exp), "--workers", "1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(f"uavfusion: error: {p}: unreadable (")
+    assert "re-import the log" in err and "real_vtol_ground_sample_small.ulg" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    assert exc.value.code == 1
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(f"cannot regenerate {p}: unreadable (") and "re-import" in lines[0]
+    assert lines[-1].endswith("0 repaired, 1 problems left")
+    assert p.read_bytes() == data[:100]  # left as it was
