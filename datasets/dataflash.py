@@ -40,11 +40,11 @@ from uavfusion.datasets.logs import (
     derive_origin,
     finish,
     gps_outliers,
+    reference_state,
     simulator_truth,
 )
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import wrap_pi
 
 SENSOR_TYPES = {"imu": ("IMU", "IMU2", "IMU3"), "gps": ("GPS", "GPS2"),
                 "baro": ("BARO", "BAR2", "BAR3"), "mag": ("MAG", "MAG2", "MAG3")}
@@ -339,22 +339,6 @@ def _sensors(rows, P, instance):
     return out
 
 
-def _state(t, lat, lon, alt, v_n, rpy, P):
-    """Reference columns from geodetic positions, NED velocity (n, 3) (NaN where the
-    estimator gives none) and roll, pitch, yaw (n, 3) rad."""
-    q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    ref = {"t_us": t, "lat": lat, "lon": lon, "alt": alt, "vel_n": v_n[:, 0],
-           "vel_e": v_n[:, 1], "vel_d": v_n[:, 2], "q_x": q[:, 0], "q_y": q[:, 1],
-           "q_z": q[:, 2], "q_w": q[:, 3], "roll": rpy[:, 0], "pitch": rpy[:, 1],
-           "yaw": wrap_pi(rpy[:, 2])}
-    for a in "xyz":
-        ref[f"acc_{a}"] = np.full(len(t), np.nan)
-        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
-    keep = gps_outliers(ref, P, tag="reference")
-    return {k: v[keep] for k, v in ref.items()}
-
-
 def _ekf_reference(e, orgn, gps, lag_s, P):
     """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin."""
     t = _times(e)
@@ -388,7 +372,7 @@ def _ekf_reference(e, orgn, gps, lag_s, P):
     lat, lon, alt = ardupilot_local_to_geodetic(ned[:, 0], ned[:, 1], ned[:, 2], *origin)
     v = np.column_stack([_col(e, k) for k in ("VN", "VE", "VD")])
     rpy = np.radians(np.column_stack([_col(e, k) for k in ("Roll", "Pitch", "Yaw")]))
-    return _state(t, lat, lon, alt, v, rpy, P)
+    return reference_state(t, lat, lon, alt, v, rpy, P)
 
 
 def _ahr2_reference(a, P):
@@ -398,8 +382,8 @@ def _ahr2_reference(a, P):
     i = clean_time("reference", t, P)
     a = _sub(a, i)
     rpy = np.radians(np.column_stack([_col(a, k) for k in ("Roll", "Pitch", "Yaw")]))
-    return _state(t[i], _col(a, "Lat"), _col(a, "Lng"), _col(a, "Alt"),
-                  np.full((len(i), 3), np.nan), rpy, P)
+    return reference_state(t[i], _col(a, "Lat"), _col(a, "Lng"), _col(a, "Alt"),
+                           np.full((len(i), 3), np.nan), rpy, P)
 
 
 def _pos_att_reference(pos, att, P):
@@ -416,8 +400,8 @@ def _pos_att_reference(pos, att, P):
     rpy = np.radians(np.column_stack([_col(att, k)[ia] for k in ("Roll", "Pitch", "Yaw")]))
     tf = t.astype(float)
     ang = np.column_stack([np.interp(tf, ta, np.unwrap(rpy[:, j])) for j in range(3)])
-    return _state(t, _col(pos, "Lat")[i], _col(pos, "Lng")[i], _col(pos, "Alt")[i],
-                  np.full((len(t), 3), np.nan), ang, P)
+    return reference_state(t, _col(pos, "Lat")[i], _col(pos, "Lng")[i], _col(pos, "Alt")[i],
+                           np.full((len(t), 3), np.nan), ang, P)
 
 
 def _truth(rows, P):

@@ -16,8 +16,10 @@ import re
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_pi
 
 
 @dataclass
@@ -152,6 +154,25 @@ def gps_outliers(gps, problems, limit_m=5000.0, tag="gps"):
         problems.append(f"{tag}: {int(bad.sum())} positions more than {limit_m / 1000:g} km "
                         "from the others were skipped")
     return np.flatnonzero(~bad)
+
+
+def reference_state(t_us, lat, lon, alt, v_n, rpy, problems):
+    """An onboard estimate in the truth table's columns: ``t_us`` (n,), geodetic ``lat``,
+    ``lon`` (deg) and ``alt`` (m) (n,), NED velocity ``v_n`` (n, 3) (m/s, NaN where the
+    estimator gives none) and ``rpy`` roll, pitch, yaw (n, 3) (rad; the yaw wrapped into
+    [-pi, pi), the quaternion ``w >= 0``), no IMU columns; the positions
+    :func:`gps_outliers` finds are left out."""
+    q = Rotation.from_euler("ZYX", rpy[:, ::-1]).as_quat()
+    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
+    ref = {"t_us": t_us, "lat": lat, "lon": lon, "alt": alt, "vel_n": v_n[:, 0],
+           "vel_e": v_n[:, 1], "vel_d": v_n[:, 2], "q_x": q[:, 0], "q_y": q[:, 1],
+           "q_z": q[:, 2], "q_w": q[:, 3], "roll": rpy[:, 0], "pitch": rpy[:, 1],
+           "yaw": wrap_pi(rpy[:, 2])}
+    for a in "xyz":
+        ref[f"acc_{a}"] = np.full(len(t_us), np.nan)
+        ref[f"gyr_{a}"] = np.full(len(t_us), np.nan)
+    keep = gps_outliers(ref, problems, tag="reference")
+    return {k: v[keep] for k, v in ref.items()}
 
 
 #: ArduPilot's ``LOCATION_SCALING_FACTOR``: metres per 1e-7 degree of latitude

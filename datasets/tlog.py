@@ -28,9 +28,9 @@ from uavfusion.datasets.logs import (
     clean_time,
     finish,
     gps_outliers,
+    reference_state,
 )
 from uavfusion.frames import UavfusionError
-from uavfusion.frames.attitude import wrap_pi
 from uavfusion.sensors.baro import isa_altitude
 
 TYPES = ["RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "GPS_RAW_INT", "SCALED_PRESSURE",
@@ -189,16 +189,6 @@ def _reference(rows, P, boot_us, col):
         ta = np.array([boot_us(r) for r in att], float)
         ang = np.column_stack([col(att, k) for k in ("roll", "pitch", "yaw")])
     ang = np.column_stack([np.interp(tf, ta, np.unwrap(ang[:, j])) for j in range(3)])
-    q = Rotation.from_euler("ZYX", ang[:, ::-1]).as_quat()
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    ref = {"t_us": t, "lat": col(gp, "lat", 1e-7)[i], "lon": col(gp, "lon", 1e-7)[i],
-           "alt": col(gp, "alt", 1e-3)[i], "vel_n": col(gp, "vx", 0.01)[i],
-           "vel_e": col(gp, "vy", 0.01)[i], "vel_d": col(gp, "vz", 0.01)[i],
-           "q_x": q[:, 0], "q_y": q[:, 1], "q_z": q[:, 2], "q_w": q[:, 3],
-           "roll": ang[:, 0], "pitch": ang[:, 1],
-           "yaw": wrap_pi(ang[:, 2])}
-    for a in "xyz":
-        ref[f"acc_{a}"] = np.full(len(t), np.nan)
-        ref[f"gyr_{a}"] = np.full(len(t), np.nan)
-    keep = gps_outliers(ref, P, tag="reference")
-    return {k: v[keep] for k, v in ref.items()}
+    v_n = np.column_stack([col(gp, k, 0.01)[i] for k in ("vx", "vy", "vz")])
+    return reference_state(t, col(gp, "lat", 1e-7)[i], col(gp, "lon", 1e-7)[i],
+                           col(gp, "alt", 1e-3)[i], v_n, ang, P)
