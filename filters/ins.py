@@ -68,19 +68,30 @@ def rotate(q, fx, fy, fz):
 
 
 @njit(cache=True)
-def quat_mul_rotvec(q, rx, ry, rz, out):
-    """out = q (x) exp(r) for a rotation vector r (rad), scalar-last."""
+def rotvec_quat(rx, ry, rz):
+    """``exp(r)`` of a rotation vector r (rad) as a scalar-last quaternion (four scalars)."""
     a = np.sqrt(rx * rx + ry * ry + rz * rz)
     if a < 1e-12:
         s, c = 0.5, 1.0
     else:
         s, c = np.sin(0.5 * a) / a, np.cos(0.5 * a)
-    px, py, pz, pw = s * rx, s * ry, s * rz, c
-    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
-    out[0] = qw * px + qx * pw + qy * pz - qz * py
-    out[1] = qw * py - qx * pz + qy * pw + qz * px
-    out[2] = qw * pz + qx * py - qy * px + qz * pw
-    out[3] = qw * pw - qx * px - qy * py - qz * pz
+    return s * rx, s * ry, s * rz, c
+
+
+@njit(cache=True)
+def hamilton(ax, ay, az, aw, bx, by, bz, bw):
+    """The Hamilton product ``a (x) b`` of scalar-last quaternions (four scalars each)."""
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+@njit(cache=True)
+def quat_mul_rotvec(q, rx, ry, rz, out):
+    """out = q (x) exp(r) for a rotation vector r (rad), scalar-last, normalized."""
+    px, py, pz, pw = rotvec_quat(rx, ry, rz)
+    out[0], out[1], out[2], out[3] = hamilton(q[0], q[1], q[2], q[3], px, py, pz, pw)
     n = np.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2 + out[3] ** 2)
     for i in range(4):
         out[i] /= n
@@ -89,17 +100,8 @@ def quat_mul_rotvec(q, rx, ry, rz, out):
 @njit(cache=True)
 def rotvec_mul_quat(rx, ry, rz, q, out):
     """out = exp(r) (x) q for a rotation vector r (rad), scalar-last."""
-    a = np.sqrt(rx * rx + ry * ry + rz * rz)
-    if a < 1e-12:
-        s, c = 0.5, 1.0
-    else:
-        s, c = np.sin(0.5 * a) / a, np.cos(0.5 * a)
-    px, py, pz, pw = s * rx, s * ry, s * rz, c
-    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
-    out[0] = pw * qx + px * qw + py * qz - pz * qy
-    out[1] = pw * qy - px * qz + py * qw + pz * qx
-    out[2] = pw * qz + px * qy - py * qx + pz * qw
-    out[3] = pw * qw - px * qx - py * qy - pz * qz
+    px, py, pz, pw = rotvec_quat(rx, ry, rz)
+    out[0], out[1], out[2], out[3] = hamilton(px, py, pz, pw, q[0], q[1], q[2], q[3])
 
 
 @njit(cache=True)
