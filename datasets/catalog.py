@@ -49,18 +49,25 @@ def describe_all(store):
 
 
 def check(store, traj_ids):
-    """Re-read every Parquet file of the trajectories.
+    """Re-read every Parquet file of the trajectories (and parse their spec files).
 
-    Returns ``(findings, files checked)``; each finding is a dict ``{"trajectory", "path",
-    "problem", "unreadable"}`` with ``unreadable`` the reason a file cannot be read (None
-    for a readable file with a schema or metadata problem, and for a missing table).
+    Returns ``(findings, Parquet files checked)``; each finding is a dict ``{"trajectory",
+    "path", "problem", "unreadable"}`` with ``unreadable`` the reason a file cannot be
+    read (None for a readable file with a schema or metadata problem, and for a missing
+    table).
     """
     found, checked = [], 0
     for traj_id in traj_ids:
+        _, bad_spec = store.spec_or_reason(traj_id)
+        if bad_spec is not None:
+            p = store.spec_path(traj_id)
+            found.append({"trajectory": traj_id, "path": p, "unreadable": bad_spec,
+                          "problem": f"{p}: unreadable ({bad_spec})"})
         files = [store.truth_path(traj_id), store.forces_path(traj_id),
                  store.reference_path(traj_id)]
         files = [f for f in files if f.is_file()]
-        if not files and not store.is_log(traj_id):  # a log may have neither
+        # a log may have neither table
+        if not files and bad_spec is None and not store.is_log(traj_id):
             found.append({"trajectory": traj_id, "path": None, "unreadable": None,
                           "problem": f"{traj_id}: no truth or reference table"})
         for sub in ("measurements", "estimates"):

@@ -258,11 +258,24 @@ class Store:
                                  f"(have: {', '.join(ids) or 'none'})")
         raise UavfusionError(f"`{name}` is ambiguous in {self.root}: {', '.join(matches)}")
 
+    def spec_or_reason(self, traj_id):
+        """``(spec dict, None)`` of the trajectory's spec file (``{}`` when there is none),
+        ``(None, reason)`` when it cannot be read."""
+        p = self.spec_path(traj_id)
+        try:
+            return (tomllib.loads(p.read_text()) if p.is_file() else {}), None
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            return None, reason_of(exc)
+
     def is_log(self, traj_id):
         """Whether the trajectory is an imported log (its measurements are seed 0, its
         truth, where it has one, a simulator's; nothing can be generated from it)."""
-        p = self.spec_path(traj_id)
-        return p.is_file() and tomllib.loads(p.read_text()).get("kind") == "log"
+        spec, reason = self.spec_or_reason(traj_id)
+        if reason is not None:
+            raise UavfusionError(f"{self.spec_path(traj_id)}: unreadable ({reason}); "
+                                 "`uavfusion datasets verify --repair` re-makes a simulated "
+                                 "trajectory's spec")
+        return spec.get("kind") == "log"
 
     def seeds(self, traj_id):
         d = self.root / "measurements" / f"trajectory={traj_id}"

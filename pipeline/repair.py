@@ -14,17 +14,15 @@ Used on resume (:func:`heal_trajectory`, from ``montecarlo.run_experiment``) and
 import tomllib
 from pathlib import Path
 
-from uavfusion.datasets.store import metadata_or_reason, unreadable
+from uavfusion.datasets.store import metadata_or_reason, unreadable, write_text
 from uavfusion.frames import UavfusionError
 
 TABLES = ("truth", "forces", "reference")
 
 
 def _log_fix(store, traj_id):
-    try:
-        src = tomllib.loads(store.spec_path(traj_id).read_text()).get("source") or "LOG"
-    except (OSError, tomllib.TOMLDecodeError):
-        src = "LOG"
+    spec, _ = store.spec_or_reason(traj_id)
+    src = (spec or {}).get("source") or "LOG"
     return (f"an imported log's data cannot be made again: re-import the log "
             f"(`uavfusion datasets rm {traj_id}` then `uavfusion import {src}`)")
 
@@ -56,6 +54,35 @@ def resimulate(store, traj_id):
     simulate_to_store(spec, store, force=True)
 
 
+def heal_spec(store, traj_id):
+    """Re-write an unreadable spec file of a simulated trajectory from its truth's metadata
+    (``simulate_to_store`` stores the same text in both); return the reason it was
+    unreadable, or None when it is readable.
+
+    Raises
+    ------
+    UavfusionError
+        One line, when the truth does not hold the spec (an imported log, a damaged truth).
+    """
+    from uavfusion.pipeline.truth.spec import spec_from_toml
+
+    _, reason = store.spec_or_reason(traj_id)
+    if reason is None:
+        return None
+    p, truth = store.spec_path(traj_id), store.truth_path(traj_id)
+    meta, _ = metadata_or_reason(truth) if truth.is_file() else (None, None)
+    text = (meta or {}).get("spec")
+    simulated = (meta or {}).get("kind") == "truth" and "truth" not in meta and not (
+        store.reference_path(traj_id).is_file())
+    if not (simulated and isinstance(text, str)) or spec_from_toml(
+            text, str(truth)).traj_id != traj_id:
+        why = ("its truth cannot be read either" if meta is None else "its truth does not "
+               "hold its spec (an imported log: re-import it)")
+        raise UavfusionError(f"cannot re-make {p}: unreadable ({reason}); {why}")
+    write_text(p, text)
+    return reason
+
+
 def heal_trajectory(store, traj_id):
     """Before a run: re-simulate an unreadable truth or forces table; return one line each.
 
@@ -65,6 +92,9 @@ def heal_trajectory(store, traj_id):
         One line naming the file, for what cannot be made again (an imported log's tables
         or measurements, a simulated trajectory without a usable spec).
     """
+    spec_bad = heal_spec(store, traj_id)
+    lines = [] if spec_bad is None else [
+        f"rewriting {store.spec_path(traj_id)}: unreadable ({spec_bad})"]
     bad = {p: r for p in _tables(store, traj_id).values()
            if p.is_file() and (r := unreadable(p)) is not None}
     if store.is_log(traj_id):
@@ -74,11 +104,10 @@ def heal_trajectory(store, traj_id):
             p, r = next(iter(bad.items()))
             more = f" (and {len(bad) - 1} more files)" if len(bad) > 1 else ""
             raise UavfusionError(f"{p}: unreadable ({r}){more}; {_log_fix(store, traj_id)}")
-        return []
-    if not bad:
-        return []
-    resimulate(store, traj_id)
-    return [f"re-simulating {p}: unreadable ({r})" for p, r in bad.items()]
+        return lines
+    if bad:
+        resimulate(store, traj_id)
+    return lines + [f"re-simulating {p}: unreadable ({r})" for p, r in bad.items()]
 
 
 def sensor_spec(store, traj_id, seed, sensor):
@@ -163,6 +192,17 @@ def repair(store, traj_ids):
                if f["trajectory"] == traj_id and f["unreadable"]}
         if not bad:
             continue
+        spec = store.spec_path(traj_id)
+        if spec in bad:
+            try:
+                heal_spec(store, traj_id)
+                done.append(f"rewrote {spec} from the truth's metadata: was unreadable "
+                            f"({bad.pop(spec)})")
+            except UavfusionError as exc:  # a log or not: what can be made is unknown
+                left.append(str(exc))
+                left += [f"not repaired {p}: unreadable ({r}); the spec of {traj_id} is "
+                         "unreadable" for p, r in bad.items() if p != spec]
+                continue
         is_log = store.is_log(traj_id)
         rel = {p: Path(p).relative_to(store.root).parts[0] for p in bad}
         tables = {p: r for p, r in bad.items() if rel[p] in TABLES}

@@ -169,3 +169,26 @@ def test_an_imported_log_is_named_with_its_fix(tmp_path, capsys):
     assert lines[0].startswith(f"cannot regenerate {p}: unreadable (") and "re-import" in lines[0]
     assert lines[-1].endswith("0 repaired, 1 problems left")
     assert p.read_bytes() == data[:100]  # left as it was
+
+
+def test_an_unreadable_spec_is_rewritten_from_the_truth(generated, tmp_path, capsys):
+    from uavfusion.pipeline.repair import heal_trajectory
+
+    store, traj_id = _copy(generated, tmp_path)
+    spec = store.spec_path(traj_id)
+    text = spec.read_text()
+    spec.write_text(text[: len(text) // 2] + "\n[[segment\n")
+    with pytest.raises(UavfusionError, match="unreadable"):  # one line, not a traceback
+        store.is_log(traj_id)
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", str(store.root), "datasets", "verify"])
+    assert exc.value.code == 1
+    out = capsys.readouterr().out
+    assert f"{spec}: unreadable (" in out and "1 problems" in out
+    main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2 and lines[0].startswith(f"rewrote {spec} from the truth's metadata")
+    assert spec.read_text() == text
+    spec.write_bytes(b"\xff\xfe")  # and on resume
+    assert [x.split(":")[0] for x in heal_trajectory(store, traj_id)] == [f"rewriting {spec}"]
+    assert spec.read_text() == text
