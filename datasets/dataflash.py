@@ -225,6 +225,7 @@ def read_dataflash(path, instance=0, core=None):
         if not _n(rows[sensor]):
             P.append(f"no {sensor.upper()} messages (instance {instance})")
     log.tables.update(_sensors(rows, P, instance))
+    to_vehicle_frame(log.tables, params, P)
     lag, how = ardupilot_gps_lag(params, msgs, instance)
     family, c = choose_estimator(ekf, primary, params, core, path)
     log.meta["latency_s"] = {"gps": lag, "baro": 0.0, "mag": 0.0}
@@ -281,6 +282,30 @@ def choose_estimator(ekf, primary, params, core, path):
     votes = primary.get(family, Counter())
     best = [c for c, _ in votes.most_common() if c in cores]
     return family, (best[0] if best else cores[0])
+
+
+def to_vehicle_frame(tables, params, P):
+    """Rotate the IMU and magnetometer samples in place from the autopilot's body frame into
+    the vehicle's, in which ArduPilot reports its estimate: ``AHRS_TRIM_X/Y`` (rad) rotate one
+    into the other (``AP_AHRS``: ``accel_ef = C_nb_vehicle R_a2v accel``, ``R_a2v =
+    from_euler(trim_x, trim_y, 0)``).  Without it a plane trimmed 7 deg nose-up (a real
+    ArduPlane 4.6 log) is scored 7 deg off in pitch for the whole flight."""
+    tx, ty = float(params.get("AHRS_TRIM_X", 0.0)), float(params.get("AHRS_TRIM_Y", 0.0))
+    if tx == 0.0 and ty == 0.0:
+        return
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("ZYX", [0.0, ty, tx]).as_matrix()  # Rz Ry Rx, as from_euler
+    for name, quantities in (("imu", ("acc", "gyr")), ("mag", ("mag",))):
+        cols = tables.get(name)
+        if cols is None:
+            continue
+        for q in quantities:
+            v = np.column_stack([cols[f"{q}_{a}"] for a in "xyz"]) @ R.T
+            for i, a in enumerate("xyz"):
+                cols[f"{q}_{a}"] = v[:, i]
+    P.append(f"IMU and magnetometer rotated into the vehicle frame by AHRS_TRIM_X/Y = "
+             f"{np.degrees(tx):.2f} / {np.degrees(ty):.2f} deg")
 
 
 def _col(c, key, scale=1.0):

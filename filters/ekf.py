@@ -759,7 +759,7 @@ def run_segments(streams, cfg, assumed, par, segment):
     t_all = rec.t
     gstate = np.array([np.nan, 0.0])
     status, k_bad, prev = 0, len(t_all), None
-    for seg, (a0, b0) in enumerate(imu_segments(t_all)):
+    for seg, (a0, b0) in enumerate(imu_segments(t_all, imu["acc"], imu["gyr"])):
         sub = window(streams, t_all[a0], t_all[b0 - 1])
         try:
             x, P, init = initial_filter_state(sub, assumed, cfg)

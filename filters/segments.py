@@ -1,9 +1,11 @@
 """IMU gaps: where an INS filter must stop integrating and start a new segment.
 
 A log can miss seconds of every stream (a 21 s hole in a real ArduCopter log); one
-strapdown step across it would integrate a guess.  The INS filters cut the IMU stream at
-every gap into segments, initialize each from the measurements after its start (the sensor
-error states carry over, their covariance grown by the gap) and never step across one.
+strapdown step across it would integrate a guess.  An IMU that clips (a crash: a real
+ArduPlane log reads 27 g and 50 rad/s at impact) holds no measurement either.  The INS
+filters cut the IMU stream at every gap and every clipped sample into segments, initialize
+each from the measurements after its start (the sensor error states carry over, their
+covariance grown by the gap) and never step across one.
 """
 
 import dataclasses
@@ -23,15 +25,42 @@ def gap_threshold(t):
     return max(GAP_INTERVALS * float(np.median(np.diff(t))), GAP_MIN_S)
 
 
-def imu_segments(t):
+#: a specific force (m/s^2) or body rate (rad/s) at or beyond the usual full scale of a UAV's
+#: IMU (16 g, 2000 deg/s) on any axis: the sensor clipped, the sample is no measurement
+ACC_CLIP = 16 * 9.80665
+GYR_CLIP = np.radians(2000.0)
+
+
+def clipped(acc, gyr):
+    """(n,) bool: the IMU samples ``acc``, ``gyr`` (n, 3) with an axis at :data:`ACC_CLIP`
+    or :data:`GYR_CLIP` or beyond."""
+    return (np.max(np.abs(acc), axis=1) >= ACC_CLIP) | (np.max(np.abs(gyr), axis=1) >= GYR_CLIP)
+
+
+def imu_segments(t, acc=None, gyr=None):
     """``[(a, b), ...]``: index ranges ``t[a:b]`` of the IMU times ``t`` (n,) with no gap
-    inside (:func:`gap_threshold`)."""
+    (:func:`gap_threshold`) and no clipped sample (:func:`clipped`, given ``acc``, ``gyr``)
+    inside; the clipped samples belong to no segment."""
     t = np.asarray(t, float)
     if len(t) == 0:
         return []
-    cut = np.flatnonzero(np.diff(t) > gap_threshold(t)) + 1
-    edges = [0, *cut.tolist(), len(t)]
-    return list(zip(edges[:-1], edges[1:], strict=True))
+    bad = np.zeros(len(t), bool) if acc is None else clipped(np.asarray(acc), np.asarray(gyr))
+    gap = np.diff(t) > gap_threshold(t)
+    out, a = [], None
+    for k in range(len(t)):
+        if bad[k]:
+            if a is not None:
+                out.append((a, k))
+            a = None
+            continue
+        if a is None:
+            a = k
+        elif gap[k - 1]:
+            out.append((a, k))
+            a = k
+    if a is not None:
+        out.append((a, len(t)))
+    return [(a, b) for a, b in out if b - a >= 2]
 
 
 def window(streams, t_lo, t_hi):

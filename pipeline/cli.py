@@ -192,8 +192,16 @@ def cmd_fuse(args):
 
     store = _store(args)
     traj_id = store.resolve(args.trajectory)
+    choice = ""
     if not args.filter and not args.config:
-        raise UavfusionError("give --filter TYPE (ekf, ukf, pf, kf) or --config FILTER.toml")
+        from uavfusion.pipeline.fusion import default_filter
+
+        if args.seed not in store.seeds(traj_id):
+            raise UavfusionError(f"trajectory {traj_id} has no seed {args.seed}; give --filter "
+                                 "TYPE (ekf, ukf, pf, kf) or --config FILTER.toml")
+        args.filter, choice = default_filter(store, traj_id, args.seed)
+        if choice:
+            print(f"uavfusion: {choice}", file=sys.stderr)
     table, selection, source = load_filter_file(args.config, args.filter)
     make_filter(table, source)  # validate before loading any data
     if args.seed not in store.seeds(traj_id):
@@ -212,6 +220,7 @@ def cmd_fuse(args):
     if args.json:
         _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
                      "estimates": str(res.path), "diverged": res.diverged, "notes": res.notes,
+                     "filter_choice": choice,
                      "rrd": getattr(res, "rrd", None), **res.metrics,
                      "seconds": res.seconds, "steps": res.steps})
     else:
@@ -377,7 +386,8 @@ def build_parser():
              "estimates; prints RMSE against the truth and mean NIS")
     sp.add_argument("trajectory", help="trajectory id (or unique prefix)")
     sp.add_argument("--seed", type=int, default=0, help="measurement seed (default 0)")
-    sp.add_argument("--filter", help="filter type: ekf, ukf, pf or kf")
+    sp.add_argument("--filter", help="filter type: ekf, ukf, pf or kf (default: the ekf, or "
+                    "the kf when the IMU is missing or too slow for an INS)")
     sp.add_argument("--config", help="filter file (TOML): [filter] and optional [sensors]")
     sp.add_argument("--rrd", nargs="?", const="", default=None, metavar="PATH",
                     help="record every step to a Rerun .rrd (default path in the store)")

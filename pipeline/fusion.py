@@ -24,6 +24,7 @@ from uavfusion.frames.config import build
 from uavfusion.pipeline.errors import (
     ERROR_COLUMNS,
     EVALUATED_COLUMNS,
+    REFERENCE_TOLERANCE_S,
     error_columns,
     errors_vs_truth,
     nees,
@@ -35,6 +36,26 @@ from uavfusion.sensors.config import MODELS, Selection
 #: what a filter sees by default (issue: consumer IMU at 100 Hz, GPS 5 Hz, baro 10 Hz)
 DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5.0),
                      "baro": Selection(rate_hz=10.0), "mag": Selection(rate_hz=10.0)}
+
+
+#: below this IMU rate (Hz) an INS cannot carry the attitude between samples (a PX4 log at
+#: 9.6 Hz: EKF 3.3 m against the raw GPS's 0.31 m, roll 10 deg), even with the sampling
+#: noise of its instantaneous samples (filters.model.sampling_variance); 25 Hz logs work
+INS_MIN_RATE_HZ = 20.0
+
+
+def default_filter(store, traj_id, seed=0):
+    """``(type, reason)``: the filter ``uavfusion fuse`` runs when none is named: the EKF,
+    unless the IMU is missing or slower than :data:`INS_MIN_RATE_HZ`, then the KF (GPS and
+    baro only), with the reason in one line."""
+    if "imu" not in store.sensors(traj_id, seed):
+        return "kf", "no IMU: the kf (GPS and baro)"
+    t = read_columns(store.measurement_path(traj_id, seed, "imu"), ["t"])["t"]
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 2 else 0.0
+    if rate < INS_MIN_RATE_HZ:
+        return "kf", (f"the IMU is logged at {rate:.1f} Hz, below the {INS_MIN_RATE_HZ:g} Hz "
+                      "an INS needs: the kf (GPS and baro) instead of the ekf")
+    return "ekf", ""
 
 
 def _import_filters():
@@ -336,7 +357,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     cols, dof = estimates_table(out, traj, tables["imu"])
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out, notes=out.notes)
-    res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof)
+    res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof, sparse_truth=traj.is_log)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
@@ -368,6 +389,12 @@ def _rms(x):
         x) else float("nan")
 
 
+def _nanmean(x):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
 def error_metrics(cols):
     """RMSE of the ``err_*`` columns (NaN rows left out): position N, E, D, horizontal, 3D
     (m), velocity 3D (m/s), roll, pitch, yaw (deg) where the attitude was estimated."""
@@ -382,27 +409,35 @@ def error_metrics(cols):
     return m
 
 
-def run_metrics(cols, gps, truth, dof):
+def run_metrics(cols, gps, truth, dof, sparse_truth=False):
     """Headline numbers of one run: RMSE against the truth, raw GPS, mean NIS and NEES.
 
     The errors are the table's own ``err_*`` columns, the ones the evaluation reads (an
-    imported log's steps far from its reference have none)."""
+    imported log's steps far from its reference have none).  The raw GPS is scored over the
+    run's span, and, against an imported log's ``sparse_truth``, only where a reference
+    sample is within :data:`REFERENCE_TOLERANCE_S`, as the filter's steps are."""
     m = error_metrics(cols)
     m["scored"] = truth is not None
     if "gps_reset" in cols:
         m["gps_resets"] = int(np.sum(cols["gps_reset"]))
     if "segment" in cols and len(cols["segment"]):
         m["segments"] = int(len(np.unique(cols["segment"])))
-    if gps is not None and len(gps["t"]) and truth is not None:
-        g, _ = truth_at(truth, gps["t"])
-        e = np.column_stack([gps["pos_n"] - g["pos_n"], gps["pos_e"] - g["pos_e"]])
+    if gps is not None and len(gps["t"]) and truth is not None and len(cols["t"]):
+        t = np.asarray(gps["t"])
+        k = (t >= cols["t"][0]) & (t <= cols["t"][-1])
+        if sparse_truth:
+            tt = truth["t"]
+            j = np.clip(np.searchsorted(tt, t), 1, len(tt) - 1)
+            k &= np.minimum(np.abs(tt[j] - t), np.abs(t - tt[j - 1])) <= REFERENCE_TOLERANCE_S
+        g, _ = truth_at(truth, t[k])
+        e = np.column_stack([gps["pos_n"][k] - g["pos_n"], gps["pos_e"][k] - g["pos_e"]])
         m["rmse_gps_h"] = _rms(e)
-        m["rmse_gps_d"] = _rms(gps["pos_d"] - g["pos_d"])
+        m["rmse_gps_d"] = _rms(gps["pos_d"][k] - g["pos_d"])
     for s in ("gps", "baro", "mag"):
         if f"{s}_nis" in cols:
-            m[f"mean_nis_{s}"] = float(np.nanmean(cols[f"{s}_nis"]))
+            m[f"mean_nis_{s}"] = _nanmean(cols[f"{s}_nis"])
             m[f"rejected_{s}"] = int(np.sum(cols[f"{s}_rejected"]))
-    m["mean_nees"] = float(np.nanmean(cols["nees"]))
+    m["mean_nees"] = _nanmean(cols["nees"])
     m["nees_dof"] = dof
     return m
 

@@ -28,6 +28,7 @@ from uavfusion.datasets.schema import TRUTH
 from uavfusion.datasets.store import table_from_columns, write_table, write_text
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import dump_toml, to_dict
+from uavfusion.pipeline.fusion import INS_MIN_RATE_HZ
 from uavfusion.sensors import baro, gps, imu, mag
 
 READERS = {".ulg": "ulog", ".bin": "dataflash", ".log": "dataflash", ".tlog": "tlog"}
@@ -60,7 +61,7 @@ def read_log(path, instance=0, core=None):
 
 
 #: below this IMU rate (Hz) a strapdown INS cannot follow a multirotor's motion
-MIN_INS_RATE_HZ = 50.0
+MIN_INS_RATE_HZ = INS_MIN_RATE_HZ
 
 
 def _check_imu_rate(log):
@@ -75,8 +76,9 @@ def _check_imu_rate(log):
     if rate < MIN_INS_RATE_HZ:
         log.problems.append(
             f"imu: logged at {rate:.1f} Hz, below the {MIN_INS_RATE_HZ:g} Hz an INS needs: the "
-            "ekf and ukf will drift on it; the kf and pf use no IMU (log the IMU faster: PX4 "
-            "SDLOG_PROFILE high rate, ArduPilot INS_LOG_BAT_MASK)")
+            "ekf and ukf drift on it, and `uavfusion fuse` without --filter uses the kf (no "
+            "IMU) instead (log the IMU faster: PX4 SDLOG_PROFILE high rate, ArduPilot "
+            "INS_LOG_BAT_MASK)")
 
 
 #: above this difference (s) between the assumed GPS lag and the data's, the import warns
@@ -128,11 +130,33 @@ def imu_preset(log):
     return "industrial" if log.meta.get("ver_hw") == "PX4_SITL" else "consumer"
 
 
+#: the World Magnetic Model epoch the field of a log is taken at (logs carry no date here;
+#: the field moves ~0.1 deg a year)
+WMM_EPOCH = 2020.5
+
+
+def world_field(lat_deg, lon_deg, alt_m):
+    """``(declination, inclination (deg), intensity (uT))`` of the World Magnetic Model (WMM
+    2020, through pygeomag) at a place."""
+    from pygeomag import GeoMag
+
+    r = GeoMag(coefficients_file="wmm/WMM_2020.COF").calculate(
+        glat=float(lat_deg), glon=float(lon_deg), alt=float(alt_m) / 1000.0, time=WMM_EPOCH,
+        allow_date_outside_lifespan=True)
+    return float(r.d), float(r.i), float(r.f) / 1000.0
+
+
 def _declination_deg(log):
     """The declination the autopilot used: ArduPilot's ``COMPASS_DEC`` (read as
-    ``declination_deg``), PX4's ``EKF2_MAG_DECL`` (deg); 0 where the log has neither."""
-    p = log.meta.get("parameters", {})
-    return float(log.meta.get("declination_deg", p.get("EKF2_MAG_DECL", 0.0)))
+    ``declination_deg``) when set; else the World Magnetic Model's at the log's origin
+    (:func:`world_field`), as PX4's EKF2 takes it from its own WMM table by default
+    (``EKF2_DECL_TYPE``; a logged ``EKF2_MAG_DECL`` is only its last saved value) and as
+    ArduPilot does with ``COMPASS_AUTODEC``.  A real ArduCopter 3.3 log with no declination
+    read 10.8 deg off its EKF's yaw; the WMM gives 12.5 deg there."""
+    dec = log.meta.get("declination_deg")
+    if dec:
+        return float(dec)
+    return world_field(*log.origin)[0]
 
 
 def _mag_noise_ut(m, default=0.3):
@@ -145,6 +169,13 @@ def _mag_noise_ut(m, default=0.3):
     d = np.diff(np.column_stack([m[f"mag_{a}"] for a in "xyz"]), axis=0) * 1e6
     mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0)
     return float(max(np.median(1.4826 * mad) / np.sqrt(2.0), 0.05))
+
+
+#: the residual iron assumed for a logged magnetometer: ArduPilot's MAG message and PX4's
+#: vehicle_magnetometer hold the field after the autopilot's calibration (offsets, scale,
+#: motor compensation), so what is left is a calibration's residual, not a raw sensor's iron
+LOG_HARD_IRON_UT = 1.0
+LOG_SOFT_IRON = 0.02
 
 
 def _assumed_params(log):
@@ -161,8 +192,10 @@ def _assumed_params(log):
                              latency_s=lag["gps"]),
         "baro": baro.BaroParams(noise_sigma_m=0.5, bias_m=0.0, bias_sigma_m=30.0,
                                 drift_sigma_m=2.0, drift_tau_s=300.0, latency_s=lag["baro"]),
-        "mag": mag.MagParams(hard_iron_sigma_ut=5.0, soft_iron_sigma=0.05,
+        "mag": mag.MagParams(hard_iron_sigma_ut=LOG_HARD_IRON_UT, soft_iron_sigma=LOG_SOFT_IRON,
                              declination_deg=_declination_deg(log),
+                             inclination_deg=world_field(*log.origin)[1],
+                             intensity_ut=world_field(*log.origin)[2],
                              noise_sigma_ut=_mag_noise_ut(log.tables.get("mag")),
                              latency_s=lag["mag"]),
     }

@@ -77,7 +77,7 @@ def test_kf_tracks_the_onboard_estimate_on_the_mission(store):
     # sensor_combined is logged at ~10 Hz there: too slow for INS (the import says so; the
     # EKF drifts 57 m), fine for GPS/baro
     traj_id, log = import_log(MISSION, store)
-    assert any(p.startswith("imu: logged at 9.6 Hz, below the 50 Hz") for p in log.problems)
+    assert any(p.startswith("imu: logged at 9.6 Hz, below the 20 Hz") for p in log.problems)
     assert not any("imu: logged" in p for p in import_log(VTOL, store)[1].problems)
     m = run_fusion(store, traj_id, 0, {"type": "kf"}, write=False).metrics
     assert m["rmse_pos_h"] < 3.0, m
