@@ -48,8 +48,11 @@ class KfConfig(FilterConfig):
 
 
 def transition(dt, cfg, assumed):
-    """F and Q of the 10-state model over dt."""
-    F1, Q1 = cv_matrices(dt, cfg.accel_psd * cfg.process_noise_scale)
+    """F and Q of the 10-state model over dt.  The white acceleration's PSD is the config's
+    ``accel_psd``, or the maneuvers the assumed model measured in a log's GPS velocity
+    (``AssumedModel.maneuver_psd``) where those are harder."""
+    psd = max(cfg.accel_psd, assumed.maneuver_psd)
+    F1, Q1 = cv_matrices(dt, psd * cfg.process_noise_scale)
     F, Q = np.eye(10), np.zeros((10, 10))
     for i in range(3):
         ix = [i, 3 + i]

@@ -63,6 +63,9 @@ class AssumedModel:
     #: rad^2 per rad of heading change: the iron's heading error follows the heading, so
     #: the heading bias walks as the vehicle turns (and stays while it does not)
     mag_heading_bias_per_rad: float = 0.0
+    #: m^2/s^3: the white-acceleration PSD the vehicle's maneuvers need (an imported log's,
+    #: from its GPS velocity: :func:`maneuver_psd`; 0 for a simulated flight)
+    maneuver_psd: float = 0.0
     imu_latency: float = 0.0  #: s, from the stamp back to the time of validity
     gps_latency: float = 0.0  #: s
     baro_latency: float = 0.0  #: s
@@ -190,3 +193,17 @@ def sampling_variance(t, acc, gyr, interval_mean):
         pad = np.concatenate([np.full(k // 2, d2[0]), d2, np.full(k - 1 - k // 2, d2[-1])])
         out[1:, j] = dt**2 * np.convolve(pad, kernel, mode="valid") / 6.0
     return out
+
+
+def maneuver_psd(t, vel):
+    """The white-acceleration PSD (m^2/s^3 per axis) that covers a flight's maneuvers, from
+    its GPS velocity ``vel`` (n, 3) at times ``t`` (n,): each step's ``|dv|^2 / (3 dt)``, its
+    99th percentile (a transition or a turn is a few per cent of a flight; the median is the
+    cruise's).  0 with fewer than 10 steps."""
+    t, vel = np.asarray(t, float), np.asarray(vel, float)
+    dt = np.diff(t)
+    ok = (dt > 0) & (dt < 1.0)
+    if ok.sum() < 10:
+        return 0.0
+    q = np.sum(np.diff(vel, axis=0) ** 2, axis=1)[ok] / (3.0 * dt[ok])
+    return float(np.percentile(q, 99))

@@ -6,6 +6,7 @@ the errors' NEES to the table.  Every filter step is one row of
 ``estimates/trajectory=<id>/seed=<n>/filter=<filter_id>/estimates.parquet``.
 """
 
+import dataclasses
 import functools
 import hashlib
 import time
@@ -16,7 +17,7 @@ import numpy as np
 
 from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
 from uavfusion.filters import base
-from uavfusion.filters.model import assumed_from_params
+from uavfusion.filters.model import assumed_from_params, maneuver_psd
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
@@ -167,6 +168,10 @@ def load_streams(store, traj, seed, sensors, selection=None):
               and len(tables["imu"]["t"]) else dense_dt)
     assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
                                   dense_dt, imu_dt)
+    if traj.is_log and tables["gps"] is not None:  # the log's own maneuvers, for the KF / PF
+        g = tables["gps"]
+        assumed = dataclasses.replace(assumed, maneuver_psd=maneuver_psd(
+            g["t"], np.column_stack([g["vel_n"], g["vel_e"], g["vel_d"]])))
     for name in ("imu", "gps", "baro", "mag"):
         # every measurement is fused at its time of validity, the stamp less the sensor's
         # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon
