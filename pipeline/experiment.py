@@ -22,7 +22,6 @@
 stored with the experiment.  Everything is validated before any job runs.
 """
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from uavfusion.frames.config import (
     require,
     to_dict,
 )
+from uavfusion.pipeline.seeds import parse_seeds
 from uavfusion.sensors.config import SELECT_KEYS, Selection, SensorsConfig, sensor_from_table
 
 TOP = {"name", "trajectory", "seeds", "sensors", "filter", "evaluation", "record"}
@@ -144,8 +144,6 @@ def _seeds(value, source):
             raise UavfusionError(f"`seeds` in {source}: a list of whole numbers, got {value!r}")
         seeds, root_ = value, None
     elif isinstance(value, str):
-        from uavfusion.pipeline.cli import parse_seeds
-
         seeds, root_ = parse_seeds(value), None
     else:
         raise UavfusionError(f"`seeds` in {source}: give {{count = N, root = R}}, a list or "
@@ -210,7 +208,7 @@ def experiment_from_dict(data, source, base_dir):
         raise UavfusionError(f"`trajectory` in {source} must be a spec file or a trajectory id")
     traj_id = traj
     if traj.endswith(".toml"):
-        from uavfusion.pipeline.spec import load_spec
+        from uavfusion.pipeline.truth.spec import load_spec
 
         p = Path(traj)
         if not p.is_absolute():
@@ -252,7 +250,3 @@ def find_experiment(store, name):
     if len(hits) > 1:
         raise UavfusionError(f"`{name}` is ambiguous: {', '.join(x.name for x in hits)}")
     return load_experiment(hits[0] / "experiment.toml")
-
-
-def with_seeds(exp, seeds):
-    return dataclasses.replace(exp, seeds=tuple(seeds))

@@ -6,8 +6,8 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.filters.ins import strapdown
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import attitude_error
-from uavfusion.pipeline.trajectory import compile_phases
+from uavfusion.pipeline.estimation_errors import rotation_error
+from uavfusion.pipeline.truth.trajectory import compile_phases
 
 POS, VEL = ("pos_n", "pos_e", "pos_d"), ("vel_n", "vel_e", "vel_d")
 QUAT, ACC, GYR = ("q_x", "q_y", "q_z", "q_w"), ("acc_x", "acc_y", "acc_z"), ("gyr_x", "gyr_y",
@@ -108,7 +108,7 @@ def test_strapdown_of_truth_imu_stays_within_1m_over_racetrack_landing():
     err = np.linalg.norm(p - stack(truth, *POS), axis=1)
     assert truth["t"][-1] > 600
     assert err.max() < 1.0, err.max()
-    att = np.linalg.norm(attitude_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
+    att = np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
     assert att.max() < 1e-5, att.max()
 
 
@@ -117,7 +117,7 @@ def test_6dof_integration_of_forces_reproduces_the_profile():
         _, truth, forces, prof = simulated(name)
         assert np.abs(stack(truth, *POS) - prof["pos_n"]).max() < 0.01
         assert np.abs(stack(truth, *VEL) - prof["v_n"]).max() < 1e-4
-        assert np.abs(attitude_error(stack(truth, *QUAT), prof["q_nb"])).max() < 1e-6
+        assert np.abs(rotation_error(stack(truth, *QUAT), prof["q_nb"])).max() < 1e-6
         # and the forces are what the vehicle needs: F = m f
         spec = simulated(name)[0]
         np.testing.assert_allclose(stack(forces, "F_x", "F_y", "F_z") / spec.vehicle.mass_kg,
@@ -164,7 +164,7 @@ def test_landing_touches_down_on_the_runway():
 
 
 def test_midpoint_forces_are_exact_for_cubics():
-    from uavfusion.pipeline.flight import with_midpoints
+    from uavfusion.pipeline.truth.flight import with_midpoints
 
     t = np.arange(40) * 0.1
     y = np.column_stack([t**3 - 2 * t, 0.5 * t**2, np.ones_like(t)])
@@ -176,7 +176,7 @@ def test_midpoint_forces_are_exact_for_cubics():
 def test_kernel_simpson_is_scipys_rule():
     from scipy.integrate import cumulative_simpson
 
-    from uavfusion.pipeline.kinematics import cumulative_simpson as kernel
+    from uavfusion.pipeline.truth.kinematics import cumulative_simpson as kernel
 
     y = np.random.default_rng(2).normal(size=(4, 101))
     for n in (2, 3, 4, 100, 101):
