@@ -5,8 +5,9 @@ Accepted when the horizontal RMSE is no worse than the raw GPS's against the sam
 plus :data:`MARGIN_M`, roll and pitch within 3 deg RMS and yaw within 5 deg where a
 magnetometer is fused (INS filters), the GPS NIS no more than :data:`TIMES_DOF` times its
 degrees of freedom and, against a simulator's truth, the NEES no more than
-:data:`NEES_TIMES_DOF` times its (an onboard estimate is no truth to take a NEES against).  A log added to the folder
-is checked too.  A log is flying when its reference climbs 2 m above its start.
+:data:`NEES_TIMES_DOF` times its (an onboard estimate is no truth to take a NEES against).
+A log added to the folder is checked too.  A log is flying when its reference climbs 2 m
+above its start.
 """
 
 from pathlib import Path
