@@ -149,12 +149,12 @@ def world_field(lat_deg, lon_deg, alt_m):
 def _declination_deg(log):
     """The declination the autopilot used: ArduPilot's ``COMPASS_DEC`` (read as
     ``declination_deg``) when set; else the World Magnetic Model's at the log's origin
-    (:func:`world_field`), as PX4's EKF2 takes it from its own WMM table by default
-    (``EKF2_DECL_TYPE``; a logged ``EKF2_MAG_DECL`` is only its last saved value) and as
-    ArduPilot does with ``COMPASS_AUTODEC``.  A real ArduCopter 3.3 log with no declination
+    (:func:`world_field`); PX4's ``EKF2_MAG_DECL`` where not zero (EKF2 saves its own WMM
+    lookup there, ``EKF2_DECL_TYPE``).  A real ArduCopter 3.3 log with no declination
     read 10.8 deg off its EKF's yaw; the WMM gives 12.5 deg there."""
-    dec = log.meta.get("declination_deg")
-    if dec:
+    dec = log.meta.get("declination_deg") or log.meta.get("parameters", {}).get(
+        "EKF2_MAG_DECL")
+    if dec:  # what the autopilot used (PX4 saves its WMM lookup there, EKF2_DECL_TYPE)
         return float(dec)
     return world_field(*log.origin)[0]
 

@@ -81,7 +81,7 @@ def test_filter_config_file_and_selection(turn, tmp_path, capsys):
 
 @pytest.mark.parametrize("args, expect", [
     (["--filter", "ekx"], "unknown filter type `ekx`"),
-    ([], "give --filter"),
+    (["--seed", "7"], "has no seed 7"),
     (["--filter", "ekf", "--seed", "7"], "has no seed 7"),
 ])
 def test_bad_fuse_arguments_one_line(turn, capsys, args, expect):
@@ -166,3 +166,23 @@ def test_a_filter_locked_out_by_its_gate_resets_to_gps(turn, kind):
         assert np.mean(c["gps_rejected"][np.isfinite(c["gps_nis"]) & k]) > 0.9
         rmse[reset] = float(np.sqrt(np.mean(c["err_pos_n"][k] ** 2 + c["err_pos_e"][k] ** 2)))
     assert rmse[0.0] > 50.0 and rmse[5.0] < 10.0, rmse
+
+
+def test_fuse_without_a_filter_runs_the_default_and_says_why_on_a_slow_imu(turn, capsys):
+    # the EKF by default; a log whose IMU is below 20 Hz (PX4's default log profile keeps
+    # sensor_combined at 9.6 Hz here: EKF 3.4 m, roll 10 deg) gets the KF, with one line why
+    from conftest import ROOT
+
+    from uavfusion.pipeline.importer import import_log
+
+    store, traj_id = turn
+    main(["--store", str(store.root), "fuse", traj_id, "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["filter"].startswith("ekf-") and info["filter_choice"] == ""
+    log_id, _ = import_log(ROOT / "tests" / "data" / "real_quad_mission_esc_status.ulg", store)
+    main(["--store", str(store.root), "fuse", log_id, "--json"])
+    cap = capsys.readouterr()
+    info = json.loads(cap.out)
+    assert info["filter"].startswith("kf-") and "9.6 Hz" in info["filter_choice"]
+    assert cap.err.count("\n") == 1 and "below the 20 Hz" in cap.err
+    assert info["rmse_pos_h"] <= info["rmse_gps_h"] + 0.1
