@@ -2,9 +2,10 @@
 
 Plain numpy compiled with numba rather than filterpy's ``ExtendedKalmanFilter``: the INS
 nominal state (quaternion, lat/lon/h) is not a vector filterpy can add a correction to, the
-error state has to be reset after every update, and filterpy's per-step Python bookkeeping
-alone costs ~85-115 us here against a 50 us budget.  The equations follow filterpy's names
-(x, P, F, Q, H, R, K, y, S).
+error state has to be reset after every update, and the structured kernels below use the
+sparsity of F and H (a step ~4.5 us here, where a bare filterpy EKF loop of 38 states with
+its dense products costs 15-20 us).  The equations follow filterpy's names (x, P, F, Q, H,
+R, K, y, S).
 
 Error state (38), every entry "estimate minus truth":
 
@@ -28,8 +29,11 @@ idx   name         model
                    iron's heading error follows the heading)
 ====  ===========  =================================================
 
-Updates: GPS position + velocity (6), baro altitude (1), magnetometer heading (1); Joseph
-form, chi-square gate on the NIS, error reset into the nominal after each update.
+Updates: GPS position + velocity (6), baro altitude (1), magnetometer heading (1), each at
+its time of validity, from the shared models of :mod:`uavfusion.filters.gpsins`; without
+GPS, the accelerometer as gravity (2).  Joseph form, chi-square gate on the NIS, error
+reset into the nominal after each update.  A run is cut into segments at IMU gaps and
+clipped samples (:func:`run_segments`); a filter locked out by its gate resets to GPS.
 """
 
 from dataclasses import dataclass
@@ -509,11 +513,6 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             quat_to_dcm(x[6:10], C)
             for i in range(3):
                 fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
-        # the navigation-frame acceleration, to move the velocity back to a fix's time
-        g = g_flat if flat else gravity(x[0], x[2])
-        for i in range(3):
-            acc_n[i] = fn[i]
-        acc_n[2] += g
         t = imu_t[k]
         for j in range(3):
             o_nis[k, j] = np.nan
@@ -522,6 +521,10 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             o_inn[k, j] = np.nan
         o_reset[k] = False
         while ig < gps_t.shape[0] and gps_t[ig] <= t + 1e-9:
+            # the navigation-frame acceleration, to move the velocity back to the fix's time
+            for i in range(3):
+                acc_n[i] = fn[i]
+            acc_n[2] += g_flat if flat else gravity(x[0], x[2])
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
             nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat)
             o_nis[k, 0] = nis
@@ -556,6 +559,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             im += 1
         while iff < level_t.shape[0] and level_t[iff] <= t + 1e-9:
             level_from_gravity(x, imu_f[k], yf, Hf)
+            g = g_flat if flat else gravity(x[0], x[2])
             Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, np.sqrt(opts[O_NOAID]))
             _update(x, P, yf, Hf, Rf, np.inf, flat)
             iff += 1
@@ -881,7 +885,12 @@ class Records:
         self.nis[k], self.rej[k], self.inn[k], self.reset[k] = row
 
     def output(self, cfg, streams, rows, diverged):
-        """An :class:`Output` of the rows ``rows`` (a slice or a boolean mask)."""
+        """An :class:`Output` of the rows ``rows`` (a slice or a boolean mask; a mask of one
+        run of rows is taken as a slice, views rather than copies)."""
+        if not isinstance(rows, slice):
+            k = np.flatnonzero(rows)
+            if len(k) == 0 or k[-1] - k[0] + 1 == len(k):
+                rows = slice(k[0], k[-1] + 1) if len(k) else slice(0, 0)
         out = ins_output(cfg, streams, self.t[rows], self.x[rows], self.P[rows], self.d[rows],
                          self.nis[rows], self.rej[rows], self.inn[rows], diverged)
         out.extras["gps_reset"] = self.reset[rows]

@@ -1,5 +1,5 @@
-"""Error-state UKF: the EKF's 38-state GPS/INS model through filterpy's
-``UnscentedKalmanFilter`` with Merwe scaled sigma points.
+"""Error-state UKF: the EKF's 38-state GPS/INS model with Van der Merwe's scaled sigma
+points (filterpy's weights and names, :class:`UnscentedError`).
 
 The UKF's state is the error of a nominal INS state (estimate minus truth).  Each sigma
 point is a hypothesis of that error; the process model turns it into the hypothesised true
@@ -9,19 +9,16 @@ matrices, and expresses it again as an error against the propagated nominal.  Me
 taken in that tangent space and folded into the nominal by quaternion composition after
 each update (``state_add`` composes rotations): quaternions are never averaged as vectors.
 
-Speed: filterpy calls ``fx`` once per sigma point (77 here, ~1.3 ms a step for 15 states)
-and loops in Python to build sigma points (124 us a call here) and cross variances
-(650 us an update).  The prediction (Cholesky, Merwe sigma points, propagation, unscented
-transform with filterpy's weights) runs as one numba call, without filterpy's re-draw of
-sigma points after it (done only before an update); the update uses filterpy's UKF object
-with its sigma points, measurement sigma points and cross variance built vectorized with
-filterpy's own formulas.
+The measurements are the shared models of :mod:`uavfusion.filters.gpsins`, linear in the
+error state: a sigma point's predicted measurement is ``H`` times it.  The prediction
+(Cholesky, sigma points, propagation, unscented transform) is one numba call; sigma points
+are re-drawn only before an update.  Segments, resets, time of validity and the no-GPS
+levelling are the EKF's (:func:`uavfusion.filters.ekf.run_segments`).
 """
 
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from numba import njit
 
 from uavfusion.filters import ekf as K
@@ -173,23 +170,43 @@ def ut(sigmas, Wm, Wc, noise_cov):
     return x, (Wc[:, None] * y).T @ y + noise_cov
 
 
-class _UKF(UnscentedKalmanFilter):
-    """filterpy's UKF with its per-sigma-point loops vectorized (same formulas)."""
+def merwe_weights(n, alpha, beta, kappa):
+    """Van der Merwe's scaled sigma-point weights ``(Wm, Wc)`` (2n+1,) each, the formulas of
+    filterpy's ``MerweScaledSigmaPoints``: ``lambda = alpha^2 (n + kappa) - n``, the centre
+    ``lambda / (n + lambda)`` (plus ``1 - alpha^2 + beta`` for the covariance), the others
+    ``1 / (2 (n + lambda))``."""
+    lam = alpha**2 * (n + kappa) - n
+    Wm = np.full(2 * n + 1, 0.5 / (n + lam))
+    Wc = Wm.copy()
+    Wm[0] = lam / (n + lam)
+    Wc[0] = lam / (n + lam) + (1.0 - alpha**2 + beta)
+    return Wm, Wc
+
+
+class UnscentedError:
+    """The UKF's error state: mean ``x`` (NS,), covariance ``P``, its sigma points and the
+    unscented update (filterpy's names: ``K``, ``y``, ``S``).  Not filterpy's
+    ``UnscentedKalmanFilter``: it calls ``fx`` and ``hx`` once per sigma point in Python and
+    loops to build sigma points and cross variances (~1.3 ms a step for 15 states); here
+    the prediction is one numba call (:func:`predict_numba`) and the rest is vectorized."""
+
+    def __init__(self, P, alpha, beta, kappa):
+        self.x, self.P = np.zeros(P.shape[0]), P
+        self.Wm, self.Wc = merwe_weights(P.shape[0], alpha, beta, kappa)
+        self.scale = alpha**2 * (P.shape[0] + kappa)  # n + lambda
+        self.sigmas_f = None
 
     def redraw(self):
-        self.sigmas_f = merwe_sigmas(self.x, self.P, self.points_fn.alpha**2 * (
-            self.points_fn.n + self.points_fn.kappa))
-
-    def cross_variance(self, x, z, sigmas_f, sigmas_h):
-        return (self.Wc[:, None] * (sigmas_f - x)).T @ (sigmas_h - z)
+        self.sigmas_f = merwe_sigmas(self.x, self.P, self.scale)
 
     def update_with(self, z, R, sigmas_h, zp, S):
-        """filterpy's ``update`` given the measurement sigma points already computed."""
-        self.sigmas_h, self.S = sigmas_h, S
-        self.SI = np.linalg.inv(S)
-        self.K = self.cross_variance(self.x, zp, self.sigmas_f, sigmas_h) @ self.SI
+        """The update given the measurement sigma points ``sigmas_h`` and their unscented
+        mean ``zp`` and covariance ``S`` (R included)."""
+        SI = np.linalg.inv(S)
+        Pxz = (self.Wc[:, None] * (self.sigmas_f - self.x)).T @ (sigmas_h - zp)
+        self.K = Pxz @ SI
         self.y = z - zp
-        self.x = self.state_add(self.x, self.K @ self.y)
+        self.x = state_add(self.x, self.K @ self.y)
         self.P = self.P - self.K @ S @ self.K.T
 
 
@@ -224,10 +241,7 @@ class UKF:
 
     def _segment(self, sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate):
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``)."""
-        pts = MerweScaledSigmaPoints(K.NS, alpha=cfg.alpha, beta=cfg.beta, kappa=cfg.kappa)
-        ukf = _UKF(dim_x=K.NS, dim_z=6, dt=0.01, hx=None, fx=None, points=pts)
-        ukf.state_add = state_add
-        ukf.x, ukf.P = np.zeros(K.NS), clamp_yaw(P, scale)
+        ukf = UnscentedError(clamp_yaw(P, scale), cfg.alpha, cfg.beta, cfg.kappa)
         t = rec.t[k0:b0]
         f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])

@@ -172,3 +172,14 @@ def test_levelling_in_motion_recovers_roll_and_pitch_in_a_turn(rpy):
     assert level_in_motion(C_nb.T @ f_n, f_n, yaw) == pytest.approx((roll, pitch), abs=1e-9)
     g_n = np.array([0.0, 0.0, -9.81])
     assert level_in_motion(C_nb.T @ g_n, g_n, yaw) == pytest.approx(level(C_nb.T @ g_n))
+
+
+def test_ukf_merwe_weights_are_filterpys():
+    from filterpy.kalman import MerweScaledSigmaPoints
+
+    from uavfusion.filters.ukf import merwe_weights
+
+    for alpha, beta, kappa in ((1.0, 2.0, 0.0), (0.3, 2.0, 1.0)):
+        pts = MerweScaledSigmaPoints(K.NS, alpha=alpha, beta=beta, kappa=kappa)
+        Wm, Wc = merwe_weights(K.NS, alpha, beta, kappa)
+        assert np.array_equal(Wm, pts.Wm) and np.array_equal(Wc, pts.Wc)
