@@ -186,3 +186,24 @@ def test_fuse_without_a_filter_runs_the_default_and_says_why_on_a_slow_imu(turn,
     assert info["filter"].startswith("kf-") and "9.6 Hz" in info["filter_choice"]
     assert cap.err.count("\n") == 1 and "below the 20 Hz" in cap.err
     assert info["rmse_pos_h"] <= info["rmse_gps_h"] + 0.1
+
+
+def test_a_log_without_reference_or_gps_still_fuses(store, capsys):
+    # ArduCopter 3.2 logs have no POS (no reference); a GPS-denied flight has no GPS: the
+    # fusion used to fail on the missing truth.parquet and on 'has no gps measurements'
+    from conftest import ROOT
+
+    from uavfusion.pipeline.importer import import_log
+
+    traj_id, _ = import_log(ROOT / "tests" / "data" / "real_vtol_ground_sample_small.ulg",
+                            store)
+    store.reference_path(traj_id).unlink()
+    main(["--store", str(store.root), "fuse", traj_id, "--filter", "ekf"])
+    out = capsys.readouterr().out
+    assert "nothing to score against" in out and "position RMSE" not in out
+    store.measurement_path(traj_id, 0, "gps").unlink()
+    main(["--store", str(store.root), "fuse", traj_id, "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["scored"] is False and any("unobservable" in n for n in info["notes"])
+    cols = read_columns(info["estimates"])
+    assert np.all(np.isfinite(cols["roll"])) and np.all(np.isnan(cols["err_pos_n"]))
