@@ -54,7 +54,7 @@ def check(store, traj_ids):
     Returns ``(findings, Parquet files checked)``; each finding is a dict ``{"trajectory",
     "path", "problem", "unreadable"}`` with ``unreadable`` the reason a file cannot be
     read (None for a readable file with a schema or metadata problem, and for a missing
-    table).
+    table), and ``"leftover": True`` for the temporary file of a killed write.
     """
     found, checked = [], 0
     for traj_id in traj_ids:
@@ -73,6 +73,7 @@ def check(store, traj_ids):
         for sub in ("measurements", "estimates"):
             d = store.root / sub / f"trajectory={traj_id}"
             files += sorted(d.rglob("*.parquet")) if d.is_dir() else []
+        found += _leftovers(store, traj_id)
         for f in files:
             checked += 1
             meta, bad = metadata_or_reason(f)
@@ -85,6 +86,25 @@ def check(store, traj_ids):
             found += [{"trajectory": traj_id, "path": Path(f), "unreadable": bad,
                        "problem": f"{f}: {p}"} for p in problems]
     return found, checked
+
+
+#: a temporary file older than this is a write that was killed, not one in progress (s)
+STALE_TMP_S = 600.0
+
+
+def _leftovers(store, traj_id):
+    """Temporary files of writes that never finished (a killed process leaves them)."""
+    import time
+
+    out, now = [], time.time()
+    for sub in ("truth", "forces", "reference", "measurements", "estimates", "recordings"):
+        d = store.root / sub / f"trajectory={traj_id}"
+        for f in sorted(d.rglob(".*.tmp")) if d.is_dir() else []:
+            if f.is_file() and now - f.stat().st_mtime > STALE_TMP_S:
+                out.append({"trajectory": traj_id, "path": f, "unreadable": None,
+                            "leftover": True, "problem": f"{f}: a write that did not finish "
+                            f"({f.stat().st_size} bytes, temporary)"})
+    return out
 
 
 def verify(store, traj_ids):

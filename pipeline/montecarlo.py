@@ -192,7 +192,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
                    progress=True, evaluate=True):
     """Simulate if needed, generate every seed, run every job, then evaluate."""
     from uavfusion.pipeline.generate import generate_seeds
-    from uavfusion.pipeline.repair import heal_trajectory
+    from uavfusion.pipeline.repair import heal_seeds, heal_trajectory
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     t0 = time.perf_counter()
@@ -210,6 +210,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     if not store.is_log(traj_id):
         generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
                        progress=progress, healed=report.healed)
+        report.healed += heal_seeds(store, traj_id, exp.seeds, skip=exp.sensors.names())
     _say(report.healed)
     notes = []
     jobs, todo = plan(exp, store, traj_id, notes)

@@ -110,16 +110,38 @@ def heal_trajectory(store, traj_id):
     return lines + [f"re-simulating {p}: unreadable ({r})" for p, r in bad.items()]
 
 
+def _stored_configs(store, sensor):
+    """The configs of ``sensor`` the store's experiments name, and its default config:
+    ``{config_hash: SensorSpec}``."""
+    from uavfusion.sensors.config import sensor_from_table
+
+    out = {}
+    d = store.root / "experiments"
+    for f in sorted(d.glob("*/experiment.toml")) if d.is_dir() else []:
+        try:
+            table = tomllib.loads(f.read_text()).get("sensors", {}).get(sensor)
+            if isinstance(table, dict):
+                spec = sensor_from_table(sensor, table, str(f))
+                out.setdefault(spec.config_hash, spec)
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, UavfusionError):
+            continue  # an experiment file that does not parse tells nothing
+    spec = sensor_from_table(sensor, {}, "<defaults>")
+    out.setdefault(spec.config_hash, spec)
+    return out
+
+
 def sensor_spec(store, traj_id, seed, sensor):
     """The sensor config an unreadable measurement file was generated with.
 
     Its hash is in the metadata of the seed's estimates (``generation``); the config itself
-    in any readable generation of that sensor with that hash.  Without estimates, the other
+    in any readable generation of that sensor with that hash, else in an experiment file
+    of the store, else it is the sensor's default config.  Without estimates, the other
     seeds' generations of the sensor must agree on one config.
 
     Returns
     -------
     SensorSpec
+        With the default selection (the selection does not change a generation).
 
     Raises
     ------
@@ -144,7 +166,11 @@ def sensor_spec(store, traj_id, seed, sensor):
             if meta and meta.get("config_hash") and meta.get("config"):
                 configs.setdefault(meta["config_hash"], meta)
     if want is not None and want not in configs:
-        raise UavfusionError(f"no readable generation of `{sensor}` holds its config {want}")
+        spec = _stored_configs(store, sensor).get(want)
+        if spec is None:
+            raise UavfusionError(f"no readable generation or experiment of the store holds "
+                                 f"its `{sensor}` config {want}")
+        return SensorSpec(sensor, spec.params, spec.preset, Selection())
     if want is None and len(configs) != 1:
         raise UavfusionError(
             f"no estimates of seed {seed} name its `{sensor}` config and the other seeds hold "
@@ -172,6 +198,35 @@ def regenerate(store, traj_id, seed, sensor):
     return spec
 
 
+def heal_seeds(store, traj_id, seeds, skip=()):
+    """After an experiment's generation: regenerate the seeds' other unreadable measurement
+    files (sensors an earlier experiment generated: a run's generation key reads them all);
+    return one line each.  Sensors in ``skip`` (the experiment's: just checked) are not
+    read again.
+
+    Raises
+    ------
+    UavfusionError
+        One line, when a file's sensor config cannot be told (:func:`sensor_spec`).
+    """
+    lines = []
+    for seed in seeds:
+        for sensor in store.sensors(traj_id, seed):
+            if sensor in skip:
+                continue
+            p = store.measurement_path(traj_id, seed, sensor)
+            if (r := unreadable(p)) is None:
+                continue
+            try:
+                regenerate(store, traj_id, seed, sensor)
+            except UavfusionError as exc:
+                raise UavfusionError(f"cannot regenerate {p}: unreadable ({r}); {exc}; "
+                                     f"remove the seed (`uavfusion datasets rm {traj_id} "
+                                     f"--seed {seed}`) or regenerate it") from None
+            lines.append(f"regenerating {p}: unreadable ({r})")
+    return lines
+
+
 def repair(store, traj_ids):
     """``datasets verify --repair``: check every file, make again what cannot be read.
 
@@ -186,7 +241,11 @@ def repair(store, traj_ids):
 
     found, checked = check(store, traj_ids)
     done, left = [], []
-    others = [f["problem"] for f in found if not f["unreadable"]]
+    for f in found:
+        if f.get("leftover"):
+            Path(f["path"]).unlink(missing_ok=True)
+            done.append(f"deleted {f['path']}: a write that did not finish")
+    others = [f["problem"] for f in found if not f["unreadable"] and not f.get("leftover")]
     for traj_id in traj_ids:
         bad = {f["path"]: f["unreadable"] for f in found
                if f["trajectory"] == traj_id and f["unreadable"]}

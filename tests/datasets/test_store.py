@@ -192,3 +192,24 @@ def test_an_unreadable_spec_is_rewritten_from_the_truth(generated, tmp_path, cap
     spec.write_bytes(b"\xff\xfe")  # and on resume
     assert [x.split(":")[0] for x in heal_trajectory(store, traj_id)] == [f"rewriting {spec}"]
     assert spec.read_text() == text
+
+
+def test_a_killed_write_s_temporary_file_is_named_and_deleted(generated, tmp_path, capsys):
+    import os
+    import time
+
+    store, traj_id = _copy(generated, tmp_path)
+    d = store.seed_dir(traj_id, 1)
+    old, fresh = d / ".imu.parquet.k1l2.tmp", d / ".gps.parquet.w3r4.tmp"
+    old.write_bytes(b"x" * 1000)
+    fresh.write_bytes(b"y" * 10)  # a write that may be in progress: left alone
+    os.utime(old, (time.time() - 3600, time.time() - 3600))
+    with pytest.raises(SystemExit):
+        main(["--store", str(store.root), "datasets", "verify"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out == [f"{old}: a write that did not finish (1000 bytes, temporary)",
+                   "8 files checked, 1 problems"]
+    main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    assert capsys.readouterr().out.strip().splitlines()[0] == (
+        f"deleted {old}: a write that did not finish")
+    assert not old.exists() and fresh.exists()

@@ -635,3 +635,23 @@ def test_an_object_store_uri_is_refused_in_one_line(small, tmp_path, capsys, mon
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and uri in err and "only local directories" in err
     assert sorted(tmp_path.iterdir()) == before  # no folder named `s3:` or any other
+
+
+def test_a_damaged_sensor_the_experiment_does_not_generate_is_regenerated(small, tmp_path):
+    # a magnetometer generated for seed 8 by another experiment: this one's runs depend on
+    # it (the generation key reads every sensor of the seed), so it is regenerated too,
+    # from the config hash its seed's estimates name
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.sensors.config import sensors_from_dict
+
+    exp, store, traj_id, runs, _ = _copy(small, tmp_path, "mag")
+    generate_seeds(store, traj_id, [8], sensors_from_dict({"mag": {}}, "mag.toml"))
+    assert len(run_experiment(exp, store, workers=1, progress=False).done) == 2
+    mag = store.measurement_path(traj_id, 8, "mag")
+    cols = _columns(mag)
+    _truncate(mag)
+    rep = run_experiment(exp, store, workers=1, progress=False)
+    assert rep.healed == [f"regenerating {mag}: unreadable (Parquet magic bytes not found in "
+                          "footer)"]
+    _same_columns(_columns(mag), cols)
+    assert not rep.done and len(rep.skipped) == 8
