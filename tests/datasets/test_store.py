@@ -213,3 +213,18 @@ def test_a_killed_write_s_temporary_file_is_named_and_deleted(generated, tmp_pat
     assert capsys.readouterr().out.strip().splitlines()[0] == (
         f"deleted {old}: a write that did not finish")
     assert not old.exists() and fresh.exists()
+
+
+def test_repair_json_lists_what_was_done_and_what_was_not(generated, tmp_path, capsys):
+    import json
+
+    store, traj_id = _copy(generated, tmp_path)
+    store.remove_seed(traj_id, 2)
+    good, bad = (store.measurement_path(traj_id, s, "gps") for s in (0, 1))
+    original = _column_bytes(bad)
+    bad.write_bytes(b"PAR1")
+    main(["--store", str(store.root), "datasets", "verify", "--repair", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["checked_files"] == 6 and out["not_repaired"] == [] and out["problems"] == []
+    assert len(out["repaired"]) == 1 and out["repaired"][0].startswith(f"regenerated {bad}")
+    assert _column_bytes(bad) == original != _column_bytes(good)  # its own seed's noise
