@@ -7,8 +7,10 @@ file holds the same columns, bit for bit.  An unreadable estimates file is delet
 the next run of its experiment re-runs the job.  An imported log's tables came from the
 log file and cannot be made again: they are named, with the fix (re-import the log).
 
-Used on resume (:func:`heal_trajectory`, from ``montecarlo.run_experiment``) and by
-``uavfusion datasets verify --repair`` (:func:`repair`).
+A spec file is re-written from its truth's ``uavfusion.spec`` metadata.  Used on resume
+(:func:`heal_trajectory` before generating, :func:`heal_seeds` after, from
+``montecarlo.run_experiment``; ``generate_seeds`` and ``montecarlo.plan`` heal their own
+files) and by ``uavfusion datasets verify --repair`` (:func:`repair`).
 """
 
 import tomllib
@@ -22,7 +24,14 @@ TABLES = ("truth", "forces", "reference")
 
 def _log_fix(store, traj_id):
     spec, _ = store.spec_or_reason(traj_id)
-    src = (spec or {}).get("source") or "LOG"
+    src = (spec or {}).get("source")
+    for p in ([] if src else [store.reference_path(traj_id), store.truth_path(traj_id)] + [
+            store.measurement_path(traj_id, 0, s) for s in store.sensors(traj_id, 0)]):
+        meta, _ = metadata_or_reason(p) if p.is_file() else (None, None)
+        if meta and meta.get("source"):
+            src = meta["source"]
+            break
+    src = src or "LOG"
     return (f"an imported log's data cannot be made again: re-import the log "
             f"(`uavfusion datasets rm {traj_id}` then `uavfusion import {src}`)")
 
@@ -76,8 +85,12 @@ def heal_spec(store, traj_id):
         store.reference_path(traj_id).is_file())
     if not (simulated and isinstance(text, str)) or spec_from_toml(
             text, str(truth)).traj_id != traj_id:
-        why = ("its truth cannot be read either" if meta is None else "its truth does not "
-               "hold its spec (an imported log: re-import it)")
+        if store.reference_path(traj_id).is_file() or "truth" in (meta or {}):
+            why = _log_fix(store, traj_id)
+        elif meta is None:
+            why = "its truth cannot be read either"
+        else:
+            why = "its truth does not hold its spec"
         raise UavfusionError(f"cannot re-make {p}: unreadable ({reason}); {why}")
     write_text(p, text)
     return reason

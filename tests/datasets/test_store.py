@@ -169,6 +169,14 @@ def test_an_imported_log_is_named_with_its_fix(tmp_path, capsys):
     assert lines[0].startswith(f"cannot regenerate {p}: unreadable (") and "re-import" in lines[0]
     assert lines[-1].endswith("0 repaired, 1 problems left")
     assert p.read_bytes() == data[:100]  # left as it was
+    spec = store.spec_path(traj_id)
+    spec.write_text("kind = \"lo")  # a log's spec is the importer's, not in its tables
+    with pytest.raises(SystemExit):
+        main(["--store", str(store.root), "datasets", "verify", "--repair"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith(f"cannot re-make {spec}: unreadable (")
+    assert "`uavfusion import real_vtol_ground_sample_small.ulg`" in lines[0]
+    assert lines[1].startswith(f"not repaired {p}: unreadable (")
 
 
 def test_an_unreadable_spec_is_rewritten_from_the_truth(generated, tmp_path, capsys):
