@@ -183,3 +183,24 @@ def test_ukf_merwe_weights_are_filterpys():
         pts = MerweScaledSigmaPoints(K.NS, alpha=alpha, beta=beta, kappa=kappa)
         Wm, Wc = merwe_weights(K.NS, alpha, beta, kappa)
         assert np.array_equal(Wm, pts.Wm) and np.array_equal(Wc, pts.Wc)
+
+
+def test_ukf_clamps_an_unknown_heading_so_no_sigma_point_wraps():
+    # an unknown heading (sigma pi, a hover with no magnetometer) put the UKF's yaw sigma
+    # points at +-sqrt(38) pi = 19 rad: wrapped, they averaged to nonsense
+    from uavfusion.filters.ukf import clamp_yaw
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(K.NS, K.NS)) * 0.01
+    P = A @ A.T + np.eye(K.NS) * 1e-4
+    i = K.IA + 2
+    f = np.pi / np.sqrt(P[i, i])
+    P[i, :] *= f
+    P[:, i] *= f
+    scale = 1.0**2 * K.NS
+    Pc = clamp_yaw(P, scale)
+    assert np.sqrt(scale * Pc[i, i]) <= 0.9 * np.pi + 1e-12
+    d, dc = np.sqrt(np.diag(P)), np.sqrt(np.diag(Pc))
+    assert np.allclose(Pc / np.outer(dc, dc), P / np.outer(d, d))  # correlations kept
+    assert np.array_equal(np.delete(np.delete(Pc, i, 0), i, 1), np.delete(np.delete(P, i, 0), i, 1))
+    np.linalg.cholesky(Pc)

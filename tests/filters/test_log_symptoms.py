@@ -154,3 +154,16 @@ def test_a_25hz_instantaneous_imu_keeps_the_filter_consistent(kind):
     # without the sampling noise: NEES 40-60 and fixes rejected
     assert np.mean(out_nees) < 2 * 9, out_nees
     assert np.mean(h) < 0.8, h
+
+
+@pytest.mark.parametrize("kind", INS)
+def test_the_fix_that_initializes_is_not_fused_again_and_the_state_starts_at_it(turn, kind):
+    # the first fix set the position at the IMU's first step even when it came later, and was
+    # then fused again as an update (its noise counted twice)
+    store, traj_id = turn
+    sel = {"gps": Selection(rate_hz=5.0, phase_s=0.13)}  # the first fix at 0.13 s
+    res = run_fusion(store, traj_id, 0, {"type": kind}, selection=sel, write=False)
+    c = res.columns
+    assert c["t"][0] >= 0.13 - 1e-9  # the state starts at the first step at or after the fix
+    fused = c["t"][np.isfinite(c["gps_nis"])]
+    assert fused[0] > 0.13 + 0.1  # the next fix (0.33 s) is the first update
