@@ -53,6 +53,24 @@ EKF_TYPES = {"XKF1": ("EKF3", 0), "XKF6": ("EKF3", 1), "NKF1": ("EKF2", 0),
              "NKF6": ("EKF2", 1), "EKF1": ("EKF1", 0)}
 #: status messages that carry the primary core index ``PI``
 EKF_STATUS = {"XKF4": "EKF3", "XKF9": "EKF3", "NKF4": "EKF2", "NKF9": "EKF2"}
+#: health messages (``SS`` nav filter status, ``TS`` timeouts) -> (family, core without ``C``)
+EKF_HEALTH = {"XKF4": ("EKF3", 0), "XKF9": ("EKF3", 1), "NKF4": ("EKF2", 0),
+              "NKF9": ("EKF2", 1), "EKF4": ("EKF1", 0)}
+#: ``nav_filter_status`` bits (ArduPilot ``AP_Nav_Common.h``) a usable reference row has set
+SS_REQUIRED = {0: "attitude", 1: "horiz_vel", 2: "vert_vel", 4: "horiz_pos_abs",
+               5: "vert_pos"}
+#: ``nav_filter_status`` bits it has clear
+SS_FORBIDDEN = {7: "const_pos_mode", 18: "dead_reckoning"}
+#: ``nav_filter_status.using_gps``: set while the last GPS position the EKF accepted is less
+#: than :data:`USING_GPS_HOLD_S` old (EKF2, EKF3: ``imuSampleTime_ms - lastPosPassTime_ms <
+#: 4000``)
+SS_USING_GPS = 13
+USING_GPS_HOLD_S = 4.0
+#: ``TS`` timeout bits that make a row unusable (the others: 3 magnetometer, 4 airspeed,
+#: 5 drag, are set for the whole flight on vehicles without those sensors' fusion)
+TS_TIMEOUTS = {0: "position timeout", 1: "velocity timeout", 2: "height timeout"}
+#: nearest status row farther than this (s) from a reference row says nothing about it
+STATUS_MATCH_S = 0.25
 AHRS_EKF_TYPE = {2: "EKF2", 3: "EKF3"}
 PARAM_PREFIXES = ("EK3_SRC", "AHRS_EKF_TYPE", "INS_", "GPS_TYPE", "GPS_DELAY", "GPS1_",
                   "GPS2_", "FRAME_CLASS", "COMPASS_DEC", "EK2_HGT_DELAY", "EK3_HGT_DELAY",
@@ -164,7 +182,7 @@ def read_dataflash(path, instance=0, core=None):
     log = LogData(str(path), "dataflash")
     P = log.problems
     bulk = [t for ts in SENSOR_TYPES.values() for t in ts] + list(EKF_TYPES) + list(
-        EKF_STATUS) + ["ATT", "POS", "AHR2", "ORGN", "GPA", "SIM", "SIM2"]
+        EKF_STATUS) + list(EKF_HEALTH) + ["ATT", "POS", "AHR2", "ORGN", "GPA", "SIM", "SIM2"]
     msgs, params = [], {}
     n = 0
     with captured_output(P, "pymavlink"):
@@ -210,6 +228,14 @@ def read_dataflash(path, instance=0, core=None):
         core_of = np.asarray(c["C"], int) if "C" in c else np.full(_n(c), c0)
         for k in np.unique(core_of):
             ekf[(fam, int(k))] = _sub(c, core_of == k)
+    health = {}
+    for t, (fam, c0) in EKF_HEALTH.items():
+        c = cols.get(t)
+        if not c or "SS" not in c:
+            continue
+        core_of = np.asarray(c["C"], int) if "C" in c else np.full(_n(c), c0)
+        for k in np.unique(core_of):
+            health[(fam, int(k))] = _sub(c, core_of == k)
     for t, fam in EKF_STATUS.items():
         if "PI" in cols.get(t, {}):
             primary.setdefault(fam, Counter()).update(int(x) for x in cols[t]["PI"])
@@ -241,7 +267,7 @@ def read_dataflash(path, instance=0, core=None):
     if family is not None:
         name = "EKF1" if family == "EKF1" else f"{family} core {c}"
         log.reference = _ekf_reference(ekf[(family, c)], rows["orgn"], log.tables.get("gps"),
-                                       lag, P)
+                                       lag, P, health.get((family, c)), name)
         if ahrs == 10:
             P.append(f"AHRS_EKF_TYPE = 10: the autopilot flew on the simulator's state (POS and "
                      f"ATT are the simulator's); the reference is {name}")
@@ -364,8 +390,84 @@ def _sensors(rows, P, instance):
     return out
 
 
-def _ekf_reference(e, orgn, gps, lag_s, P):
-    """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin."""
+def ekf_unhealthy(t_us, status):
+    """Why each reference row is unusable by its EKF core's own status, ``""`` where usable.
+
+    Parameters
+    ----------
+    t_us : (n,) int array
+        Reference row times, us since boot.
+    status : dict
+        That core's ``XKF4``/``NKF4``/``EKF4`` columns: ``TimeUS`` (or ``TimeMS``), ``SS``
+        (``nav_filter_status`` bits), optionally ``TS`` (timeout bits).
+
+    Returns
+    -------
+    (n,) object array of str
+        The reasons, ``", "``-joined: a :data:`SS_REQUIRED` flag clear (``"no
+        horiz_pos_abs"``), a :data:`SS_FORBIDDEN` flag set, a :data:`TS_TIMEOUTS` bit set,
+        ``"not using GPS"`` where a core that reports ``using_gps`` somewhere has it clear,
+        and ``"no GPS fused"`` in the :data:`USING_GPS_HOLD_S` before each time it clears
+        (the flag holds that long after the last GPS position the EKF accepted).  Each row
+        takes the status row nearest in time; none within :data:`STATUS_MATCH_S`: usable.
+        The innovation test ratios (``SV``, ``SP``, ``SH`` > 1: one measurement rejected)
+        are not used: rejection that lasts is what the timeout bits report.
+    """
+    t = np.asarray(t_us, float)
+    out = np.full(len(t), "", dtype=object)
+    ts = _times(status).astype(float)
+    ok = ts >= 0
+    ts = ts[ok]
+    if not len(ts) or not len(t):
+        return out
+    order = np.argsort(ts, kind="stable")
+    ts = ts[order]
+    ss = np.asarray(status["SS"], float)[ok][order].astype(np.int64)
+    to = (np.asarray(status["TS"], float)[ok][order].astype(np.int64) if "TS" in status
+          else np.zeros(len(ts), np.int64))
+    j = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1) if len(ts) > 1 else np.zeros(
+        len(t), int)
+    if len(ts) > 1:
+        j = np.where(np.abs(ts[j - 1] - t) <= np.abs(ts[j] - t), j - 1, j)
+    near = np.abs(ts[j] - t) <= STATUS_MATCH_S * 1e6
+    s_row, t_row = ss[j], to[j]
+    reasons = [(s_row >> b & 1 == 0, f"no {f}") for b, f in SS_REQUIRED.items()]
+    reasons += [(s_row >> b & 1 == 1, f) for b, f in SS_FORBIDDEN.items()]
+    reasons += [(t_row >> b & 1 == 1, f) for b, f in TS_TIMEOUTS.items()]
+    gps_on = ss >> SS_USING_GPS & 1 == 1
+    if gps_on.any():
+        reasons.append((~gps_on[j], "not using GPS"))
+        cleared = ts[1:][gps_on[:-1] & ~gps_on[1:]]
+        held = np.zeros(len(t), bool)
+        for tc in cleared:
+            held |= (t >= tc - USING_GPS_HOLD_S * 1e6) & (t < tc)
+        reasons.append((held, "no GPS fused"))
+    for bad, why in reasons:
+        for k in np.flatnonzero(bad & near):
+            out[k] = f"{out[k]}, {why}" if out[k] else why
+    return out
+
+
+def _health_problem(t_us, why, name):
+    """One problem line for the rows ``why`` marks unusable (``t_us`` us since boot)."""
+    bad = why != ""
+    t = np.asarray(t_us, float) / 1e6
+    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    edges = np.flatnonzero(np.diff(np.r_[0, bad.astype(int), 0]))
+    spans = [(t[a], t[b - 1]) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    flags = Counter(f for w in why[bad] for f in w.split(", "))
+    at = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in spans[:4]) + (
+        f" and {len(spans) - 4} more" if len(spans) > 4 else "")
+    return (f"reference: {int(bad.sum())} rows ({int(bad.sum()) * step:.1f} s) dropped where "
+            f"{name} reported itself unhealthy: "
+            + ", ".join(f"{f} ({n})" for f, n in flags.most_common())
+            + f" (at {at} s boot)")
+
+
+def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF"):
+    """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin, without the rows
+    where that core's ``status`` (its ``XKF4``/``NKF4``/``EKF4`` columns) says it is not
+    healthy (:func:`ekf_unhealthy`)."""
     t = _times(e)
     i = clean_time("reference", t, P)
     e = _sub(e, i)
@@ -379,6 +481,15 @@ def _ekf_reference(e, orgn, gps, lag_s, P):
         P.append(f"reference: the EKF had no horizontal position for its first "
                  f"{(t[moving[0]] - t[0]) / 1e6:.1f} s (PN = PE = 0): those rows are left out")
         e, t, ned = _sub(e, slice(moving[0], None)), t[moving[0]:], ned[moving[0]:]
+    if status is not None and _n(status):
+        why = ekf_unhealthy(t, status)
+        if (why != "").any():
+            P.append(_health_problem(t, why, name))
+            keep = why == ""
+            if not keep.any():
+                P.append(f"reference: {name} never reported itself healthy: no reference")
+                return None
+            e, t, ned = _sub(e, keep), t[keep], ned[keep]
     org = np.flatnonzero((np.asarray(orgn.get("Type", np.zeros(_n(orgn)))) == 0)
                          & ((orgn.get("Lat", 0) != 0) | (orgn.get("Lng", 0) != 0))) \
         if _n(orgn) else []
