@@ -383,3 +383,92 @@ def test_bit_rotten_dataflash_imports_what_it_can(tmp_path, store, capfd):
     assert sum(p.startswith("pymavlink:") for p in res["problems"]) <= 6
     assert res["estimator"] == "EKF3 core 0"
     assert res["gps_latency"]["truth"]["rmse_at_latency_m"] < 0.2, res["gps_latency"]
+
+
+CRASH = AP / "real_plane_4.6_launch_crash_gps_loss.bin"
+HEALTHY = 0x1A33F  # attitude .. vert_pos, pred_*, using_gps, gps_quality_good, initialised
+
+
+def _boot(log):
+    return log.reference["t"] + log.meta["t0_boot_s"]
+
+
+@needs(CRASH)
+def test_reference_leaves_out_the_crash_where_ekf3_said_it_was_not_healthy():
+    # after the impact (444.4 s boot) the GPS is lost until 454.2 s: EKF3 keeps using_gps
+    # for 4 s after its last GPS position, clears it at 448.4 s, times out position and
+    # velocity at 451.4 s, and meanwhile dead-reckons 4-7 m/s east while the wreck is still.
+    # None of those rows is a reference; the flight before the impact and the rows after
+    # the fix returns are kept (XKF1 at 25 Hz)
+    log = read_log(CRASH)
+    tb = _boot(log)
+    assert not np.any((tb > 444.4) & (tb < 454.19))  # healthy again at the 454.197 s row
+    before, after = tb[tb < 444.4], tb[tb > 454.19]
+    assert before[0] < 417.7 and before[-1] > 444.3
+    assert len(before) >= 25 * (444.3 - 417.6) * 0.99
+    assert after[0] < 454.2 and len(after) >= 25 * (459.0 - 454.2) * 0.99
+    line = [p for p in log.problems if "reported itself unhealthy" in p]
+    assert len(line) == 1 and "EKF3 core 0" in line[0] and "not using GPS" in line[0], line
+    assert "444.4-454.2 s boot" in line[0], line
+    # what is left moves with its own velocity: no spurious drift left in it
+    v_e = log.reference["vel_e"][(tb > 444.4) & (tb < 459.1)]
+    assert np.all(np.abs(v_e) < 1.0), v_e
+
+
+@needs(SITL41)
+def test_a_healthy_sitl_reference_loses_no_row():
+    # ArduCopter 4.1 SITL: both EKF3 cores report 0x1a33f/0x1ab3f/0x1b33f/0x1bb3f from the
+    # first XKF4 on: every XKF1 row of core 0 stays
+    log = read_log(SITL41)
+    assert not any("reported itself unhealthy" in p for p in log.problems), log.problems
+    assert len(log.reference["t"]) == 1963  # all of core 0's XKF1 rows (10 Hz, 196 s)
+
+
+def _with_status(path, status):
+    """The text log ``path`` with ``TS`` and ``SS`` in its XKF4 rows: ``status(t_s, core)``
+    -> (TS, SS) at boot time ``t_s``."""
+    out = []
+    for line in path.read_text().splitlines():
+        if line.startswith("FMT, 135,"):
+            line = "FMT, 135, 30, XKF4, QBbBI, TimeUS,C,PI,TS,SS"
+        elif line.startswith("XKF4,"):
+            f = [x.strip() for x in line.split(",")]
+            ts, ss = status(int(f[1]) / 1e6, int(f[2]))
+            line = f"{line}, {ts}, {ss}"
+        out.append(line)
+    path.write_text("\n".join(out) + "\n")
+    return path
+
+
+def test_unhealthy_rows_of_the_chosen_core_only_are_dropped(tmp_path):
+    # core 0 (primary): before 4 s boot const_pos_mode (not aligned); GPS lost at 16 s:
+    # using_gps clears at 20 s, position and velocity time out at 24 s, the fix is back at
+    # 26 s.  Core 1 is unhealthy all along and must not matter
+    def status(t, core):
+        if core == 1 or t < 4.0:
+            return 0x13, 0x80A5
+        if 20.0 <= t < 24.0:
+            return 0x30, HEALTHY & ~(1 << 13)
+        if 24.0 <= t < 26.0:
+            return 0x33, 0x18025
+        return 0x30, HEALTHY
+
+    path = _with_status(text_log(tmp_path / "gps_loss.log", cores=(0, 1), primary=0),
+                        status)
+    log = read_log(path)
+    assert log.meta["estimator"] == "EKF3 core 0"
+    tb = _boot(log)
+    assert tb[0] == pytest.approx(4.0, abs=1e-6)
+    assert not np.any((tb >= 16.0) & (tb < 26.0))
+    kept = np.round(tb * 10).astype(int)
+    want = [k for k in range(40, 310) if not 160 <= k < 260]  # XKF1 at 10 Hz, 1-31 s
+    assert list(kept) == want
+    line = next(p for p in log.problems if "reported itself unhealthy" in p)
+    # 1.1-3.9 s (1.0 s is PN = PE = 0, left out before) and 16.0-25.9 s
+    assert line.startswith("reference: 129 rows (12.9 s) dropped where EKF3 core 0"), line
+    assert "no GPS fused (40)" in line and "position timeout (49)" in line, line
+    assert "(at 1.1-3.9, 16.0-25.9 s boot)" in line, line
+    # core 1 on its own: never healthy, no reference
+    one = read_log(path, core=1)
+    assert one.reference is None
+    assert any("EKF3 core 1 never reported itself healthy" in p for p in one.problems)
