@@ -40,6 +40,9 @@ from uavfusion.datasets.logs import (
     derive_origin,
     finish,
     gps_outliers,
+    health_problem,
+    nearest_within,
+    never_healthy,
     reference_state,
     simulator_truth,
 )
@@ -425,11 +428,7 @@ def ekf_unhealthy(t_us, status):
     ss = np.asarray(status["SS"], float)[ok][order].astype(np.int64)
     to = (np.asarray(status["TS"], float)[ok][order].astype(np.int64) if "TS" in status
           else np.zeros(len(ts), np.int64))
-    j = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1) if len(ts) > 1 else np.zeros(
-        len(t), int)
-    if len(ts) > 1:
-        j = np.where(np.abs(ts[j - 1] - t) <= np.abs(ts[j] - t), j - 1, j)
-    near = np.abs(ts[j] - t) <= STATUS_MATCH_S * 1e6
+    j, near = nearest_within(t, ts, STATUS_MATCH_S)
     s_row, t_row = ss[j], to[j]
     reasons = [(s_row >> b & 1 == 0, f"no {f}") for b, f in SS_REQUIRED.items()]
     reasons += [(s_row >> b & 1 == 1, f) for b, f in SS_FORBIDDEN.items()]
@@ -448,26 +447,11 @@ def ekf_unhealthy(t_us, status):
     return out
 
 
-def _health_problem(t_us, why, name):
-    """One problem line for the rows ``why`` marks unusable (``t_us`` us since boot)."""
-    bad = why != ""
-    t = np.asarray(t_us, float) / 1e6
-    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
-    edges = np.flatnonzero(np.diff(np.r_[0, bad.astype(int), 0]))
-    spans = [(t[a], t[b - 1]) for a, b in zip(edges[::2], edges[1::2], strict=True)]
-    flags = Counter(f for w in why[bad] for f in w.split(", "))
-    at = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in spans[:4]) + (
-        f" and {len(spans) - 4} more" if len(spans) > 4 else "")
-    return (f"reference: {int(bad.sum())} rows ({int(bad.sum()) * step:.1f} s) dropped where "
-            f"{name} reported itself unhealthy: "
-            + ", ".join(f"{f} ({n})" for f, n in flags.most_common())
-            + f" (at {at} s boot)")
-
-
 def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF"):
     """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin, without the rows
     where that core's ``status`` (its ``XKF4``/``NKF4``/``EKF4`` columns) says it is not
-    healthy (:func:`ekf_unhealthy`)."""
+    healthy (:func:`ekf_unhealthy`), unless it never says it is (a bench or ground log:
+    then all are kept, said in the problems)."""
     t = _times(e)
     i = clean_time("reference", t, P)
     e = _sub(e, i)
@@ -483,13 +467,11 @@ def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF"):
         e, t, ned = _sub(e, slice(moving[0], None)), t[moving[0]:], ned[moving[0]:]
     if status is not None and _n(status):
         why = ekf_unhealthy(t, status)
-        if (why != "").any():
-            P.append(_health_problem(t, why, name))
-            keep = why == ""
-            if not keep.any():
-                P.append(f"reference: {name} never reported itself healthy: no reference")
-                return None
-            e, t, ned = _sub(e, keep), t[keep], ned[keep]
+        if (why != "").all():
+            P.append(never_healthy(name))
+        elif (why != "").any():
+            P.append(health_problem(t, why, name))
+            e, t, ned = _sub(e, why == ""), t[why == ""], ned[why == ""]
     org = np.flatnonzero((np.asarray(orgn.get("Type", np.zeros(_n(orgn)))) == 0)
                          & ((orgn.get("Lat", 0) != 0) | (orgn.get("Lng", 0) != 0))) \
         if _n(orgn) else []

@@ -175,6 +175,45 @@ def reference_state(t_us, lat, lon, alt, v_n, rpy, problems):
     return {k: v[keep] for k, v in ref.items()}
 
 
+def nearest_within(t, ts, max_s):
+    """Index into the sorted times ``ts`` nearest to each of ``t`` (same unit, us), and
+    whether it is within ``max_s`` seconds."""
+    t, ts = np.asarray(t, float), np.asarray(ts, float)
+    if len(ts) < 2:
+        j = np.zeros(len(t), int)
+    else:
+        j = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)
+        j = np.where(np.abs(ts[j - 1] - t) <= np.abs(ts[j] - t), j - 1, j)
+    return j, np.abs(ts[j] - t) <= max_s * 1e6
+
+
+def health_problem(t_us, why, name):
+    """The problem line for the reference rows an estimator's own status marks unusable:
+    ``why`` (n,) the reasons (``", "``-joined, ``""`` where usable) at ``t_us`` (n,) us
+    since boot; counts each reason and gives the spans in boot seconds."""
+    bad = why != ""
+    t = np.asarray(t_us, float) / 1e6
+    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    edges = np.flatnonzero(np.diff(np.r_[0, bad.astype(int), 0]))
+    spans = [(t[a], t[b - 1]) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    flags = {}
+    for w in why[bad]:
+        for f in w.split(", "):
+            flags[f] = flags.get(f, 0) + 1
+    at = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in spans[:4]) + (
+        f" and {len(spans) - 4} more" if len(spans) > 4 else "")
+    return (f"reference: {int(bad.sum())} rows ({int(bad.sum()) * step:.1f} s) dropped where "
+            f"{name} reported itself unhealthy: "
+            + ", ".join(f"{f} ({n})" for f, n in sorted(flags.items(), key=lambda x: -x[1]))
+            + f" (at {at} s boot)")
+
+
+def never_healthy(name):
+    """The problem line for an estimator whose status never calls it healthy."""
+    return (f"reference: {name} never reported itself healthy (no horizontal position: a "
+            "bench or ground log); its rows are kept as they are")
+
+
 #: ArduPilot's ``LOCATION_SCALING_FACTOR``: metres per 1e-7 degree of latitude
 AP_M_PER_1E7_DEG = 0.011131884502145034
 

@@ -468,7 +468,8 @@ def test_unhealthy_rows_of_the_chosen_core_only_are_dropped(tmp_path):
     assert line.startswith("reference: 129 rows (12.9 s) dropped where EKF3 core 0"), line
     assert "no GPS fused (40)" in line and "position timeout (49)" in line, line
     assert "(at 1.1-3.9, 16.0-25.9 s boot)" in line, line
-    # core 1 on its own: never healthy, no reference
+    # core 1 on its own never reports a horizontal position (a bench log would not): its
+    # rows are kept as they are, and the problems say so
     one = read_log(path, core=1)
-    assert one.reference is None
+    assert len(one.reference["t"]) == 300  # all its XKF1 rows, 1.0-30.9 s
     assert any("EKF3 core 1 never reported itself healthy" in p for p in one.problems)
