@@ -10,7 +10,9 @@ column from 4.1, ``XKF6``/``NKF6`` for core 1 before it): the core that was prim
 (``XKF4``/``NKF4`` ``PI``), else core 0, or ``core``.  Its ``PN``/``PE``/``PD`` are metres
 from the EKF origin: the first ``ORGN`` of type 0 (the EKF origin), or where the log has none
 (3.2-4.0 logs often do not) the origin that puts the EKF's positions onto the GPS fixes
-(:func:`uavfusion.datasets.logs.derive_origin`), said in the problems.  Without EKF
+(:func:`uavfusion.datasets.logs.derive_origin`), said in the problems; the rows where
+that core's own status (``XKF4``/``NKF4``/``EKF4`` ``SS``, ``TS``) says it is not healthy
+are left out (:func:`ekf_unhealthy`), counted in the problems.  Without EKF
 messages: ``AHR2`` ("DCM (AHR2)"), else ``POS``/``ATT`` (the AHRS output; "simulator" when
 ``AHRS_EKF_TYPE`` is 10, SITL flying on the simulator's state); these carry no velocity
 (NaN).  In SITL logs the simulator's true state from ``SIM`` (attitude, position) and

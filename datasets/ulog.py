@@ -10,7 +10,8 @@ field layouts (integer ``lat``/``lon`` 1e-7 deg and ``alt`` mm in PX4 <= 1.13, f
 instance ``estimator_selector_status`` selected longest, or ``core``; "PX4 EKF2 instance
 N"), else the selected output ``vehicle_attitude``, ``vehicle_local_position`` and
 ``vehicle_global_position`` (named by ``SYS_MC_EST_GROUP``: "PX4 EKF2", or LPE and the Q
-attitude estimator in old logs); in SITL logs the simulator's
+attitude estimator in old logs), without the rows EKF2's own ``estimator_status`` (that
+instance's) calls unhealthy (:func:`px4_unhealthy`); in SITL logs the simulator's
 true state from ``vehicle_attitude_groundtruth`` (attitude, body rates) and
 ``vehicle_global_position_groundtruth`` (position, velocity, or the velocity of
 ``vehicle_local_position_groundtruth``), on the attitude's times.  ``timestamp_sample`` is
@@ -24,7 +25,16 @@ Latencies (``meta["latency_s"]``): ``EKF2_GPS_DELAY``, ``EKF2_BARO_DELAY``, ``EK
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from uavfusion.datasets.logs import LogData, clean_time, finish, gps_outliers, simulator_truth
+from uavfusion.datasets.logs import (
+    LogData,
+    clean_time,
+    finish,
+    gps_outliers,
+    health_problem,
+    nearest_within,
+    never_healthy,
+    simulator_truth,
+)
 from uavfusion.frames import UavfusionError
 
 TOPICS = ["sensor_combined", "vehicle_gps_position", "sensor_gps", "vehicle_air_data",
@@ -52,6 +62,13 @@ def _time(d):
 
 
 #: ``SYS_MC_EST_GROUP`` -> the estimator that made ``vehicle_attitude`` and the positions
+#: ``estimator_status.solution_status_flags`` bits (MAVLink ``ESTIMATOR_STATUS_FLAGS``) a
+#: usable reference row has set, and those it has clear
+SOLUTION_REQUIRED = {0: "attitude", 1: "velocity_horiz", 2: "velocity_vert",
+                     4: "pos_horiz_abs", 5: "pos_vert_abs"}
+SOLUTION_FORBIDDEN = {7: "const_pos_mode"}
+#: nearest status row farther than this (s) from a reference row says nothing about it
+STATUS_MATCH_S = 0.25
 EST_GROUP = {0: "PX4 INAV", 1: "PX4 LPE (attitude_estimator_q)", 2: "PX4 EKF2",
              3: "PX4 attitude_estimator_q"}
 
@@ -177,6 +194,12 @@ def read_ulog(path, instance=0, core=None):
     log.reference = _reference(att, lp, gp, log, P)
     if log.reference is not None:
         log.meta["estimator"] = name
+        n_status = len({d.multi_id for d in ulog.data_list if d.name == "estimator_status"})
+        j = k if k is not None else (0 if n_status == 1 else None)
+        status = _get(ulog, "estimator_status", j) if "EKF2" in name and j is not None \
+            else None
+        if status is not None and "solution_status_flags" in status:
+            log.reference = _healthy_rows(log.reference, status, name, P)
     log.truth = _truth(ulog, log, P)
     return finish(log)
 
@@ -283,6 +306,45 @@ def _reference(att, lp, gp, log, P):
     if len(t):
         keep = gps_outliers(ref, P, tag="reference")  # scrubbed or bit-rotten positions
         ref = {k: v[keep] for k, v in ref.items()}
+    return ref
+
+
+def px4_unhealthy(t_us, status):
+    """Why each reference row is unusable by EKF2's own ``estimator_status``, ``""`` where
+    usable: a :data:`SOLUTION_REQUIRED` bit of ``solution_status_flags`` clear (``"no
+    pos_horiz_abs"``), a :data:`SOLUTION_FORBIDDEN` one set, ``filter_fault_flags`` not 0
+    (``"filter fault"``); from the status row nearest in time, none within
+    :data:`STATUS_MATCH_S`: usable.  ``t_us`` (n,) us since boot; returns (n,) str."""
+    t = np.asarray(t_us, float)
+    out = np.full(len(t), "", dtype=object)
+    ts = np.asarray(_time(status), float)
+    order = np.argsort(ts, kind="stable")
+    ts = ts[order]
+    if not len(ts) or not len(t):
+        return out
+    j, near = nearest_within(t, ts, STATUS_MATCH_S)
+    sol = np.asarray(status["solution_status_flags"], np.int64)[order][j]
+    fault = (np.asarray(status["filter_fault_flags"], np.int64)[order][j]
+             if "filter_fault_flags" in status else np.zeros(len(t), np.int64))
+    reasons = [(sol >> b & 1 == 0, f"no {f}") for b, f in SOLUTION_REQUIRED.items()]
+    reasons += [(sol >> b & 1 == 1, f) for b, f in SOLUTION_FORBIDDEN.items()]
+    reasons.append((fault != 0, "filter fault"))
+    for bad, why in reasons:
+        for i in np.flatnonzero(bad & near):
+            out[i] = f"{out[i]}, {why}" if out[i] else why
+    return out
+
+
+def _healthy_rows(ref, status, name, P):
+    """The reference rows :func:`px4_unhealthy` leaves usable, all of them (said in the
+    problems) where EKF2 never reports itself healthy (a bench or ground log)."""
+    why = px4_unhealthy(ref["t_us"], status)
+    if (why != "").all():
+        P.append(never_healthy(name))
+        return ref
+    if (why != "").any():
+        P.append(health_problem(ref["t_us"], why, name))
+        ref = {c: v[why == ""] for c, v in ref.items()}
     return ref
 
 

@@ -473,3 +473,28 @@ def test_unhealthy_rows_of_the_chosen_core_only_are_dropped(tmp_path):
     one = read_log(path, core=1)
     assert len(one.reference["t"]) == 300  # all its XKF1 rows, 1.0-30.9 s
     assert any("EKF3 core 1 never reported itself healthy" in p for p in one.problems)
+
+
+@needs(PX4 / "real_quad_corrupt_msg_id.ulg")
+def test_px4_reference_leaves_out_rows_ekf2_calls_unhealthy():
+    # PX4 1.17: estimator_status.solution_status_flags 0x3bf (const_pos_mode) for the first
+    # 12 rows of vehicle_global_position (408.9-411.1 s boot); 0x33f after it
+    from pyulog import ULog
+
+    path = PX4 / "real_quad_corrupt_msg_id.ulg"
+    log = read_log(path)
+    st = ULog(str(path), message_name_filter_list=["estimator_status"],
+              disable_str_exceptions=True).get_dataset("estimator_status").data
+    t_st = st["timestamp_sample"].astype(float) / 1e6 if "timestamp_sample" in st else \
+        st["timestamp"].astype(float) / 1e6
+    const = t_st[(st["solution_status_flags"].astype(int) & 0x80) != 0]
+    tb = _boot(log)
+    gap = np.min(np.abs(tb[:, None] - const[None, :]), axis=1)
+    assert np.all(gap > 0.1), tb[gap <= 0.1]  # none next to a const_pos_mode status
+    line = [p for p in log.problems if "reported itself unhealthy" in p]
+    assert len(line) == 1 and line[0].startswith("reference: 12 rows"), line
+    assert "const_pos_mode (12)" in line[0], line
+    # a ground log whose EKF2 never had a horizontal position keeps its rows
+    ground = read_log(PX4 / "real_vtol_ground_sample_small.ulg")
+    assert len(ground.reference["t"]) == 635
+    assert any("never reported itself healthy" in p for p in ground.problems)
