@@ -772,7 +772,10 @@ def run_segments(streams, cfg, assumed, par, segment):
                 raise
             continue  # a later segment with no fix to start from: left out
         if prev is not None:
-            carry_sensor_errors(x, P, prev[0], prev[1], t_all[a0] - prev[2], par, cfg)
+            gap = t_all[a0] - prev[2]
+            carry_sensor_errors(x, P, prev[0], prev[1], gap, par, cfg)
+            if init["sig_yaw"] >= np.pi:  # no heading of its own: the last one, loosened
+                carry_heading(x, P, prev[0], prev[1], imu["gyr"][a0], gap)
         k0 = a0 + int(np.searchsorted(t_all[a0:b0], init["t0"] - 1e-9))
         if b0 - k0 < 2:
             continue
@@ -851,6 +854,21 @@ def carry_sensor_errors(x, P, x_prev, P_prev, gap_s, par, cfg):
         P[:, ix] = 0.0
     P[s, s] = P_prev[s, s] + np.diag(qd[s])
     P[IMB, IMB] = P_prev[IMB, IMB] + par[Q_MB] * np.pi * cfg.process_noise_scale
+
+
+def carry_heading(x, P, x_prev, P_prev, w_b, gap_s):
+    """Give a segment that starts with no heading source (at rest, no magnetometer) the
+    heading the last one ended with, its variance grown by what the body rate ``w_b`` (3,)
+    at the new start turns in the gap and 5 deg."""
+    from uavfusion.filters.gpsins import yaw_of
+    from uavfusion.frames.attitude import quat_from_euler_zyx, quat_to_euler_fast
+
+    rpy = quat_to_euler_fast(np.ascontiguousarray(x[6:10][None, :]))[0]
+    x[6:10] = quat_from_euler_zyx(rpy[0], rpy[1], yaw_of(x_prev[6:10]))
+    i = IA + 2
+    P[i, :] = 0.0
+    P[:, i] = 0.0
+    P[i, i] = P_prev[i, i] + (np.linalg.norm(w_b) * gap_s + np.radians(5.0)) ** 2
 
 
 def unaided_notes(streams, cfg):

@@ -18,6 +18,11 @@ GAP_INTERVALS = 5.0
 GAP_MIN_S = 0.1
 
 
+#: a segment shorter than this (s) is left out: too short to align in (a few samples
+#: between two gaps, or between clipped samples at an impact)
+MIN_SEGMENT_S = 0.5
+
+
 def gap_threshold(t):
     """The interval (s) above which two IMU samples at times ``t`` (n,) are a gap."""
     if len(t) < 2:
@@ -40,7 +45,8 @@ def clipped(acc, gyr):
 def imu_segments(t, acc=None, gyr=None):
     """``[(a, b), ...]``: index ranges ``t[a:b]`` of the IMU times ``t`` (n,) with no gap
     (:func:`gap_threshold`) and no clipped sample (:func:`clipped`, given ``acc``, ``gyr``)
-    inside; the clipped samples belong to no segment."""
+    inside, each at least :data:`MIN_SEGMENT_S` long; the clipped samples belong to no
+    segment."""
     t = np.asarray(t, float)
     if len(t) == 0:
         return []
@@ -60,7 +66,7 @@ def imu_segments(t, acc=None, gyr=None):
             a = k
     if a is not None:
         out.append((a, len(t)))
-    return [(a, b) for a, b in out if b - a >= 2]
+    return [(a, b) for a, b in out if b - a >= 2 and t[b - 1] - t[a] >= MIN_SEGMENT_S]
 
 
 def window(streams, t_lo, t_hi):

@@ -32,11 +32,8 @@ LOG_SUFFIXES = (".ulg", ".bin", ".log", ".tlog")
 #: measured and out of reach, with the reason (the test then expects them to fail)
 KNOWN = {
     "real_copter_3.3_loiter_acro_crash.bin":
-        "roll 3.3 deg RMS against EKF1: 7-8 deg in the ACRO flips before the crash "
+        "roll 3.4 deg RMS against EKF1: 7-8 deg in the ACRO flips before the crash "
         "(217-232 s, 49 Hz instantaneous IMU), 0.6-2.2 deg before them",
-    "real_plane_4.6_launch_crash_gps_loss.bin":
-        "yaw 5.9 deg RMS: 4 deg after the impact, where EKF3 itself dead-reckons a spurious "
-        "4-7 m/s with no GPS and then resets; 0.2-2 deg before the crash",
 }
 
 
