@@ -39,6 +39,11 @@ DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5
                      "baro": Selection(rate_hz=10.0), "mag": Selection(rate_hz=10.0)}
 
 
+#: an imported log's IMU faster than 1.5 times this (Hz) is averaged down to it (the
+#: samples' means over each 10 ms: EKF2 predicts at 100 Hz): a 200-300 Hz log fuses in
+#: half the time to the same accuracy (PX4 SITL 0.10 m, ArduPlane 4.6 0.12 m)
+LOG_IMU_RATE_HZ = 100.0
+
 #: below this IMU rate (Hz) an INS cannot carry the attitude between samples (a PX4 log at
 #: 9.6 Hz: EKF 3.3 m against the raw GPS's 0.31 m, roll 10 deg), even with the sampling
 #: noise of its instantaneous samples (filters.model.sampling_variance); 25 Hz logs work
@@ -142,6 +147,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
         raise UavfusionError(f"no measurements for seed {seed} of {traj.traj_id}; run "
                              f"`uavfusion generate {traj.traj_id} --seeds {seed}`")
     tables, params, dense_dt = {}, {}, None
+    integrated = not traj.is_log  # a generation's IMU is decimated by integration
     for name in ("imu", "gps", "baro", "mag"):
         # the magnetometer is read even when not fused: it can initialize the heading
         if name not in have or (name not in sensors and name != "mag"):
@@ -155,8 +161,12 @@ def load_streams(store, traj, seed, sensors, selection=None):
             dense_dt = float(np.median(np.diff(cols["t"])))
         from uavfusion.sensors.select import select
 
-        tables[name] = select(cols, selection[name], rng_for(traj.traj_id, seed, name, "loss"),
-                              name=name)
+        sel = selection[name]
+        if name == "imu" and traj.is_log and sel.rate_hz is None and len(cols["t"]) > 2 and \
+                np.median(np.diff(cols["t"])) < 1.0 / (1.5 * LOG_IMU_RATE_HZ):
+            # a fast logged IMU is integrated down to the rate EKF2 predicts at
+            sel = dataclasses.replace(sel, rate_hz=LOG_IMU_RATE_HZ)
+        tables[name] = select(cols, sel, rng_for(traj.traj_id, seed, name, "loss"), name=name)
     missing = [s for s in sensors if s not in have]
     if missing:
         raise UavfusionError(f"seed {seed} of {traj.traj_id} has no {', '.join(missing)} "
@@ -182,11 +192,14 @@ def load_streams(store, traj, seed, sensors, selection=None):
     gps = tables["gps"]
     streams = base.Streams(
         # a generation's IMU is decimated by integration (interval means); a log's samples
-        # are taken as instantaneous (ArduPilot's IMU message, PX4's logged sub-sample)
+        # are instantaneous (ArduPilot's IMU message, PX4's logged sub-sample), and stay so
+        # when a few are averaged (above 1.5 x LOG_IMU_RATE_HZ): their means are no exact
+        # interval means (taken as such, without the sampling noise, the PX4 log of 200 Hz
+        # read GPS NIS 23 and reset 6 times)
         imu=None if imu is None else dict(
             t=imu["t"], acc=np.column_stack([imu[f"acc_{a}"] for a in "xyz"]),
             gyr=np.column_stack([imu[f"gyr_{a}"] for a in "xyz"]),
-            interval_mean=not traj.is_log),
+            interval_mean=integrated),
         gps=None if gps is None else dict(
             t=gps["t"], pos=np.column_stack([gps["pos_n"], gps["pos_e"], gps["pos_d"]]),
             llh=np.column_stack([np.radians(gps["lat"]), np.radians(gps["lon"]), gps["alt"]]),
