@@ -49,7 +49,6 @@ from uavfusion.filters.gpsins import (
     level_from_gravity,
     level_variance,
     mag_heading,
-    tilt_variance,
 )
 from uavfusion.filters.init import initial_state, leveling_jacobian
 from uavfusion.filters.ins import (
@@ -296,12 +295,14 @@ def _times_ht(M, H):
 
 
 @njit(cache=True)
-def _update(x, P, y, H, R, gate, flat):
+def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
     ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
     ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
-    multiply-adds instead of 4 NS^3."""
+    multiply-adds instead of 4 NS^3.  The Joseph form holds for any gain, so the states
+    ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K are zeroed,
+    they are not corrected, and their covariance with the rest is still updated."""
     m = y.shape[0]
     PHt = _times_ht(P, H)
     S = np.empty((m, m))
@@ -324,6 +325,8 @@ def _update(x, P, y, H, R, gate, flat):
         return nis, False
     K = np.zeros((NS, m))
     for i in range(NS):
+        if consider_lo <= i < consider_hi:
+            continue
         for c in range(m):
             s = 0.0
             for r in range(m):
@@ -551,8 +554,11 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
         while im < mag_t.shape[0] and mag_t[im] <= t + 1e-9:
             mag_heading(x, mag_m[im], opts[O_DEC], opts[O_TAN_INCL], max(t - mag_t[im], 0.0),
                         heading_rate(C, w1), yb, Hm, h_tilt)
-            Rm[0, 0] = par[R_M] ** 2 * scale_r + tilt_variance(P, h_tilt)
-            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat)
+            # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
+            Hm[0, IA] = h_tilt[0]
+            Hm[0, IA + 1] = h_tilt[1]
+            Rm[0, 0] = par[R_M] ** 2 * scale_r
+            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2)
             o_nis[k, 2] = nis
             o_rej[k, 2] = not ok
             o_inn[k, 7] = yb[0]

@@ -16,11 +16,13 @@ Magnetometer: the heading is the body field levelled with the estimated roll and
 ``psi_m = dec - atan2(m_y, m_x)``, less the estimated yaw and heading bias.  Its exact
 linearization is ``y = -dtheta_D + tan(I) (cos D dtheta_N + sin D dtheta_E) - db_mag``
 (``I`` the inclination, ``D`` the declination): a levelled heading does not depend on the
-pitch, but a tilt error turns the vertical field into the horizontal.  The filters fuse it
-decoupled, as PX4's EKF2 does: ``H`` on the attitude is ``[0, 0, -1]`` and the tilt term's
-variance ``h_t P_tt h_t^T`` is added to ``R`` as a consider term (:func:`mag_heading`
-returns ``h_t``), so the iron's heading error (which follows the heading) never tilts the
-attitude.
+pitch, but a tilt error turns the vertical field into the horizontal.  :func:`mag_heading`
+returns the yaw/bias row ``H`` and the tilt coefficients ``h_t``; the filters fuse the exact
+row ``H + h_t`` with the tilt *considered* (a Schmidt update: the gain's tilt rows are zero,
+the covariance is updated for that gain), so the iron's heading error (which follows the
+heading) corrects no tilt, while the tilt's uncertainty and its correlations enter the
+innovation's covariance and the update as they are (a slowly varying tilt error is not
+white noise to add to R).
 """
 
 import numpy as np
@@ -136,16 +138,6 @@ def mag_heading(x, m_b, dec, tan_incl, late, yaw_rate, y, H, h_tilt):
     # the heading bias moves off the declination
     h_tilt[0] = tan_incl * np.cos(dec - x[XMB])
     h_tilt[1] = tan_incl * np.sin(dec - x[XMB])
-
-
-@njit(cache=True)
-def tilt_variance(P, h_tilt):
-    """``h_t P_tt h_t^T``: the variance the tilt adds to a decoupled heading."""
-    s = 0.0
-    for i in range(2):
-        for j in range(2):
-            s += h_tilt[i] * P[IA + i, IA + j] * h_tilt[j]
-    return s
 
 
 def field_angles(mag_field_n):

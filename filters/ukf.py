@@ -29,7 +29,6 @@ from uavfusion.filters.gpsins import (
     level_from_gravity,
     level_variance,
     mag_heading,
-    tilt_variance,
 )
 from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
 from uavfusion.filters.model import sampling_variance
@@ -199,15 +198,23 @@ class UnscentedError:
     def redraw(self):
         self.sigmas_f = merwe_sigmas(self.x, self.P, self.scale)
 
-    def update_with(self, z, R, sigmas_h, zp, S):
+    def update_with(self, z, R, sigmas_h, zp, S, consider=None):
         """The update given the measurement sigma points ``sigmas_h`` and their unscented
-        mean ``zp`` and covariance ``S`` (R included)."""
+        mean ``zp`` and covariance ``S`` (R included).  ``consider = (lo, hi)``: those states
+        are considered (Schmidt), their gain rows zeroed and the covariance updated for
+        that gain, ``P - K Pxz^T - Pxz K^T + K S K^T``."""
         SI = np.linalg.inv(S)
         Pxz = (self.Wc[:, None] * (self.sigmas_f - self.x)).T @ (sigmas_h - zp)
         self.K = Pxz @ SI
         self.y = z - zp
+        if consider is None:
+            self.x = state_add(self.x, self.K @ self.y)
+            self.P = self.P - self.K @ S @ self.K.T
+            return
+        self.K[consider[0]:consider[1]] = 0.0
         self.x = state_add(self.x, self.K @ self.y)
-        self.P = self.P - self.K @ S @ self.K.T
+        KPxz = self.K @ Pxz.T
+        self.P = self.P - KPxz - KPxz.T + self.K @ S @ self.K.T
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -307,8 +314,8 @@ class UKF:
                         else:
                             mag_heading(x, av[i], opts[K.O_DEC], opts[K.O_TAN_INCL], late,
                                         K.heading_rate(C, w1), z, Hs, h_tilt)
-                            R = np.array([[par[K.R_M] ** 2 * s_r
-                                           + tilt_variance(ukf.P, h_tilt)]])
+                            Hs[0, K.IA:K.IA + 2] = h_tilt  # exact row, the tilt considered
+                            R = np.array([[par[K.R_M] ** 2 * s_r]])
                         ukf.redraw()
                         zs = ukf.sigmas_f @ Hs.T  # the models are linear in the error
                         zp, S = ut(zs, ukf.Wm, ukf.Wc, R)
@@ -327,7 +334,8 @@ class UKF:
                             continue
                         if s == "gps":
                             gstate[K.G_REJ0] = np.nan
-                        self._update(ukf, x, z, R, zs, zp, S, flat)
+                        self._update(ukf, x, z, R, zs, zp, S, flat,
+                                     (K.IA, K.IA + 2) if s == "mag" else None)
                 while ptr["level"] < len(level_t) and level_t[ptr["level"]] <= t[k] + 1e-9:
                     ptr["level"] += 1
                     z = np.empty(2)
@@ -359,8 +367,8 @@ class UKF:
         return False
 
     @staticmethod
-    def _update(ukf, x, z, R, zs, zp, S, flat):
-        ukf.update_with(z, R, zs, zp, S)
+    def _update(ukf, x, z, R, zs, zp, S, flat, consider=None):
+        ukf.update_with(z, R, zs, zp, S, consider)
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
         K._correct(x, ukf.x, flat)  # fold the error into the nominal
         ukf.x = np.zeros(K.NS)

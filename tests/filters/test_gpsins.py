@@ -135,13 +135,6 @@ def test_magnetometer_heading_h_plus_tilt_terms_is_the_exact_jacobian(flat):
     assert h_tilt == pytest.approx(np.tan(incl) * np.array([np.cos(az), np.sin(az)]))
 
 
-def test_tilt_variance_is_the_quadratic_form():
-    P = np.zeros((K.NS, K.NS))
-    P[K.IA:K.IA + 2, K.IA:K.IA + 2] = [[4e-4, 1e-4], [1e-4, 9e-4]]
-    h = np.array([1.2, -0.5])
-    assert G.tilt_variance(P, h) == pytest.approx(h @ P[K.IA:K.IA + 2, K.IA:K.IA + 2] @ h)
-
-
 @pytest.mark.parametrize("flat", [True, False])
 def test_gravity_levelling_h_is_the_jacobian_of_its_innovation(flat):
     x = true_state(flat)
