@@ -682,6 +682,11 @@ def initial_filter_state(streams, assumed, cfg):
         P[IA:IA + 3, IA:IA + 3] = AP @ A.T + eps
     P[IBB, IBB] = max(assumed.baro_bias_init, 1e-3) ** 2
     P[IMB, IMB] = max(assumed.mag_heading_bias_init, 1e-4) ** 2
+    if init["height_from_baro"]:
+        # no GPS: the start height is the baro's, so its error is the baro's, dp_D = db - n
+        P[IP + 2, :] = P[:, IP + 2] = 0.0
+        P[IP + 2, IP + 2] = P[IBB, IBB] + max(assumed.baro_sigma, 1e-3) ** 2
+        P[IP + 2, IBB] = P[IBB, IP + 2] = P[IBB, IBB]
     return x, P, init
 
 
@@ -718,10 +723,10 @@ class EKF:
         gps_t, gps_p, gps_v = aid["gps"]
         baro_t, baro_z, _ = aid["baro"]
         mag_t, mag_m, _ = aid["mag"]
-        level_t = levelling_times(sub, cfg, t)
+        level_t = levelling_times(rec, t)
         f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
-        q_samp = sampling_variance(t, f_m, w_m, opts[O_MEAN] > 0.5)
+        q_samp = sampling_variance(t, f_m, w_m, opts[O_MEAN] > 0.5, par[Q_A], par[Q_G])
         # chunks of the IMU steps: x and P carry over (the loop updates them in place); a
         # chunk starts one sample early so its first prediction starts where the last ended
         step = n if on_chunk is None else max(2, int(round(chunk_s / np.median(np.diff(t)))))
@@ -766,6 +771,8 @@ def run_segments(streams, cfg, assumed, par, segment):
     if imu is None or len(imu["t"]) < 2:
         raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
     rec = Records(imu)
+    rec.gps_flight = "gps" in cfg.sensors and streams.gps is not None and len(
+        streams.gps["t"]) > 0
     t_all = rec.t
     gstate = np.array([np.nan, 0.0])
     status, k_bad, prev = 0, len(t_all), None
@@ -777,6 +784,11 @@ def run_segments(streams, cfg, assumed, par, segment):
             if seg == 0:
                 raise
             continue  # a later segment with no fix to start from: left out
+        if not np.isfinite(init["gps_t"]) and rec.gps_flight:
+            # a GPS flight whose segment has no fix to start from (a gap in an outage):
+            # left out; dead reckoning across the gap made the INS diverge (with the
+            # unknown rotation in the gap, 950 m in 14 s of a turn)
+            continue
         if prev is not None:
             gap = t_all[a0] - prev[2]
             carry_sensor_errors(x, P, prev[0], prev[1], gap, par, cfg)
@@ -825,10 +837,11 @@ def aiding_streams(sub, cfg, t0, t_fix0):
     return out
 
 
-def levelling_times(sub, cfg, t):
+def levelling_times(rec, t):
     """Times at which a segment over IMU times ``t`` levels with the accelerometer taken as
-    gravity: 5 a second when the filter has no GPS, else none."""
-    if "gps" in cfg.sensors and sub.gps is not None and len(sub.gps["t"]):
+    gravity: 5 a second when the run has no GPS at all (``rec.gps_flight`` false), else
+    none (a GPS outage is dead reckoned)."""
+    if rec.gps_flight:
         return np.zeros(0)
     return np.arange(t[0], t[-1] + 1e-9, 0.2)
 
@@ -901,6 +914,7 @@ class Records:
         self.inn = np.full((n, 8), np.nan)
         self.reset = np.zeros(n, bool)
         self.segment = np.full(n, -1, np.int64)
+        self.gps_flight = True  #: the run fuses GPS (else it levels against gravity)
 
     def row(self, k):
         return (self.nis[k].copy(), self.rej[k].copy(), self.inn[k].copy(), bool(self.reset[k]))

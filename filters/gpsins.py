@@ -178,9 +178,8 @@ def level_from_gravity(x, f_b, y, H):
 @njit(cache=True)
 def level_variance(f_b, g, sigma):
     """Noise variance ((m/s^2)^2) of :func:`level_from_gravity` for the sample ``f_b``:
-    ``sigma^2`` plus ``(3 (|f| - g))^2``.  A maneuver shows in the magnitude of the specific
-    force: a coordinated turn at bank phi reads ``|f| = g / cos phi`` while its horizontal
-    specific force is ``g tan phi``, about 3 times the magnitude's departure from g at
-    30-40 deg."""
-    m = np.sqrt(f_b[0] ** 2 + f_b[1] ** 2 + f_b[2] ** 2)
-    return sigma * sigma + (3.0 * (m - g)) ** 2
+    ``sigma^2`` plus ``max(0, |f|^2 - g^2)``, the horizontal acceleration's square when the
+    vertical one is zero (exact for a coordinated turn: ``|f| = g / cos phi``, horizontal
+    ``g tan phi``); a maneuver shows in the specific force's magnitude."""
+    m2 = f_b[0] ** 2 + f_b[1] ** 2 + f_b[2] ** 2
+    return sigma * sigma + max(m2 - g * g, 0.0)

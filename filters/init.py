@@ -70,18 +70,22 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
     sig_level = 0.0
     acc = gps_acceleration(gps, t0, assumed.gps_vel_sigma)
     if imu is not None and acc is not None:
-        # in flight (a restart after a gap, a log that starts in a turn) the specific force
-        # is not gravity: level with the GPS acceleration taken out
         g = 9.80665
-        f_n = acc[0] - np.array([0.0, 0.0, g])
-        roll, pitch = level_in_motion(f, f_n, yaw)
-        if use_mag:
-            yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
-        sig_level = acc[1] / g
+        if sig_yaw < np.radians(30.0):
+            # in flight (a restart after a gap, a log that starts in a turn) the specific
+            # force is not gravity: level with the GPS acceleration taken out
+            roll, pitch = level_in_motion(f, acc[0] - np.array([0.0, 0.0, g]), yaw)
+            if use_mag:
+                yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
+            sig_level = acc[1] / g
+        else:  # with no heading the acceleration cannot be put in the body frame
+            sig_level = float(np.hypot(acc[1], np.linalg.norm(acc[0][:2]))) / g
     q = quat_from_euler_zyx(roll, pitch, yaw)
     return dict(t0=t0, pos=pos, llh=llh, vel=vel, q=q, sig_pos=np.array([sig_h, sig_h, sig_v]),
                 sig_vel=sig_vel, sig_rp=sig_rp, sig_yaw=sig_yaw, gps_t=t_fix, yaw=yaw,
-                f_level=None if imu is None else f, sig_level=sig_level)
+                f_level=None if imu is None else f, sig_level=sig_level,
+                height_from_baro=not np.isfinite(t_fix) and streams.baro is not None and
+                len(streams.baro["t"]) > 0)
 
 
 def heading(streams, t0, roll, pitch, vel, assumed, use_mag):

@@ -154,7 +154,7 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
 SAMPLING_WINDOW_S = 1.0
 
 
-def sampling_variance(t, acc, gyr, interval_mean):
+def sampling_variance(t, acc, gyr, interval_mean, sigma_acc=0.0, sigma_gyr=0.0):
     """Per IMU step, the variance (rad^2, (m/s)^2 per navigation axis) of integrating
     instantaneous IMU samples, derived from the samples themselves.
 
@@ -168,12 +168,16 @@ def sampling_variance(t, acc, gyr, interval_mean):
     the integrated attitude (velocity) walks by ``dt^2 E[d^2] / 2`` per axis and step; summed
     over the body axes and spread over the three navigation axes, ``dt^2 E|d|^2 / 6``.
     ``E|d|^2`` is the mean of ``|d|^2`` over :data:`SAMPLING_WINDOW_S` around the step
-    (quiet and dynamic phases get their own).  A stream of interval means (a generation decimated by
+    (quiet and dynamic phases get their own).  The sensor's own white noise (``sigma_acc``,
+    ``sigma_gyr`` per sample) is in ``d`` too (``E|d|^2 = 6 sigma^2`` for a quiet stream) and
+    already in the filter's process noise: it is taken out, ``dt^2 max(0, E|d|^2 / 6 -
+    sigma^2)``.  A stream of interval means (a generation decimated by
     integration, ``sensors.select.select_imu``) carries the mean exactly: zeros.
 
     Parameters
     ----------
     t : (n,) s.  acc, gyr : (n, 3) m/s^2, rad/s.  interval_mean : bool.
+    sigma_acc, sigma_gyr : the white noise a sample (m/s^2, rad/s) the filter assumes.
 
     Returns
     -------
@@ -188,10 +192,11 @@ def sampling_variance(t, acc, gyr, interval_mean):
     dt = np.diff(t)
     k = max(1, int(round(SAMPLING_WINDOW_S / float(np.median(dt)))))
     kernel = np.ones(k) / k
-    for j, x in enumerate((gyr, acc)):
+    for j, (x, sigma) in enumerate(((gyr, sigma_gyr), (acc, sigma_acc))):
         d2 = np.sum(np.diff(np.asarray(x, float), axis=0) ** 2, axis=1)
         pad = np.concatenate([np.full(k // 2, d2[0]), d2, np.full(k - 1 - k // 2, d2[-1])])
-        out[1:, j] = dt**2 * np.convolve(pad, kernel, mode="valid") / 6.0
+        m = np.convolve(pad, kernel, mode="valid") / 6.0
+        out[1:, j] = dt**2 * np.maximum(m - sigma**2, 0.0)
     return out
 
 

@@ -254,14 +254,14 @@ class UKF:
         w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
         n = len(t)
         flat, g, mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
-        q_samp = sampling_variance(t, f_m, w_m, mean)
+        q_samp = sampling_variance(t, f_m, w_m, mean, par[K.Q_A], par[K.Q_G])
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                  chi2_gate(cfg.gate_prob, 1))
         s_r = cfg.measurement_noise_scale
         Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
         Rb = np.array([[par[K.R_B] ** 2 * s_r]])
         aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"])
-        level_t = K.levelling_times(sub, cfg, t)
+        level_t = K.levelling_times(rec, t)
         ptr = dict.fromkeys(aid, 0)
         ptr["level"] = 0
         Hf = np.zeros((2, K.NS))

@@ -167,3 +167,18 @@ def test_the_fix_that_initializes_is_not_fused_again_and_the_state_starts_at_it(
     assert c["t"][0] >= 0.13 - 1e-9  # the state starts at the first step at or after the fix
     fused = c["t"][np.isfinite(c["gps_nis"])]
     assert fused[0] > 0.13 + 0.1  # the next fix (0.33 s) is the first update
+
+
+@pytest.mark.parametrize("kind", INS)
+def test_a_segment_without_a_fix_in_a_gps_flight_is_left_out(turn, kind):
+    # review: IMU gaps inside a GPS outage started the middle segment at the origin with
+    # zero velocity, claiming 100 m (643 m and 40 m/s off, 1099 m by 30 s); dead reckoning
+    # across the gap instead diverged too (950 m by 30 s): no estimate until a fix comes
+    store, traj_id = turn
+    sel = {"imu": Selection(rate_hz=100.0, outages=((15.0, 16.0), (30.0, 31.0))),
+           "gps": Selection(rate_hz=5.0, outages=((5.0, 40.0),))}
+    c = run_fusion(store, traj_id, 0, {"type": kind}, selection=sel, write=False).columns
+    assert set(np.unique(c["segment"])) == {0, 2}
+    assert not np.any((c["t"] > 15.5) & (c["t"] < 40.0))
+    assert c["t"][c["segment"] == 2][0] >= 40.0  # the last segment starts at its first fix
+    assert np.max(_h(c)) < 15.0, np.max(_h(c))
