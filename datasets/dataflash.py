@@ -272,7 +272,9 @@ def read_dataflash(path, instance=0, core=None):
     if family is not None:
         name = "EKF1" if family == "EKF1" else f"{family} core {c}"
         log.reference = _ekf_reference(ekf[(family, c)], rows["orgn"], log.tables.get("gps"),
-                                       lag, P, health.get((family, c)), name)
+                                       lag, P, health.get((family, c)), name,
+                                       trim=(float(params.get("AHRS_TRIM_X", 0.0)),
+                                             float(params.get("AHRS_TRIM_Y", 0.0))))
         if ahrs == 10:
             P.append(f"AHRS_EKF_TYPE = 10: the autopilot flew on the simulator's state (POS and "
                      f"ATT are the simulator's); the reference is {name}")
@@ -449,7 +451,7 @@ def ekf_unhealthy(t_us, status):
     return out
 
 
-def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF"):
+def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF", trim=(0.0, 0.0)):
     """One EKF core's ``XKF1``/``NKF1``/``EKF1`` rows on the EKF origin, without the rows
     where that core's ``status`` (its ``XKF4``/``NKF4``/``EKF4`` columns) says it is not
     healthy (:func:`ekf_unhealthy`), unless it never says it is (a bench or ground log:
@@ -492,7 +494,25 @@ def _ekf_reference(e, orgn, gps, lag_s, P, status=None, name="the EKF"):
     lat, lon, alt = ardupilot_local_to_geodetic(ned[:, 0], ned[:, 1], ned[:, 2], *origin)
     v = np.column_stack([_col(e, k) for k in ("VN", "VE", "VD")])
     rpy = np.radians(np.column_stack([_col(e, k) for k in ("Roll", "Pitch", "Yaw")]))
-    return reference_state(t, lat, lon, alt, v, rpy, P)
+    return reference_state(t, lat, lon, alt, v, untrimmed_attitude(rpy, *trim), P)
+
+
+def untrimmed_attitude(rpy, trim_x, trim_y):
+    """The vehicle-frame attitude (roll, pitch, yaw (n, 3), rad) of an ArduPilot EKF's
+    logged Euler angles: its cores log ``quat.to_euler() - trim`` (``getEulerAngles``), Euler
+    angles less the trim rather than a rotation, so the autopilot body's attitude is
+    rebuilt, ``C_na = C(roll + tx, pitch + ty, yaw)``, and turned into the vehicle frame the
+    IMU is rotated to (:func:`to_vehicle_frame`): ``C_nv = C_na R_a2v^T``.  At 30 deg of bank
+    with a 7 deg pitch trim the two readings differ by 3.5 deg of yaw."""
+    if trim_x == 0.0 and trim_y == 0.0:
+        return rpy
+    from scipy.spatial.transform import Rotation
+
+    C_na = Rotation.from_euler("ZYX", np.column_stack([rpy[:, 2], rpy[:, 1] + trim_y,
+                                                       rpy[:, 0] + trim_x]))
+    R_a2v = Rotation.from_euler("ZYX", [0.0, trim_y, trim_x])
+    ypr = (C_na * R_a2v.inv()).as_euler("ZYX")
+    return ypr[:, ::-1]
 
 
 def _ahr2_reference(a, P):

@@ -498,3 +498,22 @@ def test_px4_reference_leaves_out_rows_ekf2_calls_unhealthy():
     ground = read_log(PX4 / "real_vtol_ground_sample_small.ulg")
     assert len(ground.reference["t"]) == 635
     assert any("never reported itself healthy" in p for p in ground.problems)
+
+
+def test_an_ekf_attitude_logged_as_euler_less_trim_is_put_in_the_vehicle_frame():
+    # ArduPilot's EKF cores log quat.to_euler() - trim; the IMU is rotated by the trim into
+    # the vehicle frame (to_vehicle_frame), so the reference must be that frame's attitude:
+    # subtracting Euler angles is off by 3.5 deg of yaw at 30 deg of bank and 7 deg of trim
+    from scipy.spatial.transform import Rotation
+
+    from uavfusion.datasets.dataflash import untrimmed_attitude
+
+    tx, ty = np.radians(0.6), np.radians(-7.0)
+    R_a2v = Rotation.from_euler("ZYX", [0.0, ty, tx])
+    C_nv = Rotation.from_euler("ZYX", np.radians([[100.0, 5.0, 30.0], [-20.0, -3.0, -45.0]]))
+    ypr_a = (C_nv * R_a2v).as_euler("ZYX")  # the EKF's own (autopilot body) attitude
+    logged = np.column_stack([ypr_a[:, 2] - tx, ypr_a[:, 1] - ty, ypr_a[:, 0]])
+    got = untrimmed_attitude(logged, tx, ty)
+    want = C_nv.as_euler("ZYX")[:, ::-1]
+    assert np.allclose(got, want, atol=1e-9)
+    assert np.max(np.abs(np.degrees(logged - want))) > 1.0  # the plain reading is off
