@@ -34,9 +34,12 @@ Navigation*, 5.4), for the NEES (``nees_dof`` from the run) and each sensor's NI
 
 Verdict (``nees_verdict``, ``nis_<sensor>_verdict``): *overconfident* when the t-interval
 lies above ``dof`` (errors larger than the covariance says), *underconfident* when below;
-otherwise *consistent* when at least :data:`EPOCH_FRACTION_MIN` (90 %) of the epochs are
-inside their band (95 % expected; the margin allows for the correlation of neighbouring
-epochs), else *inconsistent over time* (with a single run, the side with more epochs out of
+otherwise *consistent* when the fraction of epochs inside their band reaches what a
+consistent filter reaches with 99 % probability: 95 % expected, less a binomial margin over
+the *effective* number of epochs (neighbouring epochs share their errors: ``n`` over the
+in-band indicator's integrated autocorrelation time; a short flight with slow errors has
+few), at most :data:`EPOCH_FRACTION_MIN` (90 %); else *inconsistent over
+time* (with a single run, the side with more epochs out of
 the band names it).  ``nees_consistent`` / ``nis_<sensor>_consistent`` is the verdict being
 *consistent*.  ``anees``, ``nees_low``, ``nees_high`` (the mean over every run and epoch, and
 the band ``chi2(N dof) / N``) are kept for continuity; they are not the verdict.
@@ -413,13 +416,46 @@ def epoch_band(lf, column, dof, n_runs, key="tk_ms"):
          .filter(pl.col("n") >= max(1, int(np.ceil(n_runs / 2))))
          .collect())
     if g.height == 0:
-        return {"epochs": 0, "inside": None, "above": None, "below": None}
+        return {"epochs": 0, "inside": None, "above": None, "below": None,
+                "effective_epochs": 0.0, "threshold": None}
+    g = g.sort(key)
     n = g["n"].to_numpy().astype(float)
     avg = g["avg"].to_numpy()
     lo = stats.chi2.ppf(0.025, n * dof) / n
     hi = stats.chi2.ppf(0.975, n * dof) / n
-    return {"epochs": int(g.height), "inside": float(np.mean((avg >= lo) & (avg <= hi))),
-            "above": float(np.mean(avg > hi)), "below": float(np.mean(avg < lo))}
+    inside = (avg >= lo) & (avg <= hi)
+    n_eff = effective_epochs(inside)
+    return {"epochs": int(g.height), "inside": float(np.mean(inside)),
+            "above": float(np.mean(avg > hi)), "below": float(np.mean(avg < lo)),
+            "effective_epochs": n_eff, "threshold": fraction_threshold(n_eff)}
+
+
+def effective_epochs(inside):
+    """The number of independent epochs a run of in-band indicators ``inside`` (bool, in
+    time order) is worth: ``n / (1 + 2 sum_k rho_k)``, the autocorrelations ``rho_k`` summed
+    until the first one below 0.05 (Sokal's integrated autocorrelation time; neighbouring
+    epochs share their errors, over the GPS error's correlation time for the position)."""
+    x = np.asarray(inside, float)
+    n = len(x)
+    if n < 3 or np.all(x == x[0]):
+        return float(n)
+    d = x - x.mean()
+    f = np.fft.rfft(d, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf = acf / acf[0]
+    below = np.flatnonzero(acf[1:] < 0.05)
+    m = int(below[0]) if len(below) else n - 1
+    tau = 1.0 + 2.0 * float(np.sum(acf[1:m + 1]))
+    return float(n / max(tau, 1.0))
+
+
+def fraction_threshold(n_eff, p=0.95):
+    """The lowest fraction of epochs in band that a consistent filter reaches with 99 %
+    probability over ``n_eff`` independent epochs (one-sided normal bound on the binomial
+    fraction), at most :data:`EPOCH_FRACTION_MIN`."""
+    if not n_eff > 0:
+        return EPOCH_FRACTION_MIN
+    return float(min(EPOCH_FRACTION_MIN, p - 2.326 * np.sqrt(p * (1 - p) / n_eff)))
 
 
 def verdict(band, ci, dof):
@@ -430,7 +466,7 @@ def verdict(band, ci, dof):
         return "underconfident"
     if band["inside"] is None:
         return "untested"
-    if band["inside"] >= EPOCH_FRACTION_MIN:
+    if band["inside"] >= band.get("threshold", EPOCH_FRACTION_MIN):
         return "consistent"
     if ci is None:
         return "overconfident" if band["above"] > band["below"] else "underconfident"
@@ -441,6 +477,8 @@ def _consistency_keys(prefix, band, ci, dof):
     v = verdict(band, ci, dof)
     return {f"{prefix}_epoch_fraction": band["inside"], f"{prefix}_epochs": band["epochs"],
             f"{prefix}_epochs_above": band["above"], f"{prefix}_epochs_below": band["below"],
+            f"{prefix}_effective_epochs": band.get("effective_epochs"),
+            f"{prefix}_epoch_threshold": band.get("threshold"),
             f"{prefix}_mean_ci95": None if ci is None else list(ci),
             f"{prefix}_verdict": v, f"{prefix}_consistent": v == "consistent"}
 

@@ -148,3 +148,33 @@ def test_score_rate_is_validated():
     for bad in (0.0, -1.0, float("nan"), 1000.0):
         with pytest.raises(FieldError):
             Evaluation(score_rate_hz=bad)
+
+
+def test_slowly_correlated_consistent_errors_are_not_called_inconsistent():
+    # review: 20 runs of a 60 s flight (10 Hz) whose NEES components are AR(1) with a 30 s
+    # correlation time (the GPS error's scale): the fixed 90 %-of-epochs rule called such a
+    # consistent filter "inconsistent over time" in 20 % of trials; with the margin over
+    # the effective number of epochs it must be rare
+    import polars as pl
+
+    from uavfusion.pipeline.evaluate import epoch_band, t_interval, verdict
+
+    rng = np.random.default_rng(11)
+    runs, epochs, dof = 20, 600, 9
+    a = np.exp(-0.1 / 30.0)
+    bad = 0
+    trials = 40
+    for _ in range(trials):
+        e = np.empty((runs, epochs, dof))
+        e[:, 0] = rng.normal(size=(runs, dof))
+        w = rng.normal(size=(runs, epochs, dof)) * np.sqrt(1 - a * a)
+        for k in range(1, epochs):
+            e[:, k] = a * e[:, k - 1] + w[:, k]
+        nees = np.sum(e**2, axis=2)
+        lf = pl.DataFrame({"seed": np.repeat(np.arange(runs), epochs),
+                           "tk_ms": np.tile(np.arange(epochs) * 100, runs),
+                           "nees": nees.ravel()}).lazy()
+        band = epoch_band(lf, "nees", dof, runs)
+        v = verdict(band, t_interval(nees.mean(axis=1)), dof)
+        bad += v != "consistent"
+    assert bad / trials <= 0.12, bad / trials
