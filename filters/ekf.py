@@ -682,11 +682,29 @@ def initial_filter_state(streams, assumed, cfg):
         P[IA:IA + 3, IA:IA + 3] = AP @ A.T + eps
     P[IBB, IBB] = max(assumed.baro_bias_init, 1e-3) ** 2
     P[IMB, IMB] = max(assumed.mag_heading_bias_init, 1e-4) ** 2
+    r_b = max(assumed.baro_sigma, 1e-3) ** 2 * cfg.measurement_noise_scale
+    init["baro_t"] = np.nan
     if init["height_from_baro"]:
         # no GPS: the start height is the baro's, so its error is the baro's, dp_D = db - n
         P[IP + 2, :] = P[:, IP + 2] = 0.0
-        P[IP + 2, IP + 2] = P[IBB, IBB] + max(assumed.baro_sigma, 1e-3) ** 2
+        P[IP + 2, IP + 2] = P[IBB, IBB] + r_b
         P[IP + 2, IBB] = P[IBB, IP + 2] = P[IBB, IBB]
+    elif "baro" in cfg.sensors and streams.baro is not None and len(streams.baro["t"]):
+        b = streams.baro
+        j = int(np.searchsorted(b["t"], init["t0"] - 1e-9))
+        h0 = streams.origin[2] - x[2] + (x[0] ** 2 + x[1] ** 2) / (2 * E.A) \
+            if streams.flat else x[2]
+        if j < len(b["t"]) and b["t"][j] <= init["t0"] + 1.0 and prior_contradicted(
+                b["alt"][j] - h0, P[IBB, IBB] + P[IP + 2, IP + 2] + r_b, cfg):
+            # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m
+            # below its GPS height: with a zero bias and a 30 m prior every sample was
+            # rejected): the bias from that sample against the fix's height; its error is
+            # the sample's noise plus the height's, db = n + dp_D
+            x[XBB] = b["alt"][j] - h0
+            P[IBB, :] = P[IP + 2, :]
+            P[:, IBB] = P[:, IP + 2]
+            P[IBB, IBB] = P[IP + 2, IP + 2] + r_b
+            init["baro_t"] = float(b["t"][j])
     return x, P, init
 
 
@@ -719,7 +737,7 @@ class EKF:
         returns (status, the step it ended at)."""
         t = np.ascontiguousarray(rec.t[k0:b0])
         n = len(t)
-        aid = aiding_streams(sub, cfg, t[0], init["gps_t"])
+        aid = aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
         gps_t, gps_p, gps_v = aid["gps"]
         baro_t, baro_z, _ = aid["baro"]
         mag_t, mag_m, _ = aid["mag"]
@@ -816,7 +834,7 @@ def run_segments(streams, cfg, assumed, par, segment):
     return out
 
 
-def aiding_streams(sub, cfg, t0, t_fix0):
+def aiding_streams(sub, cfg, t0, t_fix0, t_baro0=np.nan):
     """The aiding measurements a segment starting at ``t0`` fuses, as contiguous arrays:
     ``{name: (t, values, values2)}`` for gps (position: NED on a flat Earth, else lat/lon/h;
     velocity), baro (height) and mag (field), empty when not fused; the fix that initialized
@@ -832,6 +850,8 @@ def aiding_streams(sub, cfg, t0, t_fix0):
         m = s["t"] >= t0 - 1e-9
         if name == "gps" and np.isfinite(t_fix0):
             m = s["t"] > t_fix0 + 1e-9  # the fix that initialized the state is not fused
+        if name == "baro" and np.isfinite(t_baro0):
+            m = s["t"] > t_baro0 + 1e-9  # nor the sample that set the baro bias
         out[name] = (np.ascontiguousarray(s["t"][m]), np.ascontiguousarray(s[key][m]),
                      np.ascontiguousarray(s[key2][m]) if key2 else empty3)
     return out
@@ -844,6 +864,12 @@ def levelling_times(rec, t):
     if rec.gps_flight:
         return np.zeros(0)
     return np.arange(t[0], t[-1] + 1e-9, 0.2)
+
+
+def prior_contradicted(y, s, cfg):
+    """Whether the innovation ``y`` of variance ``s`` lies beyond the filter's 1-dof gate:
+    the data contradict the prior (a state is then initialized from the data)."""
+    return y * y / s > chi2_gate(cfg.gate_prob, 1)
 
 
 def run_options(streams, cfg):

@@ -19,6 +19,7 @@ from filterpy.kalman import KalmanFilter
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.kinematic import (
     GpsReset,
+    curvature_drop,
     cv_matrices,
     events,
     local_level_output,
@@ -85,7 +86,33 @@ def initial(streams, assumed, cfg):
         P[6 + i, 6 + i] = max(gm[i] ** 2, 1e-12)
         P[i, 6 + i] = P[6 + i, i] = -min(gm[i] ** 2, 0.999 * sp[i] ** 2)
     P[9, 9] = max(assumed.baro_bias_init, 1e-3) ** 2
-    return x, P, float(gps["t"][0])
+    t0 = float(gps["t"][0])
+    j = first_baro(streams, cfg, t0)
+    r_b = max(assumed.baro_sigma, 1e-3) ** 2 * cfg.measurement_noise_scale
+    z = None if j is None else (
+        streams.baro["alt"][j] - streams.origin[2] - curvature_drop(x[:3])[0])
+    if z is not None and (z + x[2]) ** 2 / (P[9, 9] + P[2, 2] + r_b) > chi2_gate(
+            cfg.gate_prob, 1):
+        # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m below
+        # its GPS height: with a zero bias and a 30 m prior every sample was rejected): the
+        # bias from that sample against the fix's height; its error is the sample's noise
+        # plus the height's, db = n + dp_D
+        x[9] = z + x[2]
+        P[9, :] = P[2, :]
+        P[:, 9] = P[:, 2]
+        P[9, 9] = P[2, 2] + r_b
+        return x, P, t0, j
+    return x, P, t0, None
+
+
+def first_baro(streams, cfg, t0, within_s=1.0):
+    """Index of the baro sample that may set the initial baro bias: the first at or after
+    ``t0`` (s), within ``within_s``, when the filter fuses the baro; else None."""
+    b = streams.baro
+    if b is None or "baro" not in cfg.sensors or not len(b["t"]):
+        return None
+    j = int(np.searchsorted(b["t"], t0 - 1e-9))
+    return j if j < len(b["t"]) and b["t"][j] <= t0 + within_s else None
 
 
 def measurement_models(assumed, cfg):
@@ -135,13 +162,13 @@ class KF:
         cfg, am = self.config, self.assumed
         if streams.gps is None or "gps" not in cfg.sensors:
             raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
-        x0, P0, t0 = initial(streams, am, cfg)
+        x0, P0, t0, baro0 = initial(streams, am, cfg)
         kf = KalmanFilter(dim_x=10, dim_z=6)
         kf.x, kf.P = x0.copy(), P0.copy()
         models = measurement_models(am, cfg)
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
-        ev, times = events(streams, cfg.sensors, t0)
+        ev, times = events(streams, cfg.sensors, t0, baro0)
         n = len(times)
         X, P = np.empty((n, 10)), np.empty((n, 10, 10))
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)

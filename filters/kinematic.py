@@ -127,18 +127,18 @@ def curvature_drop(pos):
     return (pos[..., 0] ** 2 + pos[..., 1] ** 2) / (2.0 * E.A)
 
 
-def events(streams, sensors, t0):
+def events(streams, sensors, t0, baro0=None):
     """Merged aiding events from ``t0`` (s) on, ``(t, which, index)`` sorted (``which`` 0:
-    GPS fix, 1: baro sample), without the first GPS fix (the one that initializes the
-    state at ``t0``: fusing it again would count its information twice), and the step
-    times: ``t0`` and every event time."""
+    GPS fix, 1: baro sample), without the first GPS fix and the baro sample ``baro0`` (the
+    ones that initialize the state: fusing them again would count their information
+    twice), and the step times: ``t0`` and every event time."""
     ev = []
     for name in ("gps", "baro"):
         s = getattr(streams, name)
         if s is not None and name in sensors:
-            first = 1 if name == "gps" else 0
+            skip = 0 if name == "gps" else baro0
             ev += [(float(t), 0 if name == "gps" else 1, i)
-                   for i, t in enumerate(s["t"]) if i >= first and t >= t0]
+                   for i, t in enumerate(s["t"]) if i != skip and t >= t0]
     ev.sort()
     return ev, sorted({t0, *(e[0] for e in ev)})
 

@@ -247,7 +247,7 @@ class PF:
         if streams.gps is None or "gps" not in cfg.sensors:
             raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
         N = cfg.particles
-        x0, P0, t0 = initial(streams, am, cfg)
+        x0, P0, t0, baro0 = initial(streams, am, cfg)
         # particles: columns of Z (10, N), the sampled velocity and the means of the
         # linear states; Pl (7, 7) the linear states' covariance, the same for every
         # particle (the models are linear and shared: only the means depend on its path)
@@ -259,7 +259,7 @@ class PF:
         vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         resampler = resample.METHODS[cfg.resample]
-        ev, times = events(streams, cfg.sensors, t0)
+        ev, times = events(streams, cfg.sensors, t0, baro0)
         n = len(times)
         Xm, Pm = np.empty((n, 10)), np.empty((n, 10, 10))
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)

@@ -260,7 +260,7 @@ class UKF:
         s_r = cfg.measurement_noise_scale
         Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
         Rb = np.array([[par[K.R_B] ** 2 * s_r]])
-        aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"])
+        aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
         level_t = K.levelling_times(rec, t)
         ptr = dict.fromkeys(aid, 0)
         ptr["level"] = 0

@@ -186,6 +186,10 @@ def test_fuse_without_a_filter_runs_the_default_and_says_why_on_a_slow_imu(turn,
     assert info["filter"].startswith("kf-") and "9.6 Hz" in info["filter_choice"]
     assert cap.err.count("\n") == 1 and "below the 20 Hz" in cap.err
     assert info["rmse_pos_h"] <= info["rmse_gps_h"] + 0.1
+    # its baro reads 203 m below the GPS height: a zero bias with the 30 m prior rejected
+    # all 110 samples (NIS 44.5); the bias is now set from the first sample the prior
+    # contradicts
+    assert info["rejected_baro"] == 0 and info["mean_nis_baro"] < 3.0, info
 
 
 def test_a_log_without_reference_or_gps_still_fuses(store, capsys):
