@@ -45,7 +45,7 @@ DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5
 LOG_IMU_RATE_HZ = 100.0
 
 #: below this IMU rate (Hz) an INS cannot carry the attitude between samples (a PX4 log at
-#: 9.6 Hz: EKF 3.3 m against the raw GPS's 0.31 m, roll 10 deg), even with the sampling
+#: 9.6 Hz: EKF 3.5 m against the raw GPS's 0.22 m, roll 10 deg), even with the sampling
 #: noise of its instantaneous samples (filters.model.sampling_variance); 25 Hz logs work
 INS_MIN_RATE_HZ = 20.0
 
