@@ -42,7 +42,26 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
-from uavfusion.filters.gpsins import (
+from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
+    IA,
+    IBA,
+    IBB,
+    IBG,
+    IGE,
+    IMB,
+    IP,
+    ISA,
+    ISG,
+    IV,
+    NS,
+    NX,
+    XBA,
+    XBB,
+    XBG,
+    XGE,
+    XM,
+    XMA,
+    XMB,
     baro_height,
     field_angles,
     gps_fix,
@@ -66,17 +85,13 @@ from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import non_negative, positive
 
-NS = 38
-IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 37
-# nominal layout (39): pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33,
-# bb 34, ge 35-37, mb 38
-NX = 39
-XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
+# the error-state (NS) and nominal (NX) index space is the GPS/INS model's (one place):
+# nominal pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33, bb 34, ge 35-37,
+# mb 38
 # parameter vector layout
 (Q_G, Q_A, Q_BG, Q_BA, R_GWH, R_GWV, GM_H, GM_V, TAU_G, R_GV, R_B, Q_BB, R_M, Q_MB,
  N_PAR) = range(15)
 
-_A = E.A
 
 
 @njit(cache=True)
@@ -411,7 +426,8 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     position and velocity to it (:func:`reset_to_gps`); ``gstate`` (2,) carries that
     lock-out clock and the reset count across chunks.  ``level_t``: times at which a filter
     without GPS levels with the accelerometer taken as gravity
-    (:func:`~uavfusion.filters.gpsins.level_from_gravity`, noise variance ``opts[O_NOAID]``),
+    (:func:`~uavfusion.filters.gpsins.level_from_gravity`, noise sigma ``opts[O_NOAID]`` and
+    the maneuver ``level_variance`` sees),
     so that its tilt stays observable.
     ``q_samp`` (n, 2): the attitude and velocity variance of integrating instantaneous IMU
     samples (:func:`uavfusion.filters.model.sampling_variance`) added at each step.
@@ -566,7 +582,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
         while iff < level_t.shape[0] and level_t[iff] <= t + 1e-9:
             level_from_gravity(x, imu_f[k], yf, Hf)
             g = g_flat if flat else gravity(x[0], x[2])
-            Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, np.sqrt(opts[O_NOAID]))
+            Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, opts[O_NOAID])
             _update(x, P, yf, Hf, Rf, np.inf, flat)
             iff += 1
         for i in range(NX):
@@ -881,7 +897,7 @@ def run_options(streams, cfg):
     opts[O_SQ], opts[O_SR] = cfg.process_noise_scale, cfg.measurement_noise_scale
     opts[O_RESET] = cfg.gps_reset_s
     opts[O_MEAN] = float(bool(streams.imu.get("interval_mean", False)))
-    opts[O_NOAID] = cfg.no_gps_accel_sigma_mps2 ** 2
+    opts[O_NOAID] = cfg.no_gps_accel_sigma_mps2
     return opts
 
 

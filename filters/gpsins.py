@@ -30,20 +30,16 @@ from numba import njit
 
 from uavfusion.filters.ins import quat_to_dcm, radii_h
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_angle
 
-# error state (NS = 38) and nominal state (NX = 39) indices, as filters.ekf documents
+# the error state (NS = 38, documented in filters.ekf) and the nominal state (NX = 39):
+# pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33, bb 34, ge 35-37, mb 38
 NS = 38
 IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 37
 NX = 39
 XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
 
 _A = E.A
-
-
-@njit(cache=True)
-def wrap(a):
-    """An angle (rad) wrapped into [-pi, pi)."""
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 @njit(cache=True)
@@ -129,7 +125,7 @@ def mag_heading(x, m_b, dec, tan_incl, late, yaw_rate, y, H, h_tilt):
     declination; ``h_tilt = tan(I) (cos, sin)(dec - b_mag)``.  ``yaw_rate`` (rad/s)
     moves the heading back by ``late`` seconds."""
     psi_m = levelled_heading(x[6:10], m_b, dec)
-    y[0] = wrap(psi_m - (yaw_of(x[6:10]) - late * yaw_rate) - x[XMB])
+    y[0] = wrap_angle(psi_m - (yaw_of(x[6:10]) - late * yaw_rate) - x[XMB])
     for c in range(NS):
         H[0, c] = 0.0
     H[0, IA + 2] = -1.0

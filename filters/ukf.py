@@ -340,7 +340,7 @@ class UKF:
                     ptr["level"] += 1
                     z = np.empty(2)
                     level_from_gravity(x, f_m[k], z, Hf)
-                    Rf = np.eye(2) * level_variance(f_m[k], g_k, np.sqrt(opts[K.O_NOAID]))
+                    Rf = np.eye(2) * level_variance(f_m[k], g_k, opts[K.O_NOAID])
                     ukf.redraw()
                     zs = ukf.sigmas_f @ Hf.T
                     zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)

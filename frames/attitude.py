@@ -117,8 +117,8 @@ def dcm_to_quat_fast(C):
 
 
 @njit(cache=True)
-def _wrap(a):
-    """Angle (rad) into [-pi, pi)."""
+def wrap_angle(a):
+    """One angle (rad) into [-pi, pi), compiled (:func:`wrap_pi` for arrays)."""
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
@@ -143,5 +143,5 @@ def quat_to_euler_fast(q):
         else:
             roll, yaw = plus - minus, plus + minus
         pitch = theta2 - 0.5 * np.pi
-        out[i, 0], out[i, 1], out[i, 2] = _wrap(roll), pitch, _wrap(yaw)
+        out[i, 0], out[i, 1], out[i, 2] = wrap_angle(roll), pitch, wrap_angle(yaw)
     return out

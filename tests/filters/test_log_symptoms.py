@@ -151,8 +151,9 @@ def test_a_25hz_instantaneous_imu_keeps_the_filter_consistent(kind):
         k = out.t > 10.0
         out_nees.append(np.nanmean(nees(err, out.P, list(range(9)))[k]))
         h.append(np.sqrt(np.mean(err[k, 0] ** 2 + err[k, 1] ** 2)))
-    # without the sampling noise: NEES 40-60 and fixes rejected
-    assert np.mean(out_nees) < 2 * 9, out_nees
+    # without the sampling noise: NEES 40-60 and fixes rejected; with it 5.8-6.0 (dof 9):
+    # conservative, not inflated out of the test (a tenfold noise would put it near 1)
+    assert 9 / 3 < np.mean(out_nees) < 2 * 9, out_nees
     assert np.mean(h) < 0.8, h
 
 
