@@ -45,16 +45,10 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import resample
-from uavfusion.filters.base import chi2_gate, register
-from uavfusion.filters.kf import KfConfig, initial, kinematic_output, measurement_models, transition
-from uavfusion.filters.kinematic import (
-    GpsReset,
-    events,
-    measurement,
-    reset_to_fix,
-    tangent_velocity,
-)
-from uavfusion.frames import UavfusionError
+from uavfusion.filters.base import register
+from uavfusion.filters.kf import KfConfig
+from uavfusion.filters.kinematic import reset_to_fix, transition
+from uavfusion.filters.loop import KinematicFilter
 from uavfusion.frames.config import require
 
 
@@ -234,137 +228,152 @@ def _draw(x, P, N, rng):
 
 
 @register("pf", PfConfig)
-class PF:
-    """Rao-Blackwellized particle filter (see the module docstring)."""
+class PF(KinematicFilter):
+    """Rao-Blackwellized particle filter (see the module docstring) on the shared loop
+    (:class:`~uavfusion.filters.loop.KinematicFilter`).
+
+    The particles are columns of ``Z`` (10, N) in the PF's order (``ORDER``), ``Pl`` (7, 7)
+    the linear states' covariance, the same for every particle (the models are linear and
+    shared: only the means depend on its path).  A step's measurements are gated against
+    the predicted mixture and fused jointly in :meth:`end_step`; a reset draws a new cloud
+    after the step's update.
+    """
 
     def __init__(self, config, assumed, rng=None):
-        self.config, self.assumed = config, assumed
-        self.rng = rng if rng is not None else np.random.default_rng(0)
+        super().__init__(config, assumed, rng)
         self.keep_particles = False  #: set by the pipeline when the run is recorded
 
-    def run(self, streams):
-        cfg, am, rng = self.config, self.assumed, self.rng
-        if streams.gps is None or "gps" not in cfg.sensors:
-            raise UavfusionError(f"filter {cfg.filter_id} needs GPS")
-        N = cfg.particles
-        x0, P0, t0, baro0 = initial(streams, am, cfg)
-        # particles: columns of Z (10, N), the sampled velocity and the means of the
-        # linear states; Pl (7, 7) the linear states' covariance, the same for every
-        # particle (the models are linear and shared: only the means depend on its path)
-        Z, Pl, logw, w = _draw(x0, P0, N, rng)
-        mean_z, C_z = _moments(Z, w)
+    def initialize(self, x, P):
+        N = self.config.particles
+        self.Z, self.Pl, self.logw, self.w = _draw(x, P, N, self.rng)
+        self.mean_z, self.C_z = _moments(self.Z, self.w)
+        self.resampler = resample.METHODS[self.config.resample]
+        self.ess, self.clouds = [], []
+        self._begin(self._identity)
+
+    _identity = (np.eye(10), np.eye(10) * 1e-10)  #: the first step: nothing moves
+
+    def transition(self, dt):
+        """The shared model's F, Q in the PF's order; Q + 1e-10 I keeps the sampled block
+        positive definite."""
+        key = round(dt, 9)
+        if key not in self._trans:
+            F, Q = transition(dt, self.config, self.assumed)
+            Q = Q + np.eye(10) * 1e-10
+            self._trans[key] = (F[np.ix_(ORDER, ORDER)], Q[np.ix_(ORDER, ORDER)])
+        return self._trans[key]
+
+    def _begin(self, FQ):
+        """Start a step: each particle's joint (x, l) prediction has its own mean F z and
+        one shared covariance Sig; the mixture's moments follow from the cloud's."""
+        self.F, Q = FQ
+        Fl = self.F[:, NS:]
+        self.Sig = Fl @ self.Pl @ Fl.T + Q
+        self.moved = FQ is not self._identity
+        self.pred, self.Hs, self.zs, self.Rs, self.fix = None, [], [], [], None
+
+    def predict(self, F, Q):
+        self._begin((F, Q))
+
+    def _predicted(self):
+        if self.pred is None:
+            mean = self.F @ self.mean_z
+            self.pred = mean, self.F @ self.C_z @ self.F.T + self.Sig
+        return self.pred
+
+    def position(self):
+        return self._predicted()[0][NS:NS + 3]
+
+    def nis(self, z, H, R):
+        mean, Pp = self._predicted()
+        H = H[:, ORDER]
+        y = z - H @ mean
+        return float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
+
+    def update(self, z, H, R):
+        self.Hs.append(H[:, ORDER]), self.zs.append(z), self.Rs.append(R)
+
+    def reset(self, z, R):
+        self.fix = (z, R)  # locked out by the gate: reset after this step's update
+
+    def end_step(self, k):
+        cfg, rng, N = self.config, self.rng, self.config.particles
+        Z, Sig, F, Hs = self.Z, self.Sig, self.F, self.Hs
+        if not self.moved and not Hs and self.fix is None:  # the first step, nothing to fuse
+            self._keep()
+            self._begin(self._identity)
+            return
+        eps = rng.standard_normal((NS, N))
         none1, none2 = np.zeros(0), np.zeros((0, 10))
-        (Hg, Rg), (Hb, Rb) = measurement_models(am, cfg)
-        models = ((Hg[:, ORDER], Rg), (Hb[:, ORDER], Rb))
-        vel_t = tangent_velocity(streams)
-        gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
-        resampler = resample.METHODS[cfg.resample]
-        ev, times = events(streams, cfg.sensors, t0, baro0)
-        n = len(times)
-        Xm, Pm = np.empty((n, 10)), np.empty((n, 10, 10))
-        nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
-        resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
-        ess = np.empty(n)
-        clouds = []
-        k, t_prev, j, trans = -1, t0, 0, {}
-        for t in times:
-            k += 1
-            dt = t - t_prev
-            t_prev = t
-            key_t = round(dt, 9)
-            if key_t not in trans:
-                F_, Q_ = transition(dt, cfg, am) if dt > 0 else (np.eye(10), np.zeros((10, 10)))
-                Q_ = Q_ + np.eye(10) * 1e-10  # the sampled block is PD at dt = 0 too
-                trans[key_t] = (F_[np.ix_(ORDER, ORDER)], Q_[np.ix_(ORDER, ORDER)])
-            F, Q = trans[key_t]
-            # each particle's joint (x, l) prediction: its own mean F z, one shared
-            # covariance Sig; the mixture's moments follow from the cloud's
-            Fl = F[:, NS:]
-            Sig = Fl @ Pl @ Fl.T + Q
-            # gate each measurement of this time against the predicted mixture
-            Hs, zs, Rs, fix = [], [], [], None
-            if j < len(ev) and ev[j][0] == t:
-                mean = F @ mean_z
-                Pp = F @ C_z @ F.T + Sig
-            while j < len(ev) and ev[j][0] == t:
-                _, which, i = ev[j]
-                j += 1
-                z, H, R = measurement(streams, which, i, vel_t, mean[NS:NS + 3], models)
-                y = z - H @ mean
-                d2 = float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
-                nis[k, which] = d2
-                if d2 > gates[which]:
-                    rej[k, which] = True
-                    if which == 0 and lockout.rejected(t):
-                        fix = (z, R)  # locked out by the gate: reset after this step
-                    continue
-                if which == 0:
-                    lockout.accepted()
-                Hs.append(H), zs.append(z), Rs.append(R)
-            if dt <= 0 and not Hs and fix is None:  # the first step, nothing to fuse
-                ess[k] = 1.0 / np.sum(w * w)
-                Xm[k], Pm[k] = mean_z, C_z
-                Pm[k, NS:, NS:] += Pl
-                if self.keep_particles:
-                    clouds.append((Z[NS:NS + 3].T.astype(np.float32), w.astype(np.float32)))
-                continue
-            eps = rng.standard_normal((NS, N))
-            if not Hs:
-                L, G, Pl = _split(Sig)
-                _propagate(Z, F, eps, L, G, none2, none1, none2, none2, logw, NONE)
+        if not Hs:
+            L, G, Pl = _split(Sig)
+            _propagate(Z, F, eps, L, G, none2, none1, none2, none2, self.logw, NONE)
+        else:
+            H = np.vstack(Hs)
+            z = np.concatenate(self.zs)
+            R = np.zeros((len(z), len(z)))
+            o = 0
+            for Ri in self.Rs:
+                R[o:o + len(Ri), o:o + len(Ri)] = Ri
+                o += len(Ri)
+            if cfg.proposal == "optimal":
+                # weight by p(z | the particle's past), draw from its joint posterior
+                S = H @ Sig @ H.T + R
+                Si = np.linalg.inv(S)
+                K = Sig @ H.T @ Si
+                Sp = Sig - K @ S @ K.T
+                L, G, Pl = _split(0.5 * (Sp + Sp.T))
+                _propagate(Z, F, eps, L, G, H, z, Si, K, self.logw, OPTIMAL)
             else:
-                H = np.vstack(Hs)
-                z = np.concatenate(zs)
-                R = np.zeros((len(z), len(z)))
-                o = 0
-                for Ri in Rs:
-                    R[o:o + len(Ri), o:o + len(Ri)] = Ri
-                    o += len(Ri)
-                if cfg.proposal == "optimal":
-                    # weight by p(z | the particle's past), draw from its joint posterior
-                    S = H @ Sig @ H.T + R
-                    Si = np.linalg.inv(S)
-                    K = Sig @ H.T @ Si
-                    Sp = Sig - K @ S @ K.T
-                    L, G, Pl = _split(0.5 * (Sp + Sp.T))
-                    _propagate(Z, F, eps, L, G, H, z, Si, K, logw, OPTIMAL)
-                else:
-                    # draw from the prediction, weight by p(z | x, the past) with the
-                    # linear states marginalized, then their Kalman update
-                    L, G, Pl = _split(Sig)
-                    Hl = H[:, NS:]
-                    S = Hl @ Pl @ Hl.T + R
-                    Si = np.linalg.inv(S)
-                    K = Pl @ Hl.T @ Si
-                    Pl = Pl - K @ S @ K.T
-                    Pl = 0.5 * (Pl + Pl.T)
-                    _propagate(Z, F, eps, L, G, H, z, Si, K, logw, BOOTSTRAP)
-            logw -= logw.max()
-            w = np.exp(logw)
-            total = w.sum()
-            w /= total
-            logw -= np.log(total)
-            ess[k] = 1.0 / np.sum(w * w)
-            if fix is not None:
-                # re-initialize from the fix (filters.kinematic.reset_to_fix) and draw a
-                # new cloud around it, as at the start; the baro bias keeps its moments
-                mean_z, C_z = _moments(Z, w)
-                C_z[NS:, NS:] += Pl
-                x_r, P_r = reset_to_fix(mean_z[BACK], C_z[np.ix_(BACK, BACK)], *fix, am)
-                Z, Pl, logw, w = _draw(x_r, P_r, N, rng)
-                resets[k] = True
-            elif ess[k] < cfg.resample_threshold * N:
-                Z = _resample(Z, w, resampler, cfg.roughening, rng)
-                w = np.full(N, 1.0 / N)
-                logw = np.log(w)
+                # draw from the prediction, weight by p(z | x, the past) with the
+                # linear states marginalized, then their Kalman update
+                L, G, Pl = _split(Sig)
+                Hl = H[:, NS:]
+                S = Hl @ Pl @ Hl.T + R
+                Si = np.linalg.inv(S)
+                K = Pl @ Hl.T @ Si
+                Pl = Pl - K @ S @ K.T
+                Pl = 0.5 * (Pl + Pl.T)
+                _propagate(Z, F, eps, L, G, H, z, Si, K, self.logw, BOOTSTRAP)
+        self.Pl = Pl
+        logw = self.logw
+        logw -= logw.max()
+        w = np.exp(logw)
+        total = w.sum()
+        w /= total
+        logw -= np.log(total)
+        self.w = w
+        ess = 1.0 / np.sum(w * w)
+        if self.fix is not None:
+            # re-initialize from the fix (filters.kinematic.reset_to_fix) and draw a new
+            # cloud around it, as at the start; the baro bias keeps its moments
             mean_z, C_z = _moments(Z, w)
-            Xm[k], Pm[k] = mean_z, C_z
-            Pm[k, NS:, NS:] += Pl
-            if self.keep_particles:  # each particle's position (the mean it carries)
-                clouds.append((Z[NS:NS + 3].T.astype(np.float32), w.astype(np.float32)))
-        Xm, Pm = Xm[:, BACK], Pm[:, BACK][:, :, BACK]  # to the KF's order
-        out = kinematic_output(cfg, streams, np.array(times), Xm, Pm, nis, rej, resets)
-        out.extras["ess"] = ess
+            C_z[NS:, NS:] += Pl
+            x_r, P_r = reset_to_fix(mean_z[BACK], C_z[np.ix_(BACK, BACK)], *self.fix,
+                                    self.assumed)
+            self.Z, self.Pl, self.logw, self.w = _draw(x_r, P_r, N, rng)
+        elif ess < cfg.resample_threshold * N:
+            self.Z = _resample(Z, w, self.resampler, cfg.roughening, rng)
+            self.w = np.full(N, 1.0 / N)
+            self.logw = np.log(self.w)
+        self.mean_z, self.C_z = _moments(self.Z, self.w)
+        self._keep(ess)
+        self._begin(self._identity)
+
+    def _keep(self, ess=None):
+        """Buffer the step's effective sample size and, if asked, its cloud (each
+        particle's position, the mean it carries)."""
+        self.ess.append(1.0 / np.sum(self.w * self.w) if ess is None else ess)
         if self.keep_particles:
-            out.extras["particles"] = clouds
-        return out
+            self.clouds.append((self.Z[NS:NS + 3].T.astype(np.float32),
+                                self.w.astype(np.float32)))
+
+    def estimate(self):
+        C = self.C_z.copy()
+        C[NS:, NS:] += self.Pl
+        return self.mean_z[BACK], C[np.ix_(BACK, BACK)]
+
+    def finish(self, out):
+        out.extras["ess"] = np.array(self.ess)
+        if self.keep_particles:
+            out.extras["particles"] = self.clouds

@@ -8,6 +8,7 @@ identical output, and the NEES over the runs inside its 95 % chi-square bounds.
 
 import numpy as np
 import pytest
+import textbook_filter  # noqa: F401  (registers `textbook`: built with only predict/update)
 from scipy.stats import chi2
 
 from uavfusion.datasets.store import Store
@@ -38,9 +39,12 @@ SENSORS = {"imu": {"preset": "consumer"},
            "baro": {"drift_sigma_m": 0.0}}
 RUNS = 8
 SKIP_S = 10.0
-#: the truth does not accelerate: the kinematic filters are told so
-BENCH_CONFIG = {"kf": {"accel_psd": 1e-3}, "pf": {"accel_psd": 1e-3, "particles": 2000}}
 FILTERS = sorted(filter_registry())
+#: the truth does not accelerate: the kinematic filters (every filter with a white
+#: acceleration PSD) are told so
+BENCH_CONFIG = {k: {"accel_psd": 1e-3} for k, (c, _) in filter_registry().items()
+                if "accel_psd" in c.__dataclass_fields__}
+BENCH_CONFIG["pf"] = {**BENCH_CONFIG["pf"], "particles": 2000}
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +70,8 @@ def runs(bench):
 
 
 def test_every_filter_is_registered_with_a_config():
-    assert {"ekf", "ukf", "pf", "kf"} <= set(FILTERS)
+    # and the filter of tests/filters/conftest.py, written with only predict and update
+    assert {"ekf", "ukf", "pf", "kf", "textbook"} <= set(FILTERS)
 
 
 @pytest.mark.parametrize("kind", FILTERS)

@@ -12,6 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import textbook_filter  # noqa: F401  (registers `textbook`: built with only predict/update)
 
 from uavfusion.datasets.store import Store
 from uavfusion.filters.base import Streams
@@ -106,7 +107,8 @@ def test_recovers_from_an_outage_in_a_turn(kind, outage, turn):
         assert np.mean(c["gps_rejected"][k]) < 0.2, (seed, np.mean(c["gps_rejected"][k]))
         _check_reset_timing(res)
         k = np.flatnonzero(res.output.extras.get("gps_reset", []))
-        if kind in ("kf", "pf"):  # a constant-velocity model cannot follow the turn blind
+        if "imu" not in filter_registry()[kind][0].fusable:
+            # a constant-velocity model cannot follow the turn blind
             assert len(k) >= 1
         if len(k):  # an INS coasts through the outage: it needs no reset
             w = (c["t"] >= c["t"][k[0]]) & (c["t"] < c["t"][k[0]] + 3.0)
