@@ -29,7 +29,10 @@ from uavfusion.frames.config import (
 )
 
 REGISTRY = {}
+#: the aiding sensors, in the order every table, recording and report lists them; with the
+#: IMU, every sensor a generation, a log import or a filter knows
 AIDING = ("gps", "baro", "mag")
+SENSORS = ("imu", *AIDING)
 
 
 def register(type_name, config_cls):
@@ -54,12 +57,12 @@ class FilterConfig:
     init_pos_sigma_m: float = 0.0  #: 0: from the GPS model
     init_vel_sigma_mps: float = 0.0  #: 0: from the GPS model
     #: the sensors the filter can fuse (on an imported log it fuses all of these it has)
-    fusable: ClassVar[tuple] = ("imu", *AIDING)
+    fusable: ClassVar[tuple] = SENSORS
 
     def __post_init__(self):
         for s in self.sensors:
-            require(s in ("imu", *AIDING), "sensors", f"unknown sensor `{s}`"
-                    f"{suggest(str(s), ('imu', *AIDING))}")
+            require(s in SENSORS, "sensors", f"unknown sensor `{s}`"
+                    f"{suggest(str(s), SENSORS)}")
         require(0.5 < self.gate_prob <= 1.0, "gate_prob", "must be in (0.5, 1]")
         positive(self.process_noise_scale, "process_noise_scale")
         positive(self.measurement_noise_scale, "measurement_noise_scale")

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from uavfusion.filters.base import FilterConfig, Output, chi2_gate, register
+from uavfusion.filters.base import AIDING, FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
     IA,
     IBA,
@@ -69,7 +69,7 @@ from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-expor
     level_variance,
     mag_heading,
 )
-from uavfusion.filters.init import initial_state, leveling_jacobian
+from uavfusion.filters.alignment import initial_state, leveling_jacobian
 from uavfusion.filters.ins import (
     WS,
     gravity,
@@ -643,7 +643,7 @@ def _params(assumed, cfg):
 
 def initial_filter_state(streams, assumed, cfg):
     """Nominal x (NX,) and P (NS, NS) from the first measurements, and the
-    :func:`~uavfusion.filters.init.initial_state` they come from."""
+    :func:`~uavfusion.filters.alignment.initial_state` they come from."""
     use_mag = "mag" in cfg.sensors
     init = initial_state(streams, assumed, use_mag)
     x = np.zeros(NX)
@@ -998,7 +998,7 @@ def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
     biases["mag_heading_bias"] = (X[:, XMB], sd[:, IMB])
     out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
                  diverged=diverged)
-    for j, s in enumerate(("gps", "baro", "mag")):
+    for j, s in enumerate(AIDING):
         if s in cfg.sensors and getattr(streams, s) is not None:
             out.nis[s] = nis[:, j]
             out.rejected[s] = rej[:, j]

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import ekf as K
-from uavfusion.filters.base import chi2_gate, register
+from uavfusion.filters.base import AIDING, chi2_gate, register
 from uavfusion.filters.gpsins import (
     baro_height,
     gps_fix,
@@ -298,7 +298,7 @@ class UKF:
                 acc_n[:] = C @ (f_m[k] - x[K.XBA:K.XBA + 3])
                 g_k = g if flat else gravity(x[0], x[2])
                 acc_n[2] += g_k
-                for j, s in enumerate(("gps", "baro", "mag")):
+                for j, s in enumerate(AIDING):
                     at, av, av2 = aid[s]
                     while ptr[s] < len(at) and at[ptr[s]] <= t[k] + 1e-9:
                         i = ptr[s]

@@ -154,6 +154,7 @@ def cmd_generate(args):
 def load_filter_file(path, type_=None):
     """A filter TOML file: a ``[filter]`` table and an optional ``[sensors]`` table of what
     the filter sees per sensor (rate_hz, phase_s, dropout, outages)."""
+    from uavfusion.filters.base import SENSORS
     from uavfusion.frames.config import build, check_keys, load_toml
     from uavfusion.sensors.config import SELECT_KEYS, Selection
 
@@ -168,8 +169,9 @@ def load_filter_file(path, type_=None):
         table["type"] = type_
     selection = {}
     for name, sel in data.get("sensors", {}).items():
-        if name not in ("imu", "gps", "baro", "mag"):
-            raise UavfusionError(f"unknown sensor `{name}` in [sensors] of {source}")
+        if name not in SENSORS:
+            raise UavfusionError(f"unknown sensor `{name}` in [sensors] of {source} (one of "
+                                 f"{', '.join(SENSORS)})")
         check_keys(sel, SELECT_KEYS, f"[sensors.{name}]", source)
         selection[name] = build(Selection, sel, where=f"[sensors.{name}]", source=source)
     return table, selection, source

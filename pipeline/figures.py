@@ -12,6 +12,7 @@ import numpy as np
 import polars as pl
 
 from uavfusion.datasets.store import read_columns
+from uavfusion.filters.base import AIDING
 
 
 def _plt():
@@ -223,7 +224,7 @@ def write_report(exp_dir, summary, runs):
             f"<td>{_fmt(c.get(f'nis_{s}_epoch_fraction'), '.2f')}</td>"
             f"<td>{_ci(c[f'nis_{s}_bounds'])}</td>"
             f"<td>{html.escape(str(c.get(f'nis_{s}_verdict', '')))}</td></tr>"
-            for s in ("gps", "baro", "mag") if f"anis_{s}" in c)
+            for s in AIDING if f"anis_{s}" in c)
         for c in summary["consistency"])
     tt = "".join(
         f"<tr><td>{html.escape(t['a'])} - {html.escape(t['b'])}</td><td>{t['metric']}</td>"

@@ -148,7 +148,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
                              f"`uavfusion generate {traj.traj_id} --seeds {seed}`")
     tables, params, dense_dt = {}, {}, None
     integrated = not traj.is_log  # a generation's IMU is decimated by integration
-    for name in ("imu", "gps", "baro", "mag"):
+    for name in base.SENSORS:
         # the magnetometer is read even when not fused: it can initialize the heading
         if name not in have or (name not in sensors and name != "mag"):
             tables[name], params[name] = None, None
@@ -182,7 +182,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
         g = tables["gps"]
         assumed = dataclasses.replace(assumed, maneuver_psd=maneuver_psd(
             g["t"], np.column_stack([g["vel_n"], g["vel_e"], g["vel_d"]])))
-    for name in ("imu", "gps", "baro", "mag"):
+    for name in base.SENSORS:
         # every measurement is fused at its time of validity, the stamp less the sensor's
         # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon
         lag = getattr(assumed, f"{name}_latency")
@@ -451,7 +451,7 @@ def run_metrics(cols, gps, truth, dof, sparse_truth=False):
         e = np.column_stack([gps["pos_n"][k] - g["pos_n"], gps["pos_e"][k] - g["pos_e"]])
         m["rmse_gps_h"] = _rms(e)
         m["rmse_gps_d"] = _rms(gps["pos_d"][k] - g["pos_d"])
-    for s in ("gps", "baro", "mag"):
+    for s in base.AIDING:
         if f"{s}_nis" in cols:
             m[f"mean_nis_{s}"] = _nanmean(cols[f"{s}_nis"])
             m[f"rejected_{s}"] = int(np.sum(cols[f"{s}_rejected"]))

@@ -26,6 +26,7 @@ import numpy as np
 from uavfusion.datasets.logs import estimate_gps_lag, gps_vs_state
 from uavfusion.datasets.schema import TRUTH
 from uavfusion.datasets.store import table_from_columns, write_table, write_text
+from uavfusion.filters.base import AIDING
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import dump_toml, to_dict
 from uavfusion.pipeline.fusion import INS_MIN_RATE_HZ
@@ -90,7 +91,7 @@ def _latencies(log):
     validity, as the reader found them (``meta["latency_s"]``: each autopilot's meaning of
     its parameters); 0 for a sensor the reader says nothing of."""
     lat = log.meta.get("latency_s", {})
-    return {k: max(float(lat.get(k, 0.0)), 0.0) for k in ("gps", "baro", "mag")}
+    return {k: max(float(lat.get(k, 0.0)), 0.0) for k in AIDING}
 
 
 def gps_latency_check(log):

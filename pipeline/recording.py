@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uavfusion.filters.base import AIDING
 from uavfusion.frames import UavfusionError
 
 
@@ -169,7 +170,7 @@ def _events(res, streams, sel_rate=5.0):
             texts += [f"GPS outage starts ({gps['t'][g + 1] - gps['t'][g]:.1f} s)",
                       "GPS outage ends"]
             levels += ["WARN", "INFO"]
-    for s in ("gps", "baro", "mag"):
+    for s in AIDING:
         if f"{s}_rejected" in c:
             for i in np.flatnonzero(c[f"{s}_rejected"]):
                 times.append(c["t"][i])
@@ -265,7 +266,7 @@ def record_steps(rec, c, out, traj, streams, first_step):
                 cols.append(c[f"true_{name}"])
                 names.append("truth")
             rec.scalars(f"bias/{name}", t, np.column_stack(cols), names=names)
-    for s in ("gps", "baro", "mag"):
+    for s in AIDING:
         if f"{s}_nis" in c:
             k = np.isfinite(c[f"{s}_nis"])
             rec.scalars(f"nis/{s}", t[k], c[f"{s}_nis"][k])

@@ -93,3 +93,11 @@ def test_no_package_imports_upward_or_sideways():
             if LAYER[b] > LAYER[a] or (LAYER[b] == LAYER[a] and a != b):
                 up.append(f"{m} -> {d}")
     assert up == []
+
+
+def test_the_sensor_list_is_declared_once_and_every_part_knows_it():
+    # filters.base.SENSORS is the list; the generation's models (sensors.config.MODELS)
+    # cover exactly those, in the same order
+    from uavfusion.filters.base import SENSORS
+    from uavfusion.sensors.config import MODELS
+    assert tuple(MODELS) == SENSORS

@@ -157,7 +157,7 @@ def test_gravity_levelling_h_is_the_jacobian_of_its_innovation(flat):
 @pytest.mark.parametrize("rpy", [(0.5, 0.1, 1.0), (-0.3, -0.2, -2.5), (1.0, 0.4, 3.0),
                                  (0.6, -0.5, -1.0)])
 def test_levelling_in_motion_recovers_roll_and_pitch_in_a_turn(rpy):
-    from uavfusion.filters.init import level, level_in_motion
+    from uavfusion.filters.alignment import level, level_in_motion
 
     roll, pitch, yaw = rpy
     C_nb = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
