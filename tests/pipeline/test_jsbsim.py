@@ -1,0 +1,146 @@
+"""JSBSim as the truth source: the c172x flown along maneuvers by our autopilot gives a
+truth table as self-consistent as the maneuver truth, obeys turn physics and crabs into a
+crosswind with its ground track held."""
+
+import numpy as np
+import pytest
+from conftest import stack
+from scipy.spatial.transform import Rotation
+
+from uavfusion.filters.ins import strapdown
+from uavfusion.frames import UavfusionError
+from uavfusion.frames import earth as E
+from uavfusion.frames.config import build
+from uavfusion.pipeline.estimation_errors import rotation_error
+from uavfusion.pipeline.truth.spec import spec_from_toml
+
+pytest.importorskip("jsbsim")
+from uavfusion.pipeline.truth.jsbsim import JsbsimParams, simulate_jsbsim  # noqa: E402
+
+TURN = """
+name = "jsbsim_turn"
+rate_hz = 100
+earth = "wgs84"
+[start]
+lat_deg = 40.4
+lon_deg = -3.6
+alt_m = 1000.0
+speed_mps = 50.0
+heading_deg = 30.0
+[[segment]]
+type = "straight"
+duration_s = 15
+[[segment]]
+type = "turn"
+heading_change_deg = 200
+bank_deg = 25
+[[segment]]
+type = "straight"
+duration_s = 10
+"""
+STRAIGHT = TURN.replace("jsbsim_turn", "jsbsim_straight").split("[[segment]]")[0] + """
+[[segment]]
+type = "straight"
+duration_s = 40
+"""
+POS, VEL = ("pos_n", "pos_e", "pos_d"), ("vel_n", "vel_e", "vel_d")
+QUAT, ACC, GYR = ("q_x", "q_y", "q_z", "q_w"), ("acc_x", "acc_y", "acc_z"), ("gyr_x", "gyr_y",
+                                                                              "gyr_z")
+
+
+@pytest.fixture(scope="module")
+def turn():
+    spec = spec_from_toml(TURN)
+    return (spec, *simulate_jsbsim(spec, JsbsimParams()))
+
+
+def test_truth_is_self_consistent(turn):
+    spec, truth, forces, info = turn
+    t = truth["t"]
+    lat, h = np.radians(truth["lat"]), truth["alt"]
+    v_n = stack(truth, *VEL)
+    C_nb = Rotation.from_quat(stack(truth, *QUAT))
+    # d(v_n)/dt = C_nb f_b + g_n - (2 w_ie + w_en) x v_n; JSBSim's J2 gravity differs from
+    # the normal gravity of frames.earth by ~5e-5 m/s^2 (measured 2.1e-3 max, 1.4e-4 p99)
+    dv = np.gradient(v_n, t, axis=0)
+    model = C_nb.apply(stack(truth, *ACC)) + E.gravity_n(lat, h) - np.cross(
+        2 * E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n), v_n)
+    err = np.abs(dv - model)[2:-2]
+    assert err.max() < 5e-3 and np.percentile(err, 99) < 5e-4, (err.max(), np.percentile(
+        err, 99))
+    r_n, r_e = E.radii(lat)
+    rates = np.stack([v_n[:, 0] / (r_n + h), v_n[:, 1] / ((r_e + h) * np.cos(lat)),
+                      -v_n[:, 2]], 1)
+    num = np.gradient(np.stack([lat, np.radians(truth["lon"]), h], 1), t, axis=0)
+    assert np.abs(num - rates)[2:-2, :2].max() < 1e-10
+    assert np.abs(num - rates)[2:-2, 2].max() < 1e-3
+    # the stored inertial rates integrate to the attitude (step rotation = mean rate;
+    # measured 4.5e-7 rad/s)
+    w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n)
+    w_nb = stack(truth, *GYR) - C_nb.inv().apply(w_in)
+    step = (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None]
+    assert np.abs(step - 0.5 * (w_nb[1:] + w_nb[:-1])).max() < 1e-5
+    # a strapdown of the truth IMU stays on the truth
+    x0 = np.zeros(10)
+    x0[:3] = lat[0], np.radians(truth["lon"][0]), h[0]
+    x0[3:6], x0[6:10] = v_n[0], stack(truth, *QUAT)[0]
+    X = strapdown(x0, t, stack(truth, *ACC), stack(truth, *GYR), False, 0.0)
+    p = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat[0], np.radians(truth["lon"][0]),
+                          h[0])
+    assert np.linalg.norm(p - stack(truth, *POS), axis=1).max() < 0.5
+    assert np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1).max() < 1e-4
+    # forces over the mass are the specific force; the engine burns fuel
+    F = np.column_stack([forces["F_x"], forces["F_y"], forces["F_z"]])
+    np.testing.assert_allclose(F / info["mass_kg"][:, None], stack(truth, *ACC), rtol=1e-12)
+    assert info["mass_kg"][-1] < info["mass_kg"][0] - 0.05
+
+
+def test_turn_follows_the_path_and_obeys_turn_physics(turn):
+    spec, truth, _, info = turn
+    t = truth["t"]
+    assert abs(t[-1] - info["ref"]["t"][-1]) < 2.0  # no wind: on the reference's schedule
+    assert np.abs(info["cross_track_m"]).max() < 10.0
+    assert np.abs(info["height_error_m"]).max() < 10.0
+    # the steady part of the turn: rate = g tan(bank) / V, coordinated (no lateral force)
+    roll = truth["roll"]
+    k = (t > 25.0) & (t < 30.0)
+    assert np.degrees(roll[k]).mean() == pytest.approx(25.0, abs=2.0)
+    V = np.linalg.norm(stack(truth, *VEL), axis=1)
+    rate = np.gradient(np.unwrap(np.arctan2(truth["vel_e"], truth["vel_n"])), t)
+    g = float(E.gravity(np.radians(spec.start.lat_deg), spec.start.alt_m))
+    # (a real aircraft's lift tilts with its angle of attack and sideslip, its thrust along
+    # the nose: measured 3.6 % from the ideal; exactly, V dchi/dt is the specific force
+    # normal to the ground velocity, to the Coriolis term)
+    np.testing.assert_allclose(rate[k].mean(), (g * np.tan(roll[k]) / V[k]).mean(), rtol=0.05)
+    f_n = Rotation.from_quat(stack(truth, *QUAT)).apply(stack(truth, *ACC))
+    chi = np.arctan2(truth["vel_e"], truth["vel_n"])
+    f_normal = -np.sin(chi) * f_n[:, 0] + np.cos(chi) * f_n[:, 1]
+    np.testing.assert_allclose((V * rate)[k].mean(), f_normal[k].mean(), rtol=0.005)
+    assert np.abs(truth["acc_y"][k]).mean() < 0.1
+    # level: the lift's vertical part carries the weight
+    np.testing.assert_allclose(f_n[k, 2].mean(), -g, rtol=0.01)
+
+
+def test_crosswind_crabs_and_holds_the_ground_track():
+    spec = spec_from_toml(STRAIGHT)
+    w = 8.0  # from the left of a 30 deg track: the air moves towards 120 deg
+    wind = (w * np.cos(np.radians(120.0)), w * np.sin(np.radians(120.0)), 0.0)
+    truth, _, info = simulate_jsbsim(spec, JsbsimParams(wind_n_mps=wind))
+    k = truth["t"] > 5.0
+    course = np.degrees(np.arctan2(truth["vel_e"], truth["vel_n"]))[k]
+    assert np.abs(course - 30.0).max() < 1.0
+    assert np.abs(info["cross_track_m"]).max() < 3.0
+    # heading - course = -asin(w_perp / V_air): the nose into the wind
+    v_air = stack(truth, *VEL)[k] - np.array(wind)
+    crab = np.degrees(np.arcsin(w / np.linalg.norm(v_air, axis=1)))
+    d = (np.degrees(truth["yaw"][k]) - course + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(d.mean(), -crab.mean(), atol=0.3)
+
+
+def test_bad_input_is_named():
+    with pytest.raises(UavfusionError, match="earth = \"wgs84\""):
+        simulate_jsbsim(spec_from_toml(TURN.replace('"wgs84"', '"flat"')), JsbsimParams())
+    with pytest.raises(UavfusionError, match="`aircraft` in \\[jsbsim\\] of x.toml.*c172x"):
+        build(JsbsimParams, {"aircraft": "b747"}, where="[jsbsim]", source="x.toml")
+    with pytest.raises(UavfusionError, match="too strong"):
+        simulate_jsbsim(spec_from_toml(STRAIGHT), JsbsimParams(wind_n_mps=(-60.0, 0.0, 0.0)))
