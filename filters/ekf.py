@@ -41,6 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from uavfusion.filters import lockout
+from uavfusion.filters.alignment import initial_state, leveling_jacobian
 from uavfusion.filters.base import AIDING, FilterConfig, Output, chi2_gate, register
 from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
     IA,
@@ -69,7 +71,6 @@ from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-expor
     level_variance,
     mag_heading,
 )
-from uavfusion.filters.alignment import initial_state, leveling_jacobian
 from uavfusion.filters.ins import (
     WS,
     gravity,
@@ -411,7 +412,6 @@ def reset_to_gps(x, P, y, R, flat):
 (O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
 #: started being rejected (NaN while they are accepted) and the number of resets
-G_REJ0, G_RESETS = 0, 1
 
 
 @njit(cache=True)
@@ -423,7 +423,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     the state moved back to that time (:mod:`uavfusion.filters.gpsins`).  ``opts``
     (:data:`N_OPT`,) holds the scalars (O_*).  A GPS fix rejected after fixes have been
     rejected continuously for more than ``opts[O_RESET]`` seconds (0: never) resets
-    position and velocity to it (:func:`reset_to_gps`); ``gstate`` (2,) carries that
+    position and velocity to it (:func:`reset_to_gps`); ``gstate`` (3,) carries that
     lock-out clock and the reset count across chunks.  ``level_t``: times at which a filter
     without GPS levels with the accelerometer taken as gravity
     (:func:`~uavfusion.filters.gpsins.level_from_gravity`, noise sigma ``opts[O_NOAID]`` and
@@ -549,13 +549,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             o_nis[k, 0] = nis
             o_rej[k, 0] = not ok
             if ok:
-                gstate[G_REJ0] = np.nan
-            elif np.isnan(gstate[G_REJ0]):
-                gstate[G_REJ0] = t  # the lock-out clock starts at the first rejected fix
-            elif reset_s > 0.0 and t - gstate[G_REJ0] > reset_s:
+                lockout.accepted(gstate)
+            elif lockout.rejected(gstate, t, reset_s):
                 reset_to_gps(x, P, yg, Rg, flat)
-                gstate[G_REJ0] = np.nan
-                gstate[G_RESETS] += 1.0
                 o_reset[k] = True
             for i in range(6):
                 o_inn[k, i] = yg[i]
@@ -800,7 +796,7 @@ def run_segments(streams, cfg, assumed, par, segment):
     carried over, and ``segment(sub, x, P, init, k0, b0, rec, gstate)`` running its steps
     ``k0:b0`` into the :class:`Records` ``rec`` (returns ``(status, step)``, status 0 when
     it ran to the end, 1 or 2 when it diverged at ``step``); ``gstate`` is the GPS lock-out
-    state (:data:`G_REJ0`, :data:`G_RESETS`).  Returns the :class:`Output`."""
+    state (:mod:`uavfusion.filters.lockout`).  Returns the :class:`Output`."""
     imu = streams.imu
     if imu is None or len(imu["t"]) < 2:
         raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
@@ -808,7 +804,7 @@ def run_segments(streams, cfg, assumed, par, segment):
     rec.gps_flight = "gps" in cfg.sensors and streams.gps is not None and len(
         streams.gps["t"]) > 0
     t_all = rec.t
-    gstate = np.array([np.nan, 0.0])
+    gstate = lockout.new_state()
     status, k_bad, prev = 0, len(t_all), None
     for seg, (a0, b0) in enumerate(imu_segments(t_all, imu["acc"], imu["gyr"])):
         sub = window(streams, t_all[a0], t_all[b0 - 1])
@@ -832,7 +828,7 @@ def run_segments(streams, cfg, assumed, par, segment):
         if b0 - k0 < 2:
             continue
         rec.segment[k0:b0] = seg
-        gstate[G_REJ0] = np.nan
+        lockout.accepted(gstate)  # a new segment: no run of rejections
         status, kk = segment(sub, x, P, init, k0, b0, rec, gstate)
         if status:
             k_bad = kk

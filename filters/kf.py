@@ -7,7 +7,7 @@ by white acceleration of PSD ``accel_psd`` (m^2/s^3) (the shared model,
 then steps at every later GPS fix and baro sample (the shared loop,
 :mod:`uavfusion.filters.loop`); updates use filterpy's Joseph-form ``update`` after a
 chi-square gate.  A filter locked out by its gate
-resets to a fix (``gps_reset_s``, :class:`~uavfusion.filters.kinematic.GpsReset`); the
+resets to a fix (``gps_reset_s``, :mod:`uavfusion.filters.lockout`); the
 resets are ``extras["gps_reset"]``, a boolean per step.  The output's velocity is in the
 local-level NED frame at the estimated position (:mod:`uavfusion.filters.kinematic`).
 """

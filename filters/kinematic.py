@@ -66,35 +66,6 @@ def local_level_output(streams, X, P):
     return np.einsum("nij,nj->ni", C, X[:, 3:6]), 0.5 * (P6 + np.transpose(P6, (0, 2, 1)))
 
 
-class GpsReset:
-    """When a filter locked out by its own gate resets to a GPS fix.
-
-    A reset fires on a rejected fix once fixes have been received and rejected without an
-    accepted one in between for more than ``reset_s`` (s): from the first rejected fix
-    after the last accepted one.  So the first fix after an outage, however long, is only
-    gated; a reset needs ``reset_s`` of fixes that all disagree with the filter.  0: never.
-    """
-
-    def __init__(self, reset_s):
-        self.reset_s = float(reset_s)
-        self.t_first = None  #: time of the first rejection since the last accepted fix
-        self.count = 0
-
-    def accepted(self):
-        self.t_first = None
-
-    def rejected(self, t):
-        """Note a rejected fix at ``t`` (s); True when it resets the filter."""
-        if self.t_first is None:
-            self.t_first = t
-            return False
-        if self.reset_s > 0.0 and t - self.t_first > self.reset_s:
-            self.t_first = None
-            self.count += 1
-            return True
-        return False
-
-
 def reset_to_fix(x, P, z, Rg, assumed):
     """State (10,) and covariance (10, 10) re-initialized from a GPS fix.
 

@@ -4,7 +4,7 @@
 baro bias) initializes the state, then every later GPS fix and baro sample is an event in
 time order; at each event time the filter predicts, every measurement of that time is gated
 (chi-square on its NIS at ``gate_prob``), an accepted one is fused, a GPS lock-out by the
-gate resets the filter to a fix (``gps_reset_s``, :class:`~uavfusion.filters.kinematic.GpsReset`),
+gate resets the filter to a fix (``gps_reset_s``, :mod:`uavfusion.filters.lockout`),
 and the estimate is buffered.  The shared model (state order, F and Q, H and R, the first
 fix, the output) is :mod:`uavfusion.filters.kinematic`.
 
@@ -27,7 +27,6 @@ import numpy as np
 
 from uavfusion.filters.base import chi2_gate
 from uavfusion.filters.kinematic import (
-    GpsReset,
     events,
     initial,
     kinematic_output,
@@ -37,6 +36,7 @@ from uavfusion.filters.kinematic import (
     tangent_velocity,
     transition,
 )
+from uavfusion.filters.lockout import GpsReset
 from uavfusion.frames import UavfusionError
 
 GPS, BARO = 0, 1  #: event kinds, the columns of the NIS / rejected buffers

@@ -236,7 +236,7 @@ class PF(KinematicFilter):
     the linear states' covariance, the same for every particle (the models are linear and
     shared: only the means depend on its path).  A step's measurements are gated against
     the predicted mixture and fused jointly in :meth:`end_step`; a reset draws a new cloud
-    after the step's update.
+    at the fix after the step's prediction, fusing none of the step's measurements.
     """
 
     def __init__(self, config, assumed, rng=None):
@@ -291,10 +291,16 @@ class PF(KinematicFilter):
         return float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
 
     def update(self, z, H, R):
+        if self.fix is not None:
+            return  # the cloud is re-drawn at this step's fix: nothing is fused into it
         self.Hs.append(H[:, ORDER]), self.zs.append(z), self.Rs.append(R)
 
     def reset(self, z, R):
-        self.fix = (z, R)  # locked out by the gate: reset after this step's update
+        # locked out by the gate: the cloud moves without this step's measurements and is
+        # re-drawn at the fix (a baro sample of the same time is not fused into the
+        # discarded cloud; the KF fuses it after its reset)
+        self.fix = (z, R)
+        self.Hs, self.zs, self.Rs = [], [], []
 
     def end_step(self, k):
         cfg, rng, N = self.config, self.rng, self.config.particles

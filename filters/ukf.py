@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import ekf as K
+from uavfusion.filters import lockout
 from uavfusion.filters.base import AIDING, chi2_gate, register
 from uavfusion.filters.gpsins import (
     baro_height,
@@ -325,7 +326,8 @@ class UKF:
                         rec.inn[kk, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
                         if d2 > gates[j]:
                             rec.rej[kk, j] = True
-                            if s == "gps" and self._lockout(gstate, t[k], cfg):
+                            if s == "gps" and lockout.rejected(gstate, t[k],
+                                                                 float(cfg.gps_reset_s)):
                                 K._correct(x, ukf.x, flat)  # reset to the fix (filters.ekf)
                                 ukf.x = np.zeros(K.NS)
                                 gps_fix(x, av[i], av2[i], flat, late, acc_n, z, Hs)
@@ -333,7 +335,7 @@ class UKF:
                                 rec.reset[kk] = True
                             continue
                         if s == "gps":
-                            gstate[K.G_REJ0] = np.nan
+                            lockout.accepted(gstate)
                         self._update(ukf, x, z, R, zs, zp, S, flat,
                                      (K.IA, K.IA + 2) if s == "mag" else None)
                 while ptr["level"] < len(level_t) and level_t[ptr["level"]] <= t[k] + 1e-9:
@@ -352,19 +354,6 @@ class UKF:
         K._correct(x, ukf.x, flat)  # the segment's end state, for the next one
         P[:, :] = ukf.P
         return 0, b0
-
-    @staticmethod
-    def _lockout(gstate, t, cfg):
-        """Book a rejected GPS fix; True when it should reset the filter (fixes rejected
-        for more than ``gps_reset_s``)."""
-        if np.isnan(gstate[K.G_REJ0]):
-            gstate[K.G_REJ0] = t
-            return False
-        if cfg.gps_reset_s and t - gstate[K.G_REJ0] > cfg.gps_reset_s:
-            gstate[K.G_REJ0] = np.nan
-            gstate[K.G_RESETS] += 1
-            return True
-        return False
 
     @staticmethod
     def _update(ukf, x, z, R, zs, zp, S, flat, consider=None):

@@ -17,7 +17,8 @@ import textbook_filter  # noqa: F401  (registers `textbook`: built with only pre
 from uavfusion.datasets.store import Store
 from uavfusion.filters.base import Streams
 from uavfusion.filters.kf import KF, KfConfig
-from uavfusion.filters.kinematic import GpsReset, local_level_output, reset_to_fix
+from uavfusion.filters.kinematic import local_level_output, reset_to_fix
+from uavfusion.filters.lockout import GpsReset
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.filters.pf import PF, PfConfig
 from uavfusion.pipeline.fusion import filter_registry, run_fusion
@@ -156,6 +157,12 @@ def test_gps_reset_clock_starts_at_the_first_rejection():
     never = GpsReset(0.0)
     never.rejected(0.0)
     assert not never.rejected(1e6)
+    # one fix rejected before an outage and the first after it: no run of rejections yet
+    # (the gap is longer than reset_s), only gated
+    gap = GpsReset(5.0)
+    assert not gap.rejected(100.0)
+    assert not gap.rejected(200.0)
+    assert not gap.rejected(204.0) and gap.rejected(205.2)
 
 
 def test_reset_covariance_is_a_fresh_start_from_the_fix():
