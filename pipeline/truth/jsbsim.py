@@ -38,6 +38,7 @@ at the new state, so each row pairs the state at ``t_k`` with the forces compute
 """
 
 import math
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,7 +86,9 @@ class JsbsimParams:
                 "wind_n_mps", "must be three finite numbers (north, east, down m/s)")
 
 
-def _fdm(spec, params, terrain_m):
+def _fdm(spec, params, terrain_m, outdir):
+    """A trimmed JSBSim at the spec's start, the ground at ``terrain_m`` (m), its CSV
+    outputs (if any) in ``outdir``."""
     try:
         import jsbsim
     except ImportError:
@@ -94,8 +97,11 @@ def _fdm(spec, params, terrain_m):
     jsbsim.FGJSBBase().debug_lvl = 0  # no banner on stdout
     fdm = jsbsim.FGFDMExec(None)
     fdm.set_debug_level(0)
+    # the aircraft files name CSV outputs: into a folder that is removed, not the user's
+    fdm.set_output_path(outdir)
     if not fdm.load_model(params.aircraft):
         raise UavfusionError(f"JSBSim could not load aircraft `{params.aircraft}`")
+    fdm.disable_output()
     fdm.set_dt(1.0 / spec.rate_hz)
     st = spec.start
     w = np.asarray(params.wind_n_mps, float)
@@ -111,7 +117,7 @@ def _fdm(spec, params, terrain_m):
     v_g = (uw + math.sqrt(disc)) * u
     v_air = v_g - w
     for k, v in {"ic/lat-geod-deg": st.lat_deg, "ic/long-gc-deg": st.lon_deg,
-                 "ic/h-sl-ft": st.alt_m / FT, "ic/terrain-elevation-ft": terrain_m / FT,
+                 "ic/terrain-elevation-ft": terrain_m / FT, "ic/h-sl-ft": st.alt_m / FT,
                  "ic/vw-mag-fps": math.hypot(w[0], w[1]) / FT,
                  "ic/vw-dir-deg": math.degrees(math.atan2(w[1], w[0])),
                  "ic/psi-true-deg": math.degrees(math.atan2(v_air[1], v_air[0])),
@@ -122,7 +128,6 @@ def _fdm(spec, params, terrain_m):
     # body rate at the start of the step): the stored rates then integrate to the attitude
     fdm["simulation/integrator/position/rotational"] = 7
     fdm.run_ic()
-    fdm["atmosphere/wind-down-fps"] = w[2] / FT
     fdm["propulsion/set-running"] = -1
     fdm["fcs/mixture-cmd-norm"] = 0.9
     try:
@@ -131,6 +136,7 @@ def _fdm(spec, params, terrain_m):
         raise UavfusionError(f"JSBSim aircraft `{params.aircraft}` cannot trim at "
                              f"{st.speed_mps} m/s and {st.alt_m} m: start.speed_mps should be "
                              f"within its flight envelope ({exc})") from None
+    fdm["atmosphere/wind-down-fps"] = w[2] / FT  # (the trim keeps only the horizontal wind)
     return fdm
 
 
@@ -257,8 +263,51 @@ def _forces(fdm):
             fdm["inertia/mass-slugs"] * SLUG]
 
 
+def gear_height(fdm):
+    """Height (m) of the centre of gravity above the main wheels' contact points: the
+    highest of the three lowest contact points (a tricycle's mains; JSBSim's structural z is
+    up, in inches)."""
+    z = []
+    for i in range(32):
+        try:
+            z.append(fdm[f"gear/unit[{i}]/z-position"])
+        except KeyError:
+            break
+    if len(z) < 3:
+        return 0.0
+    return (fdm["inertia/cg-z-in"] - sorted(z)[2]) * 0.0254
+
+
+class TangentPlane:
+    """Geodetic (rad, m) to NED (m) in the tangent plane at the start, on scalars (the
+    guidance's position, every step; the same map as ``geodetic_to_ned``)."""
+
+    def __init__(self, lat0, lon0, h0):
+        self.o = self._ecef(lat0, lon0, h0)
+        sl, cl, so, co = math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0)
+        self.C = ((-sl * co, -sl * so, cl), (-so, co, 0.0), (-cl * co, -cl * so, -sl))
+
+    @staticmethod
+    def _ecef(lat, lon, h):
+        sl, cl = math.sin(lat), math.cos(lat)
+        N = E.A / math.sqrt(1.0 - E.E2 * sl * sl)
+        return ((N + h) * cl * math.cos(lon), (N + h) * cl * math.sin(lon),
+                (N * (1.0 - E.E2) + h) * sl)
+
+    def __call__(self, lat, lon, h):
+        x = self._ecef(lat, lon, h)
+        d = (x[0] - self.o[0], x[1] - self.o[1], x[2] - self.o[2])
+        return tuple(r[0] * d[0] + r[1] * d[1] + r[2] * d[2] for r in self.C)
+
+
 def simulate_jsbsim(spec, params):
     """Fly ``spec`` (its start, maneuvers and rate) with JSBSim.
+
+    A flight whose last segment is a landing touches down on a runway at the landing's
+    height: the ground is put there when the landing segment begins (before, it lies
+    far below the flight), and the landing's path is raised by the height of the centre
+    of gravity above the main wheels, so that the wheels, not the centre of gravity, fly
+    the glide slope and the flare.
 
     Parameters
     ----------
@@ -277,54 +326,66 @@ def simulate_jsbsim(spec, params):
         ``ref``: the reference profile (:func:`~uavfusion.pipeline.truth.trajectory.profile`)
         whose ground path the autopilot followed; ``mass_kg`` (n,); ``path_index`` (n,)
         the path point abreast of the aircraft, ``cross_track_m`` (n,) the distance right of
-        the path, ``height_error_m`` (n,) above it.
+        the path, ``height_error_m`` (n,) above it (the landing's raised path);
+        ``touchdown`` the row of the touchdown (None: no landing).
     """
     if spec.earth != "wgs84":
         raise UavfusionError("dynamics = \"jsbsim\" needs earth = \"wgs84\" (JSBSim's Earth "
                              f"is round and rotates), got earth = {spec.earth!r}")
     phases, g_ref = compile_phases(spec)
-    t_ref = output_times(spec)
-    ref = profile(spec, t_ref, phases, g_ref)
+    ref = profile(spec, output_times(spec), phases, g_ref)
+    with tempfile.TemporaryDirectory(prefix="uavfusion-jsbsim-") as outdir:
+        return _fly(spec, params, ref, outdir)
+
+
+def _fly(spec, params, ref, outdir):
     lands = spec.segments[-1].type == "landing"
-    # the ground: the runway where the flight lands, else well below the lowest point
-    terrain = float(ref["h"][-1]) if lands else float(ref["h"].min()) - 300.0
-    fdm = _fdm(spec, params, terrain)
+    landing = ref["segment"] == len(spec.segments) - 1 if lands else np.zeros(len(ref["t"]),
+                                                                                bool)
+    runway = float(ref["h"][-1])
+    below = float(ref["h"].min()) - 300.0  # the ground before any landing
+    fdm = _fdm(spec, params, below, outdir)
+    lift = gear_height(fdm) if lands else 0.0
+    ref = {**ref, "pos_n": ref["pos_n"] - np.where(landing, lift, 0.0)[:, None] * [0, 0, 1]}
     st = spec.start
     lat0, lon0, h0 = math.radians(st.lat_deg), math.radians(st.lon_deg), st.alt_m
     g = float(E.gravity(lat0, h0))
     path = Path(ref, spec.rate_hz)
     ap = Autopilot(fdm, 1.0 / spec.rate_hz, path, g)
-    rn, re_ = E.radii(lat0)
-    r_n, r_e = float(rn + h0), float((re_ + h0) * math.cos(lat0))
-    n_max = int(MAX_DURATION * len(t_ref)) + 1
+    ned = TangentPlane(lat0, lon0, h0)
+    in_landing = landing.tolist()
+    n_max = int(MAX_DURATION * len(ref["t"])) + 1
     S, Fo = np.empty((n_max, 12)), np.empty((n_max, 7))
     J = np.empty(n_max, np.int64)
-    k = 0
+    k, ground, touchdown = 0, below, None
     while True:
         if k:
             fdm.run()  # the state at t_k (moved by the accelerations at t_k-1), its forces
         S[k], Fo[k] = _state(fdm), _forces(fdm)
         row = S[k]
-        # the guidance's position: the local-level offset from the start (m; its error
-        # against the tangent plane, ~d^2/R, is centimetres over kilometres)
-        p_n = ((row[0] - lat0) * r_n, (row[1] - lon0) * r_e, h0 - row[2])
+        p_n = ned(row[0], row[1], row[2])
         cmd = ap.command(fdm, p_n, row[3:6].tolist())
         J[k] = path.j
         for name, c in zip(("aileron", "elevator", "rudder", "throttle"), cmd, strict=True):
             fdm[f"fcs/{name}-cmd-norm"] = c
         k += 1
+        if in_landing[path.j] and ground != runway:
+            ground = runway
+            fdm["position/terrain-elevation-asl-ft"] = runway / FT
+        if fdm["gear/wow"]:
+            if not in_landing[path.j]:
+                raise UavfusionError(f"the JSBSim {params.aircraft} touched the ground at "
+                                     f"t = {k / spec.rate_hz:.1f} s of {spec.name}, before "
+                                     "its landing")
+            touchdown = k - 1
+            break
         if path.done:
             break
-        if fdm["gear/wow"] if lands else False:
-            break  # touchdown
         if k == n_max:
             raise UavfusionError(f"the JSBSim {params.aircraft} did not reach the end of "
                                  f"{spec.name} in {MAX_DURATION:g} x its planned time (wind "
                                  f"{params.wind_n_mps} m/s against a "
                                  f"{st.speed_mps} m/s flight?)")
-        if row[2] - terrain < 1.0 and not lands:
-            raise UavfusionError(f"the JSBSim {params.aircraft} hit the ground at "
-                                 f"t = {k / spec.rate_hz:.1f} s of {spec.name}")
     S, Fo = S[:k], Fo[:k]
     t = np.arange(k) / spec.rate_hz
     lat, lon, h = S[:, 0], S[:, 1], S[:, 2]
@@ -341,5 +402,6 @@ def simulate_jsbsim(spec, params):
     chi = np.asarray(path.chi)[j]
     d = pos_n - ref["pos_n"][j]
     return truth, forces, {"ref": ref, "mass_kg": Fo[:, 6], "path_index": j,
+                           "touchdown": touchdown,
                            "cross_track_m": -np.sin(chi) * d[:, 0] + np.cos(chi) * d[:, 1],
                            "height_error_m": -d[:, 2]}

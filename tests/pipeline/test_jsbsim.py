@@ -43,6 +43,22 @@ STRAIGHT = TURN.replace("jsbsim_turn", "jsbsim_straight").split("[[segment]]")[0
 type = "straight"
 duration_s = 40
 """
+LANDING = TURN.replace("jsbsim_turn", "jsbsim_landing").replace("alt_m = 1000.0", "alt_m = 600.0"
+    ).replace("speed_mps = 50.0", "speed_mps = 45.0").split("[[segment]]")[0] + """
+[[segment]]
+type = "straight"
+duration_s = 10
+[[segment]]
+type = "accelerate"
+to_speed_mps = 38
+duration_s = 15
+[[segment]]
+type = "landing"
+glide_slope_deg = 3
+flare_alt_m = 10
+touchdown_speed_mps = 30
+runway_alt_m = 560
+"""
 POS, VEL = ("pos_n", "pos_e", "pos_d"), ("vel_n", "vel_e", "vel_d")
 QUAT, ACC, GYR = ("q_x", "q_y", "q_z", "q_w"), ("acc_x", "acc_y", "acc_z"), ("gyr_x", "gyr_y",
                                                                               "gyr_z")
@@ -144,3 +160,29 @@ def test_bad_input_is_named():
         build(JsbsimParams, {"aircraft": "b747"}, where="[jsbsim]", source="x.toml")
     with pytest.raises(UavfusionError, match="too strong"):
         simulate_jsbsim(spec_from_toml(STRAIGHT), JsbsimParams(wind_n_mps=(-60.0, 0.0, 0.0)))
+
+
+def test_a_long_leg_stays_on_the_tangent_plane_path():
+    # 8 km from the start the tangent plane is 5 m above the local level (d^2 / 2R): the
+    # guidance works in the plane the path is in
+    spec = spec_from_toml(STRAIGHT.replace("duration_s = 40", "duration_s = 160"))
+    truth, _, info = simulate_jsbsim(spec, JsbsimParams())
+    assert np.hypot(truth["pos_n"][-1], truth["pos_e"][-1]) > 7500.0
+    assert np.abs(info["height_error_m"]).max() < 1.5
+    assert np.abs(info["cross_track_m"]).max() < 3.0
+
+
+def test_landing_touches_down_on_the_runway_mains_first():
+    spec = spec_from_toml(LANDING)
+    truth, _, info = simulate_jsbsim(spec, JsbsimParams())
+    k = info["touchdown"]
+    assert k == len(truth["t"]) - 1
+    ref = info["ref"]
+    # on the runway (the wheels: the centre of gravity 1.37 m above them), nose up, a
+    # gentle sink, near the reference's touchdown (measured: 74 m short, 0.7 m/s, 2.2 deg;
+    # the c172 cannot bleed its approach speed in the flare as fast as the reference does)
+    assert 0.5 < truth["alt"][k] - 560.0 < 2.0
+    assert truth["pitch"][k] > 0.0
+    assert truth["vel_d"][k] < 1.5
+    d = np.hypot(truth["pos_n"][k] - ref["pos_n"][-1, 0], truth["pos_e"][k] - ref["pos_n"][-1, 1])
+    assert d < 200.0
