@@ -38,12 +38,24 @@ def rng_for(traj_id, seed, *stream):
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=key))
 
 
-def generate_seed(truth, traj_id, seed, config, sensors=None):
-    """Dense tables ``{sensor: columns}`` of one seed (pure: nothing is written)."""
+def generate_seed(truth, traj_id, seed, config, sensors=None, realized=None):
+    """Dense tables ``{sensor: columns}`` of one seed (pure: nothing is written).
+
+    A sensor's faults (:mod:`uavfusion.sensors.faults`) act on its fault-free table with
+    their own stream ``rng_for(traj_id, seed, sensor, "faults")``; what they did (drawn
+    windows, bursts) goes into the dict ``realized`` under the sensor's name."""
+    from uavfusion.sensors import faults
+
     out = {}
     for spec in config.sensors:
         if sensors is None or spec.name in sensors:
             out[spec.name] = spec.simulate(truth, rng_for(traj_id, seed, spec.name))
+            if spec.faults:
+                out[spec.name], done = faults.apply(
+                    spec.name, out[spec.name], truth, spec.faults, spec.params,
+                    rng_for(traj_id, seed, spec.name, "faults"))
+                if realized is not None:
+                    realized[spec.name] = done
     return out
 
 
@@ -73,14 +85,20 @@ def _todo(store, traj_id, seed, config, force, healed):
 
 
 def write_seed(store, traj_id, seed, config, truth, sensors):
-    tables = generate_seed(truth, traj_id, seed, config, sensors)
+    from uavfusion.sensors.faults import FAULT_COLUMNS
+
+    realized = {}
+    tables = generate_seed(truth, traj_id, seed, config, sensors, realized)
     for name, cols in tables.items():
         spec = config[name]
         meta = {"kind": "measurements", "trajectory": traj_id, "seed": seed, "sensor": name,
                 "config_hash": spec.config_hash, "config": spec.model_toml(),
                 "preset": spec.preset or ""}
+        if name in realized:  # the faults' drawn windows: the truth of when each acted
+            meta["faults"] = realized[name]
         write_table(store.measurement_path(traj_id, seed, name),
-                    table_from_columns(cols, meta, float32=FLOAT32.get(name, ())))
+                    table_from_columns(cols, meta, float32=FLOAT32.get(name, set())
+                                       | set(FAULT_COLUMNS[name]) & set(cols)))
 
 
 _W = {}

@@ -183,7 +183,7 @@ def sensor_spec(store, traj_id, seed, sensor):
         if spec is None:
             raise UavfusionError(f"no readable generation or experiment of the store holds "
                                  f"its `{sensor}` config {want}")
-        return SensorSpec(sensor, spec.params, spec.preset, Selection())
+        return SensorSpec(sensor, spec.params, spec.preset, Selection(), spec.faults)
     if want is None and len(configs) != 1:
         raise UavfusionError(
             f"no estimates of seed {seed} name its `{sensor}` config and the other seeds hold "
@@ -192,7 +192,11 @@ def sensor_spec(store, traj_id, seed, sensor):
     meta = configs[want] if want is not None else next(iter(configs.values()))
     cfg = tomllib.loads(meta["config"])
     params = build(MODELS[sensor][0], cfg["params"], where=f"[{sensor}]", source="metadata")
-    spec = SensorSpec(sensor, params, cfg.get("preset") or None, Selection())
+    from uavfusion.sensors.faults import fault_from_table
+
+    flts = tuple(fault_from_table(sensor, f, where=f"[[{sensor}.fault]] {i}", source="metadata")
+                 for i, f in enumerate(cfg.get("fault", [])))
+    spec = SensorSpec(sensor, params, cfg.get("preset") or None, Selection(), flts)
     if spec.config_hash != meta["config_hash"]:
         raise UavfusionError(f"the `{sensor}` config stored with hash {meta['config_hash']} "
                              f"now hashes to {spec.config_hash} (made by other code)")

@@ -7,11 +7,14 @@
     [gps]  pos_sigma_h_m = 2.5   pos_tau_s = 60   rate_hz = 5   outages = [[300, 330]]
     [baro] quantization_m = 0.1   bias_m = 30
     [mag]  declination_deg = 1.2 inclination_deg = 55 intensity_ut = 45
+    [[gps.fault]]  kind = "ramp"  start_s = 120  duration_s = 60  rate_mps = 0.5
 
 Model keys are the fields of each sensor's params dataclass (a preset fills them first, the
 user's values override it).  Selection keys (``rate_hz``, ``phase_s``, ``dropout``,
 ``outages``) do not change the dense generation; they say what a fusion run is fed (the
 IMU's ``rate_hz`` decimates by integration, :func:`uavfusion.sensors.select.select_imu`).
+``fault`` (an array of tables) lists the sensor's faults, :mod:`uavfusion.sensors.faults`;
+they are part of the model (and of its hash only when there are any).
 """
 
 import math
@@ -27,7 +30,7 @@ from uavfusion.frames.config import (
     suggest,
     to_dict,
 )
-from uavfusion.sensors import baro, gps, imu, mag
+from uavfusion.sensors import baro, faults, gps, imu, mag
 
 MODELS = {
     "imu": (imu.ImuParams, imu.simulate, imu.PRESETS),
@@ -74,10 +77,13 @@ class SensorSpec:
     params: object
     preset: str | None
     selection: Selection
+    faults: tuple = ()  #: of sensors.faults.Fault, in the order they act
 
     def model_toml(self):
-        return dump_toml({"sensor": self.name, "preset": self.preset or "",
-                          "params": to_dict(self.params)})
+        d = {"sensor": self.name, "preset": self.preset or "", "params": to_dict(self.params)}
+        if self.faults:  # absent when fault-free: the hashes of existing generations hold
+            d["fault"] = [faults.fault_dict(f) for f in self.faults]
+        return dump_toml(d)
 
     @property
     def config_hash(self):
@@ -107,6 +113,8 @@ class SensorsConfig:
             sel = {k: v for k, v in to_dict(s.selection).items() if v not in (None, [], ())}
             d[s.name] = {**({"preset": s.preset} if s.preset else {}), **to_dict(s.params),
                          **sel}
+            if s.faults:
+                d[s.name]["fault"] = [faults.fault_dict(f) for f in s.faults]
         return dump_toml(d)
 
 
@@ -120,7 +128,7 @@ def sensor_from_table(name, table, source, where=None):
         raise UavfusionError(f"{where} of {source} must be a table")
     cls, _, presets = MODELS[name]
     model_keys = {f.name for f in fields(cls)}
-    allowed = model_keys | SELECT_KEYS | {"preset"}
+    allowed = model_keys | SELECT_KEYS | {"preset", "fault"}
     for key in table:
         if key in RENAMED:
             raise UavfusionError(f"`{key}` in {where} of {source} was the Gauss-Markov "
@@ -139,7 +147,15 @@ def sensor_from_table(name, table, source, where=None):
     params = build(cls, values, where=where, source=source)
     sel = build(Selection, {k: v for k, v in table.items() if k in SELECT_KEYS}, where=where,
                 source=source)
-    return SensorSpec(name, params, preset, sel)
+    raw = table.get("fault", [])
+    if isinstance(raw, dict):
+        raw = [raw]
+    if not isinstance(raw, list):
+        raise UavfusionError(f"`fault` in {where} of {source} must be an array of tables "
+                             f"[[{where.strip('[]')}.fault]]")
+    flts = tuple(faults.fault_from_table(name, f, where=f"[[{where.strip('[]')}.fault]] {i}",
+                                         source=source) for i, f in enumerate(raw))
+    return SensorSpec(name, params, preset, sel, flts)
 
 
 def sensors_from_dict(data, source):
