@@ -17,7 +17,9 @@ A run flows through the modules in this order (each stage reads and writes the s
   filters, evaluation); :mod:`~uavfusion.pipeline.montecarlo` runs their jobs on an
   executor.
 * :mod:`~uavfusion.pipeline.evaluate` -- metrics tables over the stored runs (polars);
-  :mod:`~uavfusion.pipeline.figures` -- their figures and HTML report.
+  :mod:`~uavfusion.pipeline.figures` -- their figures and HTML report;
+  :mod:`~uavfusion.pipeline.detection` -- the gate as a fault detector (events, false
+  alarms, time to detect).
 * :mod:`~uavfusion.pipeline.recording` and :mod:`~uavfusion.pipeline.view` -- Rerun
   recordings and the viewer.
 * :mod:`~uavfusion.pipeline.cli` -- the ``uavfusion`` command (imported by nothing here);
