@@ -16,8 +16,8 @@ fix) this module derives, without touching a filter:
   interval;
 - **time to detect** (:func:`time_to_detect`): per injected fault (the generation's
   ``faults`` metadata, :mod:`uavfusion.sensors.faults`) the first rejected update of its
-  sensor (any aiding sensor for an IMU fault) at or after its start and before its end plus
-  :data:`DETECT_GRACE_S`; none is a missed detection.  An outage has no update to gate:
+  sensor (any aiding sensor for an IMU fault) while it is active (its start to its end plus
+  :data:`DETECT_GRACE_S`); none is a missed detection.  An outage has no update to gate:
   it is detected by its timeout, the first filter step :data:`OUTAGE_TIMEOUT_UPDATES`
   median update intervals after the last fix before it.
 """
@@ -28,8 +28,10 @@ from uavfusion.datasets.store import read_metadata
 
 AIDING = ("gps", "baro", "mag")
 DOFS = {"gps": 6, "baro": 1, "mag": 1}
-#: a rejection this long after a fault ended (s) still detects it (the filter's error lags)
-DETECT_GRACE_S = 1.0
+#: a rejection this long after a fault ended (s) still detects it; 0: only while it acts (the
+#: end of a ramp the filter followed is a step back that the gate rejects, which is no
+#: detection of the ramp: racetrack_faults measured it 200.06 s after a 200 s ramp began)
+DETECT_GRACE_S = 0.0
 #: rejections this long after a fault ended (s) are not counted as false alarms
 FAULT_SETTLE_S = 30.0
 #: an outage is declared after this many median update intervals without a fix
@@ -125,18 +127,33 @@ def _windows(faults):
 
 def false_alarms(cols, faults, gate_prob):
     """Rejected updates per sensor outside every fault's window: ``{sensor: {"updates",
-    "rejected", "rate", "stated", "ci95"}}`` (``stated`` = ``1 - gate_prob``)."""
+    "rejected", "rate", "stated", "ci95"}}`` (``stated`` = ``1 - gate_prob``).
+
+    A fault's window runs from its start to :data:`FAULT_SETTLE_S` after its end, and a run
+    of consecutive rejections that begins inside it belongs to the fault to its last
+    rejection (a filter the fault dragged away rejects good fixes until it resets)."""
     t = np.asarray(cols["t"], float)
-    clean = np.ones(len(t), bool)
+    inside = np.zeros(len(t), bool)
     for a, b in _windows(faults):
-        clean &= ~((t >= a) & (t < b))
+        inside |= (t >= a) & (t < b)
     out = {}
     for s in AIDING:
         if f"{s}_nis" not in cols:
             continue
         rej = np.asarray(cols[f"{s}_rejected"], bool)
-        upd = (np.isfinite(np.asarray(cols[f"{s}_nis"], float)) | rej) & clean
-        n, k = int(upd.sum()), int((rej & upd).sum())
+        upd = np.isfinite(np.asarray(cols[f"{s}_nis"], float)) | rej
+        clean = ~inside
+        idx = np.flatnonzero(upd)
+        owned = False
+        for i in idx:  # rejection runs begun inside a fault's window are the fault's
+            if rej[i]:
+                owned = owned or bool(inside[i])
+                if owned:
+                    clean[i] = False
+            else:
+                owned = False
+        sel = upd & clean
+        n, k = int(sel.sum()), int((rej & sel).sum())
         out[s] = {"updates": n, "rejected": k, "rate": k / n if n else float("nan"),
                   "stated": 1.0 - gate_prob, "ci95": list(clopper_pearson(k, n))}
     return out

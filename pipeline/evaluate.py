@@ -51,7 +51,15 @@ Integrity: protection levels from each step's covariance for the integrity risk 
 :func:`protection_levels` for the counts and the Stanford figure alike.  A step is
 *available* when the PL is within the alert limit AL; *misleading information* (MI) when
 error > PL <= AL >= error, and *hazardously misleading* (HMI) when error > AL >= PL (the
-regions of a Stanford diagram).
+regions of a Stanford diagram).  ``over_hpl`` / ``over_vpl`` count the epochs whose error
+exceeds the level whatever the alert limit (to compare with IR), and every count has its rate
+per scored epoch with a 95 % Clopper-Pearson interval (``*_rate_ci95``; the epochs of a run
+are correlated, so the interval is narrower than the runs warrant).  Against faults
+(:func:`fault_levels`, simulated GPS only): ``hpl_fd``/``vpl_fd`` add to the levels the GPS
+bias each filter's gate misses with probability ``P_MD`` (infinite for a filter without a
+gate), with the same counts suffixed ``_fd``.  ``detection`` (:func:`detection_summary`):
+the gate as a fault detector, its false alarms and each injected fault's time to detect,
+and the runs' events in ``events.parquet``.
 
 ``summary.json`` (and ``uavfusion evaluate --json``, strict JSON: NaN is written as null)
 holds ``experiment``, ``trajectory``, ``versus`` ("vs truth", "vs simulator truth" for a SITL
@@ -73,7 +81,13 @@ from scipy import stats
 
 from uavfusion.datasets.store import read_metadata, write_atomic
 from uavfusion.frames import UavfusionError
-from uavfusion.pipeline.scoring import grid_phrase, protection_levels
+from uavfusion.pipeline.detection import clopper_pearson
+from uavfusion.pipeline.scoring import (
+    detectable_noncentrality,
+    fault_protection_levels,
+    grid_phrase,
+    protection_levels,
+)
 
 DOFS = {"gps": 6, "baro": 1, "mag": 1}
 
@@ -277,7 +291,7 @@ def per_run(parts, ev):
     runs = pl.concat(pl.collect_all(rows), how="diagonal_relaxed")
     n = runs["samples"].cast(pl.Float64)
     runs = runs.with_columns(*[(pl.col(m) / n).alias(f"{m}_rate")
-                               for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")])
+                               for m in INTEGRITY_COUNTS if m in runs.columns])
     return runs.sort(["filter_name", "seed"])
 
 
@@ -309,6 +323,17 @@ def _aggs(ev, names):
         hpl.mean().alias("mean_hpl"), vpl.mean().alias("mean_vpl"),
         s.sum().alias("samples"),
     ]
+    aggs += [(e_h > hpl).sum().alias("over_hpl"), (ed > vpl).sum().alias("over_vpl")]
+    if "hpl_fd" in names:  # the fault-aware levels (fault_levels)
+        hf, vf = c("hpl_fd"), c("vpl_fd")
+        aggs += [(hf <= ah).mean().alias("availability_h_fd"),
+                 (vf <= av).mean().alias("availability_v_fd"),
+                 ((e_h > hf) & (hf <= ah) & (e_h <= ah)).sum().alias("mi_h_fd"),
+                 ((e_h > ah) & (hf <= ah)).sum().alias("hmi_h_fd"),
+                 ((ed > vf) & (vf <= av) & (ed <= av)).sum().alias("mi_v_fd"),
+                 ((ed > av) & (vf <= av)).sum().alias("hmi_v_fd"),
+                 (e_h > hf).sum().alias("over_hpl_fd"), (ed > vf).sum().alias("over_vpl_fd"),
+                 hf.filter(hf.is_finite()).mean().alias("mean_hpl_fd")]
     for sensor in DOFS:  # every update, on the grid or not
         if f"{sensor}_nis" in names:
             aggs.append(_mean(pl.col(f"{sensor}_nis")).alias(f"mean_nis_{sensor}"))
@@ -537,9 +562,12 @@ def _filter_summary(name, fid, r):
                                 else None)
     samples = int(r["samples"].sum())
     row["samples"] = samples
-    for m in ("mi_h", "hmi_h", "mi_v", "hmi_v"):
+    for m in INTEGRITY_COUNTS:
+        if m not in r.columns:
+            continue
         row[m] = int(r[m].sum())
         row[f"{m}_rate"] = row[m] / samples if samples else float("nan")
+        row[f"{m}_rate_ci95"] = list(clopper_pearson(row[m], samples))
     if "resets" in r.columns:
         row["resets"] = None if r["resets"].null_count() == r.height else int(r["resets"].sum())
     return row
@@ -558,6 +586,8 @@ def evaluate(exp, store, traj_id, *, figures=True):
     ev = exp.evaluation
     parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
     parts, grid = score_grid(parts, ev.score_rate_hz, is_log=store.is_log(traj_id))
+    if not store.is_log(traj_id):
+        parts = fault_levels(parts, exp, filter_ids)
     runs = per_run(parts, ev)
     empty = runs["filter_name"].null_count()
     if empty:  # a run with no step after skip_s aggregates to a row of nulls
@@ -589,6 +619,7 @@ def evaluate(exp, store, traj_id, *, figures=True):
                                "sqrt of the mean over runs of each run's MSE"},
         "metrics_parquet": str(exp_dir / "metrics.parquet"),
         "onboard": None,
+        "detection": detection_summary(exp, store, traj_id, filter_ids, exp_dir),
     }
     if meta_ref.get("truth") == "simulator":  # the autopilot's estimate, scored the same way
         from uavfusion.pipeline.fusion import load_trajectory, onboard_metrics
@@ -605,6 +636,110 @@ def evaluate(exp, store, traj_id, *, figures=True):
     text = dumps(summary, indent=2)
     write_atomic(exp_dir / "summary.json", lambda tmp: open(tmp, "w").write(text))
     return summary, runs
+
+
+#: the integrity counts of a run (the ``*_fd`` ones against the fault-aware levels)
+INTEGRITY_COUNTS = ("mi_h", "hmi_h", "mi_v", "hmi_v", "over_hpl", "over_vpl", "mi_h_fd",
+                    "hmi_h_fd", "mi_v_fd", "hmi_v_fd", "over_hpl_fd", "over_vpl_fd")
+
+
+def _gate_probs(exp, filter_ids):
+    from uavfusion.pipeline.fusion import make_filter
+
+    out = {}
+    for table, (_, fid) in zip(exp.filters, filter_ids, strict=True):
+        cfg, _ = make_filter(table, exp.source)
+        out[fid] = cfg.gate_prob
+    return out
+
+
+def fault_levels(parts, exp, filter_ids):
+    """The runs with the fault-aware protection levels ``hpl_fd``, ``vpl_fd``
+    (:func:`~uavfusion.pipeline.scoring.fault_protection_levels`: each filter's gate
+    misses the GPS bias it adds with probability ``P_MD``), for an experiment that
+    generates its GPS (its accuracy is the model's); the parts unchanged otherwise."""
+    try:
+        gps = exp.sensors["gps"].params
+    except KeyError:
+        return parts
+    if not hasattr(gps, "pos_sigma_h_m"):
+        return parts
+    r_h = float(np.hypot(gps.pos_sigma_h_m, gps.pos_white_h_m))
+    r_v = float(np.hypot(gps.pos_sigma_v_m, gps.pos_white_v_m))
+    lam = {fid: detectable_noncentrality(p, DOFS["gps"])
+           for fid, p in _gate_probs(exp, filter_ids).items()}
+    expr = pl.col("filter_id").replace_strict(lam, default=float("nan"),
+                                              return_dtype=pl.Float64)
+    return [fault_protection_levels(protection_levels(lf, exp.evaluation), expr, r_h, r_v)
+            for lf in parts]
+
+
+def detection_summary(exp, store, traj_id, filter_ids, exp_dir=None):
+    """The gate as a fault detector over the experiment's runs (:mod:`~uavfusion.pipeline.
+    detection`): per filter the stated false-alarm probability, the false alarms per
+    sensor outside fault windows with Clopper-Pearson intervals, and per injected fault
+    kind the detections and times to detect; the events of every run are written to
+    ``events.parquet`` in ``exp_dir`` (``filter``, ``seed``, ``t``, ``sensor``, ``event``,
+    ``nis``, ``threshold``, ``text``; injected faults as ``fault start`` / ``fault end``)."""
+    from uavfusion.datasets.store import read_columns
+    from uavfusion.pipeline import detection as D
+
+    gates = _gate_probs(exp, filter_ids)
+    out, rows = [], []
+    for name, fid in filter_ids:
+        fa, ttd = {}, {}
+        for seed in exp.seeds:
+            path = store.estimates_path(traj_id, seed, fid)
+            if not path.is_file():
+                continue
+            have = set(pl.read_parquet_schema(path))
+            want = ["t"] + [c for c in have if c.endswith(("_nis", "_rejected"))
+                            or c == "gps_reset"]
+            cols = read_columns(path, want)
+            faults = D.injected_faults(store, traj_id, seed)
+            for s, v in D.false_alarms(cols, faults, gates[fid]).items():
+                acc = fa.setdefault(s, [0, 0])
+                acc[0] += v["updates"]
+                acc[1] += v["rejected"]
+            for d in D.time_to_detect(cols, faults):
+                ttd.setdefault(f"{d['sensor']} {d['kind']}", []).append(d)
+            for e in D.detector_events(cols, gates[fid]):
+                rows.append({"filter": name, "seed": seed, **e})
+            for f in faults:
+                for what, t in (("fault start", f["start_s"]), ("fault end", f["end_s"])):
+                    rows.append({"filter": name, "seed": seed, "t": t, "sensor": f["sensor"],
+                                 "event": what, "nis": float("nan"),
+                                 "threshold": float("nan"),
+                                 "text": f"{f['sensor']} {f['kind']} fault "
+                                         f"{what.split()[1]}s (injected)"})
+        p = 1.0 - gates[fid]
+        row = {"filter": name, "gate_prob": gates[fid], "false_alarm_stated": p,
+               "false_alarms": {}, "faults": {}}
+        for s, (n, k) in fa.items():
+            lo, hi = D.clopper_pearson(k, n, 0.99)
+            # the stated probability inside the observed rate's 99 % interval
+            row["false_alarms"][s] = {"updates": n, "rejected": k,
+                                      "rate": k / n if n else float("nan"),
+                                      "ci95": list(D.clopper_pearson(k, n)),
+                                      "as_stated": bool(n) and lo <= p <= hi}
+        for key, ds in ttd.items():
+            t = np.array([d["ttd_s"] for d in ds if d["detected"]])
+            row["faults"][key] = {
+                "injected": len(ds), "detected": len(t),
+                "detected_ci95": list(D.clopper_pearson(len(t), len(ds))),
+                "ttd_mean_s": float(t.mean()) if len(t) else None,
+                "ttd_median_s": float(np.median(t)) if len(t) else None,
+                "ttd_max_s": float(t.max()) if len(t) else None}
+        out.append(row)
+    if exp_dir is not None:
+        from uavfusion.datasets.store import write_atomic
+
+        schema = {"filter": pl.String, "seed": pl.Int64, "t": pl.Float64,
+                  "sensor": pl.String, "event": pl.String, "nis": pl.Float64,
+                  "threshold": pl.Float64, "text": pl.String}
+        ev = pl.DataFrame(rows, schema=schema).sort(["filter", "seed", "t"])
+        write_atomic(exp_dir / "events.parquet", lambda tmp: ev.write_parquet(tmp))
+    return out
 
 
 def _f(v):
@@ -678,4 +813,47 @@ def format_table(summary):
                          f"[{_num(t['ci95_low']):+.3f}, {_num(t['ci95_high']):+.3f}]  "
                          f"p_holm = {_num(t.get('p_holm')):.2g} (p = {_num(t['p_value']):.2g};"
                          f" {t['test']}, n = {t['n']})")
+    lines.extend(format_faults(summary))
     return "\n".join(lines)
+
+
+def _rate(f, m):
+    ci = f.get(f"{m}_rate_ci95")
+    return (f"{f[m]} ({_num(f[f'{m}_rate']):.3g}" + (f" [{_num(ci[0]):.3g}, {_num(ci[1]):.3g}]"
+                                                      if ci else "") + ")")
+
+
+def format_faults(summary):
+    """The lines on detection and on integrity against faults (:func:`detection_summary`
+    and the ``*_fd`` counts)."""
+    lines = []
+    det = summary.get("detection") or []
+    if det:
+        lines.append("detection (the gate as fault detector; false alarms outside fault "
+                     "windows, 95 % Clopper-Pearson):")
+    for d in det:
+        fa = "  ".join(f"{s} {v['rejected']}/{v['updates']} = {_num(v['rate']):.2g} "
+                       f"[{_num(v['ci95'][0]):.2g}, {_num(v['ci95'][1]):.2g}]"
+                       + ("" if v.get("as_stated", True) else " (not as stated)")
+                       for s, v in d["false_alarms"].items())
+        lines.append(f"  {d['filter']:12} gate {d['gate_prob']:g} (stated "
+                     f"{d['false_alarm_stated']:.2g} per update): {fa}")
+        for k, v in d["faults"].items():
+            ttd = (f", time to detect mean {v['ttd_mean_s']:.2f} s, median "
+                   f"{v['ttd_median_s']:.2f}, max {v['ttd_max_s']:.2f}" if v["detected"] else "")
+            lines.append(f"  {'':12} {k}: detected {v['detected']}/{v['injected']}{ttd}")
+    if any("over_hpl" in f for f in summary["filters"]):
+        lines.append("integrity, horizontal (count, rate per scored epoch [95 % "
+                     "Clopper-Pearson]); fault-aware: the levels plus the GPS bias the gate "
+                     "misses:")
+    for f in summary["filters"]:
+        if "over_hpl" not in f:
+            continue
+        lines.append(f"  {f['filter']:12} error > HPL {_rate(f, 'over_hpl')}  MI "
+                     f"{_rate(f, 'mi_h')}  HMI {_rate(f, 'hmi_h')}")
+        if "over_hpl_fd" in f:
+            lines.append(f"  {'':12} fault-aware: availability "
+                         f"{_num(f.get('availability_h_fd')):.3f}, error > HPL "
+                         f"{_rate(f, 'over_hpl_fd')}  MI {_rate(f, 'mi_h_fd')}  HMI "
+                         f"{_rate(f, 'hmi_h_fd')}")
+    return lines
