@@ -162,23 +162,69 @@ def make_figures(exp, store, traj_id, filter_ids, lf, ens, exp_dir):
     ax.legend(fontsize=8)
     out["nees"] = "figures/" + _save(fig, d / "nees.png")
 
-    from uavfusion.pipeline.scoring import protection_levels
-
     ev = exp.evaluation
-    s = protection_levels(lf, ev).select("e_h", "hpl").collect()  # the counts' HPL
-    hpl, e = s["hpl"].to_numpy(), s["e_h"].to_numpy()
-    fig, ax = plt.subplots(figsize=(6, 5))
-    top = max(np.nanmax(hpl), np.nanmax(e), ev.alert_limit_h_m) * 1.1
-    ax.hist2d(np.clip(e, 0, top), np.clip(hpl, 0, top), bins=120, range=[[0, top], [0, top]],
-              cmin=1, cmap="viridis", norm=_plt().matplotlib.colors.LogNorm())
-    ax.plot([0, top], [0, top], "k-", lw=1)
-    ax.axvline(ev.alert_limit_h_m, color="r", lw=1)
-    ax.axhline(ev.alert_limit_h_m, color="r", lw=1)
-    ax.set_xlabel("horizontal position error (m)")
-    ax.set_ylabel("horizontal protection level (m)")
-    ax.set_title(f"Stanford diagram, all filters (AL {ev.alert_limit_h_m:g} m)")
-    out["stanford"] = "figures/" + _save(fig, d / "stanford.png")
+    out["stanford"] = "figures/" + stanford_figure(lf, ev, d / "stanford.png")
     return out
+
+
+#: where each region's count is printed, as fractions of (alert limit, top of the axes)
+_REGION_TEXT = {"nominal": (0.2, 0.88), "MI": (0.75, 0.25), "HMI": (1.5, 0.5),
+                "unavailable": (0.5, 1.6), "unavailable, MI": (1.6, 1.3)}
+
+
+def stanford_figure(lf, ev, path):
+    """Stanford diagrams, one panel per filter (a second row against the fault-aware HPL
+    when the runs have it): the 2-D histogram of (horizontal error, HPL) on a log colour
+    scale, the regions (nominal, MI, HMI, unavailable, unavailable and MI) bounded by the
+    diagonal and the alert limit, each labelled with its count of scored epochs.  Returns
+    the file name."""
+    from matplotlib.colors import LogNorm
+
+    from uavfusion.pipeline.scoring import protection_levels, stanford_regions
+
+    plt = _plt()
+    names = lf.collect_schema().names()
+    cols = ["filter_name", "e_h", "hpl"] + (["hpl_fd"] if "hpl_fd" in names else [])
+    s = protection_levels(lf, ev).select(cols).collect()  # the counts' HPL
+    filters = sorted(s["filter_name"].unique().to_list())
+    rows = [("hpl", "HPL (fault-free)")] + (
+        [("hpl_fd", "HPL + undetected GPS bias")] if "hpl_fd" in cols else [])
+    al = ev.alert_limit_h_m
+    fig, axes = plt.subplots(len(rows), len(filters), squeeze=False,
+                             figsize=(4.6 * len(filters), 4.2 * len(rows)))
+    for j, name in enumerate(filters):
+        r = s.filter(pl.col("filter_name") == name)
+        e = r["e_h"].to_numpy()
+        for i, (col, label) in enumerate(rows):
+            ax = axes[i][j]
+            p = r[col].to_numpy()
+            fin = np.isfinite(p) & np.isfinite(e)
+            top = 2.0 * al
+            if fin.any():
+                *_, im = ax.hist2d(np.clip(e[fin], 0, top), np.clip(p[fin], 0, top),
+                                   bins=100, range=[[0, top], [0, top]], cmin=1,
+                                   cmap="viridis", norm=LogNorm())
+                fig.colorbar(im, ax=ax, label="epochs")
+            ax.plot([0, top], [0, top], "k-", lw=1)
+            ax.axvline(al, color="r", lw=1)
+            ax.axhline(al, color="r", lw=1)
+            counts = stanford_regions(e, np.where(np.isnan(p), np.nan, p), al)
+            for region, n in counts.items():
+                x, y = _REGION_TEXT[region]
+                ax.text(x * al, y * al, f"{region}\n{n}", ha="center", va="center",
+                        fontsize=8, color="darkred" if "MI" in region else "black",
+                        bbox={"facecolor": "white", "alpha": 0.7, "lw": 0})
+            ax.set_xlim(0, top)
+            ax.set_ylim(0, top)
+            ax.set_xlabel("horizontal position error (m)")
+            ax.set_ylabel(f"{label} (m)")
+            ax.set_title(f"{name} (AL {al:g} m)" + ("" if np.all(np.isfinite(p)) else
+                                                    ": no gate, level infinite"),
+                         fontsize=9)
+    fig.suptitle("Stanford diagrams (scored epochs; log colour scale; values beyond the axes "
+                 "drawn at the edge)", fontsize=9)
+    return _save(fig, path)
+
 
 
 def _fmt(v, spec):
@@ -190,6 +236,53 @@ def _fmt(v, spec):
 
 def _ci(v):
     return "-" if not v else f"[{v[0]:.2f}, {v[1]:.2f}]"
+
+
+def _rate_cell(f, m):
+    ci = f.get(f"{m}_rate_ci95")
+    return (f"<td>{f[m]} ({_fmt(f.get(f'{m}_rate'), '.3g')}"
+            + (f" [{_fmt(ci[0], '.3g')}, {_fmt(ci[1], '.3g')}]" if ci else "") + ")</td>")
+
+
+def _faults_section(summary):
+    """The report's detection and integrity-against-faults tables (empty without them)."""
+    det = summary.get("detection") or []
+    rows = []
+    for d in det:
+        fa = "; ".join(f"{s} {v['rejected']}/{v['updates']} = {_fmt(v['rate'], '.3g')} "
+                       f"[{_fmt(v['ci95'][0], '.3g')}, {_fmt(v['ci95'][1], '.3g')}]"
+                       + ("" if v.get("as_stated", True) else " <b>not as stated</b>")
+                       for s, v in d["false_alarms"].items())
+        fl = "<br>".join(
+            f"{html.escape(k)}: {v['detected']}/{v['injected']} detected"
+            + (f", time to detect mean {v['ttd_mean_s']:.2f} s (median "
+               f"{v['ttd_median_s']:.2f}, max {v['ttd_max_s']:.2f})" if v["detected"] else "")
+            for k, v in d["faults"].items())
+        rows.append(f"<tr><td>{html.escape(d['filter'])}</td><td>{d['gate_prob']:g}</td>"
+                    f"<td>{d['false_alarm_stated']:.3g}</td><td>{fa}</td><td>{fl or '-'}"
+                    "</td></tr>")
+    integ = "".join(
+        f"<tr><td>{html.escape(f['filter'])}</td>" + _rate_cell(f, "over_hpl")
+        + _rate_cell(f, "mi_h") + _rate_cell(f, "hmi_h")
+        + (f"<td>{_fmt(f.get('availability_h_fd'), '.3f')}</td>" + _rate_cell(f, "over_hpl_fd")
+           + _rate_cell(f, "mi_h_fd") + _rate_cell(f, "hmi_h_fd")
+           if "over_hpl_fd" in f else "<td>-</td>" * 4) + "</tr>"
+        for f in summary["filters"] if "over_hpl" in f)
+    if not rows and not integ:
+        return ""
+    ir = summary.get("evaluation", {}).get("integrity_risk")
+    return f"""<h2>Faults, detection, integrity</h2><p>The innovation gate as a fault detector:
+each update is a false alarm with the stated probability 1 - gate_prob (false alarms counted
+outside the injected faults' windows, 95 % Clopper-Pearson intervals); the time to detect is
+from a fault's start to the first rejected update while it acts.</p><table><tr><th>filter</th>
+<th>gate_prob</th><th>stated false alarm</th><th>false alarms</th><th>injected faults</th></tr>
+{''.join(rows)}</table><p>Horizontal integrity per scored epoch (count, rate [95 %
+Clopper-Pearson]; the integrity risk is {ir}): against the fault-free HPL and against the
+fault-aware one, which adds the GPS bias the gate misses with probability 1e-3 (infinite
+without a gate). An error above the level at a rate above the integrity risk is where the
+level does not protect.</p><table><tr><th>filter</th><th>error &gt; HPL</th><th>MI</th>
+<th>HMI</th><th>availability (fault-aware)</th><th>error &gt; HPL (fault-aware)</th>
+<th>MI (fault-aware)</th><th>HMI (fault-aware)</th></tr>{integ}</table>"""
 
 
 def write_report(exp_dir, summary, runs):
@@ -239,6 +332,7 @@ def write_report(exp_dir, summary, runs):
         f"<tr><td>onboard (the autopilot's estimate)</td><td></td>"
         f"<td>{_fmt(o['rmse_pos_h'], '.3f')}</td><td></td><td>{_fmt(o['rmse_pos_3d'], '.3f')}"
         f"</td><td>{_fmt(o['rmse_vel_3d'], '.3f')}</td><td></td><td></td><td></td></tr>")
+    faults = _faults_section(summary)
     g = summary.get("evaluation", {}).get("score_grid")
     grid = "" if not g else (
         f", {html.escape(grid_phrase(g))}"
@@ -264,6 +358,7 @@ of the mean over all runs and epochs, and the verdict.</p><table><tr><th>filter<
 <th>verdict</th></tr>{cons}</table>
 <h2>t-tests</h2><table><tr><th>pair</th><th>metric</th><th>mean diff</th><th>95 % CI</th>
 <th>p</th><th>p (Holm)</th><th>test</th></tr>{tt}</table>
+{faults}
 <h2>Figures</h2>{figs}
 <h2>Per run</h2><table><tr>{head}</tr>{rows}</table></body></html>"""
     path = exp_dir / "index.html"
