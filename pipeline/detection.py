@@ -65,8 +65,9 @@ def detector_events(cols, gate_prob):
     cols : dict of ndarray (n,)
         Estimates columns: ``t`` and, per fused sensor, ``<s>_nis``, ``<s>_rejected``;
         ``gps_reset`` when the filter has it.
-    gate_prob : float
-        The filter's gate probability (``FilterConfig.gate_prob``).
+    gate_prob : float or None
+        The filter's gate probability (``FilterConfig.gate_prob``; None: not known, the
+        texts leave the gate out).
 
     Returns
     -------
@@ -82,14 +83,15 @@ def detector_events(cols, gate_prob):
         nis = np.asarray(cols[f"{s}_nis"], float)
         rej = np.asarray(cols[f"{s}_rejected"], bool)
         upd = np.flatnonzero(np.isfinite(nis) | rej)
-        thr = gate_threshold(gate_prob, DOFS[s])
+        thr = np.nan if gate_prob is None else gate_threshold(gate_prob, DOFS[s])
+        why = "" if gate_prob is None else (f" > gate {thr:.1f} (false-alarm probability "
+                                            f"{1 - gate_prob:.2g} per update)")
         prev = False
         for i in upd:
             r = bool(rej[i])
             if r and not prev:
                 out.append(_ev(t[i], s, "detection", nis[i], thr,
-                               f"{s} fault detected: NIS {nis[i]:.1f} > gate {thr:.1f} "
-                               f"(false-alarm probability {1 - gate_prob:.2g} per update)"))
+                               f"{s} fault detected: NIS {nis[i]:.1f}{why}"))
             if r:
                 out.append(_ev(t[i], s, "exclusion", nis[i], thr,
                                f"{s} update excluded (NIS {nis[i]:.1f})"))

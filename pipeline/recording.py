@@ -157,8 +157,13 @@ def cov_ellipsoids(P, k=3.0):
     return k * np.sqrt(np.clip(w, 0.0, None)), dcm_to_quat_fast(V)
 
 
-def _events(res, streams, sel_rate=5.0):
-    """Text events: GPS outages (gaps), gate rejections and divergence."""
+def _events(res, streams, sel_rate=5.0, faults=()):
+    """Text events: GPS outages (gaps), the gate's detections, exclusions and recoveries
+    (:func:`uavfusion.pipeline.detection.detector_events`), injected faults starting and
+    ending (``faults``, :func:`~uavfusion.pipeline.detection.injected_faults`), IMU
+    segments, GPS resets and divergence."""
+    from uavfusion.pipeline.detection import detector_events
+
     c = res.columns
     times, texts, levels = [], [], []
     gps = streams.gps
@@ -169,12 +174,17 @@ def _events(res, streams, sel_rate=5.0):
             texts += [f"GPS outage starts ({gps['t'][g + 1] - gps['t'][g]:.1f} s)",
                       "GPS outage ends"]
             levels += ["WARN", "INFO"]
-    for s in ("gps", "baro", "mag"):
-        if f"{s}_rejected" in c:
-            for i in np.flatnonzero(c[f"{s}_rejected"]):
-                times.append(c["t"][i])
-                texts.append(f"{s} update rejected by the gate (NIS {c[f'{s}_nis'][i]:.1f})")
-                levels.append("WARN")
+    for f in faults:
+        for t, what in ((f["start_s"], "starts"), (f["end_s"], "ends")):
+            times.append(t)
+            texts.append(f"injected fault: {f['sensor']} {f['kind']} {what}")
+            levels.append("WARN" if what == "starts" else "INFO")
+    level = {"detection": "WARN", "exclusion": "DEBUG", "recovery": "INFO"}
+    for e in detector_events(c, None):
+        if e["event"] in level:  # resets are logged below
+            times.append(e["t"])
+            texts.append(e["text"])
+            levels.append(level[e["event"]])
     if "segment" in c and len(c["t"]) > 1:
         for i in np.flatnonzero(np.diff(c["segment"]) != 0) + 1:
             times.append(c["t"][i])
@@ -195,8 +205,9 @@ def _events(res, streams, sel_rate=5.0):
     return np.asarray(times)[order], [texts[i] for i in order], [levels[i] for i in order]
 
 
-def record_run(rec, res, traj, streams, particles_every=1):
-    """What is logged once a run is over: paths, GPS fixes, events, the PF cloud."""
+def record_run(rec, res, traj, streams, particles_every=1, faults=()):
+    """What is logged once a run is over: paths, GPS fixes, events (with the generation's
+    injected ``faults``), the PF cloud."""
     from uavfusion.pipeline.estimation_errors import truth_at
 
     rr = rec.rr
@@ -217,7 +228,7 @@ def record_run(rec, res, traj, streams, particles_every=1):
             g, _ = truth_at(truth, gps["t"])
             for i, a in enumerate("ned"):
                 rec.scalars(f"errors/gps_{a}", gps["t"], gps["pos"][:, i] - g[f"pos_{a}"])
-    et, texts, levels = _events(res, streams)
+    et, texts, levels = _events(res, streams, faults=faults)
     rec.text("events", et, texts, levels)
     clouds = out.extras.get("particles")
     if clouds:
@@ -326,6 +337,7 @@ class Recorder:
         p = Path(self.path) if self.path else default_rrd_path(self.store, traj_id, seed,
                                                                filter_id)
         self.p, self.traj, self.streams = p, traj, streams
+        self.traj_id, self.seed = traj_id, seed
         self.rec = Recording(f"{traj_id} seed {seed} {filter_id}", path=p, live=self.live,
                              recording_id=f"{traj_id}/seed={seed}/{filter_id}")
         if self.live and not self.rec.live_ok:
@@ -342,7 +354,11 @@ class Recorder:
     def finish(self, res):
         if self.steps == 0:
             record_steps(self.rec, res.columns, res.output, self.traj, self.streams, 0)
-        record_run(self.rec, res, self.traj, self.streams, self.particles_every)
+        from uavfusion.pipeline.detection import injected_faults
+
+        faults = [] if self.traj.is_log else injected_faults(self.store, self.traj_id,
+                                                             self.seed)
+        record_run(self.rec, res, self.traj, self.streams, self.particles_every, faults)
         self.rec.close()
         res.rrd = str(self.p)
 

@@ -116,3 +116,28 @@ def test_clopper_pearson_covers_and_is_exact_at_the_edges():
     lo, hi = clopper_pearson(5, 100)
     assert stats.binom.sf(4, 100, lo) == pytest.approx(0.025, rel=1e-6)
     assert stats.binom.cdf(5, 100, hi) == pytest.approx(0.025, rel=1e-6)
+
+
+def test_the_recording_logs_faults_detections_exclusions_and_recovery(turn, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from uavfusion.pipeline.recording import make_recorder
+
+    store, traj_id = turn
+    cfg = {k: dict(v) for k, v in BASE.items() if k != "mag"}
+    cfg["gps"]["fault"] = [{"kind": "step", "offset_m": 30.0, "start_s": 30, "duration_s": 3}]
+    generate_seeds(store, traj_id, [2000], sensors_from_dict(cfg, "rec"))
+    path = tmp_path / "ekf.rrd"
+    run_fusion(store, traj_id, 2000, {"type": "ekf"}, write=False,
+               recorder=make_recorder(store, path=path))
+    texts, levels = [], []
+    for ch in RrdReader(str(path)).stream():
+        if ch.entity_path == "/events" and not ch.is_static:
+            b = ch.to_record_batch()
+            texts += [x[0] for x in b.column("TextLog:text").to_pylist()]
+            levels += [x[0] for x in b.column("TextLog:level").to_pylist()]
+    i = texts.index("injected fault: gps step starts")
+    assert texts[i + 1].startswith("gps fault detected: NIS")
+    assert texts[i + 2].startswith("gps update excluded") and levels[i + 2] == "DEBUG"
+    assert "injected fault: gps step ends" in texts
+    assert any(x.startswith("gps recovered: update accepted") for x in texts[i:])
