@@ -141,3 +141,52 @@ def test_the_recording_logs_faults_detections_exclusions_and_recovery(turn, tmp_
     assert texts[i + 2].startswith("gps update excluded") and levels[i + 2] == "DEBUG"
     assert "injected fault: gps step ends" in texts
     assert any(x.startswith("gps recovered: update accepted") for x in texts[i:])
+
+
+def _cols(t, rejected_at=(), every=0.2, gaps=()):
+    """Synthetic estimates columns: a GPS update every ``every`` s (none inside ``gaps``),
+    rejected at the times in ``rejected_at``."""
+    t = np.round(np.arange(0, t, 0.01), 6)
+    upd = np.isclose(np.mod(t + 1e-9, every), 0, atol=1e-6)
+    for a, b in gaps:
+        upd &= ~((t >= a) & (t < b))
+    nis = np.where(upd, 3.0, np.nan)
+    rej = np.zeros(len(t), bool)
+    for x in rejected_at:
+        i = int(np.argmin(np.abs(t - x)))
+        rej[i], nis[i] = True, 99.0
+    return {"t": t, "gps_nis": nis, "gps_rejected": rej}
+
+
+def test_false_alarms_leave_out_the_rejections_a_fault_began():
+    # rejections 50-80 s begin inside a fault's window [40, 45 + 30) and are the fault's to
+    # their end past the window; the one at 10 s is a false alarm, and so is the one at
+    # 90 s (a new run of rejections after an accepted update)
+    rej = [10.0, *np.arange(50.0, 80.01, 0.2), 90.0]
+    c = _cols(100.0, rej)
+    fault = [{"sensor": "gps", "kind": "step", "start_s": 40.0, "end_s": 45.0}]
+    fa = false_alarms(c, fault, 0.99)["gps"]
+    assert fa["rejected"] == 2
+    n_all = int(np.isfinite(c["gps_nis"]).sum())
+    upd = np.isfinite(c["gps_nis"])
+    owned = int((upd & (c["t"] >= 40) & (c["t"] < 75)).sum()) + int(
+        (c["gps_rejected"] & (c["t"] >= 75) & (c["t"] < 80.1)).sum())
+    assert fa["updates"] == n_all - owned
+    (d,) = time_to_detect(c, [{"sensor": "gps", "kind": "step", "start_s": 49.95,
+                               "end_s": 60.0}])
+    assert d["detected"] and d["ttd_s"] == pytest.approx(0.05, abs=1e-6)
+    (m,) = time_to_detect(c, [{"sensor": "gps", "kind": "ramp", "start_s": 20.0,
+                               "end_s": 30.0}])
+    assert not m["detected"] and np.isnan(m["ttd_s"])
+    ev = detector_events(c, 0.99)
+    assert [e["event"] for e in ev[:3]] == ["detection", "exclusion", "recovery"]
+    assert ev[0]["threshold"] == pytest.approx(stats.chi2.ppf(0.99, 6))
+
+
+def test_an_outage_is_detected_by_its_timeout():
+    c = _cols(60.0, gaps=[(30.0, 40.0)])
+    (d,) = time_to_detect(c, [{"sensor": "gps", "kind": "outage", "start_s": 30.0,
+                               "end_s": 40.0}])
+    # the last fix at 29.8 s, 2 intervals of 0.2 s: declared at 30.2 s
+    assert d["detected"] and d["by"] == "gps timeout"
+    assert d["ttd_s"] == pytest.approx(0.2, abs=0.011)

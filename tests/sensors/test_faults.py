@@ -247,3 +247,24 @@ def test_faults_round_trip_through_toml_and_hash():
     assert back["gps"].faults == cfg["gps"].faults
     assert back["gps"].config_hash == cfg["gps"].config_hash != sensors_from_dict(
         {"gps": {}}, "x")["gps"].config_hash
+
+
+def test_a_damaged_faulty_generation_is_regenerated_bit_for_bit(tmp_path):
+    from uavfusion.datasets.store import Store, read_columns
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.repair import regenerate
+    from uavfusion.pipeline.truth.simulate import simulate_to_store
+
+    store = Store(tmp_path / "store")
+    traj_id, _ = simulate_to_store(simulated("turn")[0], store)
+    cfg = sensors_from_dict({"gps": {"fault": [
+        {"kind": "multipath", "burst_rate_hz": 0.1, "burst_s": 2, "scale_m": 3,
+         "start_s": [5, 20]}, {"kind": "outage", "start_s": 40, "duration_s": 5}]}}, "d")
+    generate_seeds(store, traj_id, [0, 1], cfg)
+    path = store.measurement_path(traj_id, 1, "gps")
+    before = read_columns(path)
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    regenerate(store, traj_id, 1, "gps")
+    after = read_columns(path)
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
