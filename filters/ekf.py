@@ -269,6 +269,49 @@ def propagate_cov(P, F, dt, ea, qd, A):
 
 
 @njit(cache=True)
+def fill_F(F, C, fn, f1, w1, w_ie, w_en):
+    """The first :data:`ND` rows F (ND, NS) of the continuous error dynamics at the attitude
+    C (C_nb), the corrected specific force ``f1`` (``fn = C f1``) and body rate ``w1``, and
+    the Earth and transport rates ``w_ie``, ``w_en`` (3,) each; every entry that is not zero
+    is set (the rest must be zero on entry)."""
+    for i in range(3):
+        F[IP + i, IV + i] = 1.0
+    # dv' = -[f_n x] dtheta - C dba - [(2 w_ie + w_en) x] dv
+    F[IV + 0, IA + 1] = fn[2]
+    F[IV + 0, IA + 2] = -fn[1]
+    F[IV + 1, IA + 0] = -fn[2]
+    F[IV + 1, IA + 2] = fn[0]
+    F[IV + 2, IA + 0] = fn[1]
+    F[IV + 2, IA + 1] = -fn[0]
+    cx = 2 * w_ie[0] + w_en[0]
+    cy = 2 * w_ie[1] + w_en[1]
+    cz = 2 * w_ie[2] + w_en[2]
+    F[IV + 0, IV + 1] = cz
+    F[IV + 0, IV + 2] = -cy
+    F[IV + 1, IV + 0] = -cz
+    F[IV + 1, IV + 2] = cx
+    F[IV + 2, IV + 0] = cy
+    F[IV + 2, IV + 1] = -cx
+    ix = w_ie[0] + w_en[0]
+    iy = w_ie[1] + w_en[1]
+    iz = w_ie[2] + w_en[2]
+    F[IA + 0, IA + 1] = iz
+    F[IA + 0, IA + 2] = -iy
+    F[IA + 1, IA + 0] = -iz
+    F[IA + 1, IA + 2] = ix
+    F[IA + 2, IA + 0] = iy
+    F[IA + 2, IA + 1] = -ix
+    for i in range(3):
+        for j in range(3):
+            F[IV + i, IBA + j] = -C[i, j]
+            F[IA + i, IBG + j] = -C[i, j]
+            # d(M w)_j / d M_jl = w_l
+            for m in range(3):
+                F[IA + i, ISG + 3 * j + m] = -C[i, j] * w1[m]
+                F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
+
+
+@njit(cache=True)
 def _spd_inv(S, Si):
     """Inverse of a small symmetric positive definite S (m, m) into Si by Cholesky;
     returns False when S is not positive definite."""
@@ -310,14 +353,15 @@ def _times_ht(M, H):
 
 
 @njit(cache=True)
-def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0):
+def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
     ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
     ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
     multiply-adds instead of 4 NS^3.  The Joseph form holds for any gain, so the states
     ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K are zeroed,
-    they are not corrected, and their covariance with the rest is still updated."""
+    they are not corrected, and their covariance with the rest is still updated.  ``srec``:
+    the smoother's records (:func:`smoother_records`), or None."""
     m = y.shape[0]
     PHt = _times_ht(P, H)
     S = np.empty((m, m))
@@ -376,6 +420,8 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0):
                 b -= D[j, r] * K[i, r]
             P[i, j] = P[j, i] = 0.5 * (a + b)
     _correct(x, dx, flat)
+    if srec is not None:
+        _record_update(srec, y, H, K, Si)
     return nis, True
 
 
@@ -407,6 +453,90 @@ def reset_to_gps(x, P, y, R, flat):
         P[IV + i, IV + i] = R[3 + i, 3 + i]
 
 
+#: the error states an RTS smoother of the INS filters estimates (and so the rows of P it
+#: records): position, velocity, attitude, the IMU biases, the scale-factor diagonals, baro
+#: bias, GPS error and heading bias; the off-diagonal IMU error matrices are not smoothed
+SROWS = np.array([*range(15), ISG, ISG + 4, ISG + 8, ISA, ISA + 4, ISA + 8, IBB, IGE,
+                  IGE + 1, IGE + 2, IMB], np.int64)
+NLIN = 23  #: a step's linearization: C_nb (9), f1 (3), w1 (3), w_ie (3), w_en (3), dt, ea
+
+
+def smoother_records(n_steps, n_updates):
+    """Empty records for an RTS smoother over ``n_steps`` IMU steps with at most
+    ``n_updates`` updates: ``(lin (n, NLIN), Prows (n, len(SROWS), NS) float32, u_step
+    (u,), u_m (u,), u_H (u, 6, NS), u_K (u, NS, 6), counters [updates, step], u_Si (u, 6,
+    6), u_y (u, 6))``.  float32 rows of P: 237 MB for 10 minutes at 100 Hz in float64
+    would be twice that, and the smoother's products lose nothing that matters (relative
+    precision 6e-8)."""
+    nu = n_updates + 1  # one spare: a full pool means updates were lost
+    return (np.full((n_steps, NLIN), np.nan), np.zeros((n_steps, len(SROWS), NS), np.float32),
+            np.full(nu, -1, np.int64), np.zeros(nu, np.int64), np.zeros((nu, 6, NS)),
+            np.zeros((nu, NS, 6)), np.zeros(2, np.int64), np.zeros((nu, 6, 6)),
+            np.zeros((nu, 6)))
+
+
+@njit(cache=True)
+def _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par):
+    lin = srec[0]
+    for i in range(3):
+        for j in range(3):
+            lin[k, 3 * i + j] = C[i, j]
+        lin[k, 9 + i] = f1[i]
+        lin[k, 12 + i] = w1[i]
+        lin[k, 15 + i] = w_ie[i]
+        lin[k, 18 + i] = w_en[i]
+    lin[k, 21] = dt
+    lin[k, 22] = np.exp(-dt / par[TAU_G])
+
+
+@njit(cache=True)
+def record_linearization(srec, k, x, fm, wm, dt, flat, par):
+    """Record step k's linearization (:func:`fill_F`'s inputs) at the nominal ``x`` and
+    the raw IMU sample ``fm``, ``wm`` (3,), corrected by x's biases and error matrices as
+    :func:`propagate` corrects it (for the UKF, whose prediction builds no F)."""
+    f1, w1 = np.empty(3), np.empty(3)
+    for i in range(3):
+        f1[i] = fm[i] - x[XBA + i]
+        w1[i] = wm[i] - x[XBG + i]
+    f, w = f1.copy(), w1.copy()
+    for i in range(3):
+        for j in range(3):
+            f1[i] -= x[XMA + 3 * i + j] * f[j]
+            w1[i] -= x[XM + 3 * i + j] * w[j]
+    C = np.empty((3, 3))
+    quat_to_dcm(x[6:10], C)
+    w_ie, w_en = np.empty(3), np.empty(3)
+    nav_rates(x[0], x[2], x[3], x[4], flat, w_ie, w_en)
+    _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
+
+
+@njit(cache=True)
+def _record_rows(srec, k, P):
+    Pr = srec[1]
+    for r in range(SROWS.shape[0]):
+        for j in range(NS):
+            Pr[k, r, j] = P[SROWS[r], j]
+
+
+@njit(cache=True)
+def _record_update(srec, y, H, K, Si):
+    cnt = srec[6]
+    u = cnt[0]
+    if u >= srec[2].shape[0]:
+        return
+    m = y.shape[0]
+    srec[2][u] = cnt[1]
+    srec[3][u] = m
+    for r in range(m):
+        srec[8][u, r] = y[r]
+        for c in range(m):
+            srec[7][u, r, c] = Si[r, c]
+        for j in range(NS):
+            srec[4][u, r, j] = H[r, j]
+            srec[5][u, j, r] = K[j, r]
+    cnt[0] = u + 1
+
+
 #: the scalars of :func:`ekf_run`, packed in one float array
 (O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
@@ -416,7 +546,8 @@ G_REJ0, G_RESETS = 0, 1
 
 @njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
-            baro_z, mag_t, mag_m, level_t, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset):
+            baro_z, mag_t, mag_m, level_t, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset,
+            srec=None):
     """Run the filter over the IMU steps of one segment (no gap inside).
 
     Each measurement is fused at the first step at or after its time of validity, against
@@ -431,6 +562,8 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     so that its tilt stays observable.
     ``q_samp`` (n, 2): the attitude and velocity variance of integrating instantaneous IMU
     samples (:func:`uavfusion.filters.model.sampling_variance`) added at each step.
+    ``srec``: None, or the records an RTS smoother needs (:func:`smoother_records`): each
+    step's linearization, rows of P, and each accepted update's H, K, S^-1 and y.
 
     Returns (status, step): 0 ok, 1 non-finite state, 2 covariance not positive definite.
     """
@@ -480,41 +613,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             quat_to_dcm(x[6:10], C)
             for i in range(3):
                 fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
-            for i in range(3):
-                F[IP + i, IV + i] = 1.0
-            # dv' = -[f_n x] dtheta - C dba - [(2 w_ie + w_en) x] dv
-            F[IV + 0, IA + 1] = fn[2]
-            F[IV + 0, IA + 2] = -fn[1]
-            F[IV + 1, IA + 0] = -fn[2]
-            F[IV + 1, IA + 2] = fn[0]
-            F[IV + 2, IA + 0] = fn[1]
-            F[IV + 2, IA + 1] = -fn[0]
-            cx = 2 * w_ie[0] + w_en[0]
-            cy = 2 * w_ie[1] + w_en[1]
-            cz = 2 * w_ie[2] + w_en[2]
-            F[IV + 0, IV + 1] = cz
-            F[IV + 0, IV + 2] = -cy
-            F[IV + 1, IV + 0] = -cz
-            F[IV + 1, IV + 2] = cx
-            F[IV + 2, IV + 0] = cy
-            F[IV + 2, IV + 1] = -cx
-            ix = w_ie[0] + w_en[0]
-            iy = w_ie[1] + w_en[1]
-            iz = w_ie[2] + w_en[2]
-            F[IA + 0, IA + 1] = iz
-            F[IA + 0, IA + 2] = -iy
-            F[IA + 1, IA + 0] = -iz
-            F[IA + 1, IA + 2] = ix
-            F[IA + 2, IA + 0] = iy
-            F[IA + 2, IA + 1] = -ix
-            for i in range(3):
-                for j in range(3):
-                    F[IV + i, IBA + j] = -C[i, j]
-                    F[IA + i, IBG + j] = -C[i, j]
-                    # d(M w)_j / d M_jl = w_l
-                    for m in range(3):
-                        F[IA + i, ISG + 3 * j + m] = -C[i, j] * w1[m]
-                        F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
+            fill_F(F, C, fn, f1, w1, w_ie, w_en)
+            if srec is not None:
+                _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
             ea = np.exp(-dt / par[TAU_G])
             fill_qd_diag(dt, par, scale_q, qd)
             qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
@@ -539,13 +640,15 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
         for j in range(8):
             o_inn[k, j] = np.nan
         o_reset[k] = False
+        if srec is not None:
+            srec[6][1] = k
         while ig < gps_t.shape[0] and gps_t[ig] <= t + 1e-9:
             # the navigation-frame acceleration, to move the velocity back to the fix's time
             for i in range(3):
                 acc_n[i] = fn[i]
             acc_n[2] += g_flat if flat else gravity(x[0], x[2])
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
-            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat)
+            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec)
             o_nis[k, 0] = nis
             o_rej[k, 0] = not ok
             if ok:
@@ -562,7 +665,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             ig += 1
         while ib < baro_t.shape[0] and baro_t[ib] <= t + 1e-9:
             baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
-            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat)
+            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec)
             o_nis[k, 1] = nis
             o_rej[k, 1] = not ok
             o_inn[k, 6] = yb[0]
@@ -574,7 +677,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
             Rm[0, 0] = par[R_M] ** 2 * scale_r
-            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2)
+            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
             o_nis[k, 2] = nis
             o_rej[k, 2] = not ok
             o_inn[k, 7] = yb[0]
@@ -583,7 +686,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             level_from_gravity(x, imu_f[k], yf, Hf)
             g = g_flat if flat else gravity(x[0], x[2])
             Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, opts[O_NOAID])
-            _update(x, P, yf, Hf, Rf, np.inf, flat)
+            _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec)
             iff += 1
         for i in range(NX):
             o_x[k, i] = x[i]
@@ -592,6 +695,8 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
                 o_P[k, i, j] = P[i, j]
         for i in range(NS):
             o_d[k, i] = P[i, i]
+        if srec is not None:
+            _record_rows(srec, k, P)
         for i in range(NX):
             if not np.isfinite(x[i]):
                 return 1, k
@@ -728,6 +833,10 @@ def initial_filter_state(streams, assumed, cfg):
 class EKF:
     """Loosely coupled error-state GPS/INS EKF (see the module docstring)."""
 
+    #: set True before ``run`` to keep what an RTS smoother needs in
+    #: ``Output.extras["smoother"]`` (:mod:`uavfusion.filters.smoother`)
+    record_smoother = False
+
     def __init__(self, config, assumed, rng=None):
         self.config = config
         self.assumed = assumed
@@ -742,10 +851,18 @@ class EKF:
         gates = np.array([chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                           chi2_gate(cfg.gate_prob, 1)])
 
+        self._srec = [] if self.record_smoother else None
+        if self.record_smoother:
+            on_chunk = None  # one chunk a segment: the records' step indices are its own
+
         def segment(sub, x, P, init, k0, b0, rec, gstate):
             return self._segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
                                  on_chunk, chunk_s)
-        return run_segments(streams, cfg, self.assumed, par, segment)
+        out = run_segments(streams, cfg, self.assumed, par, segment)
+        if self._srec is not None:
+            out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
+                                      "flat": bool(streams.flat), "origin": streams.origin}
+        return out
 
     def _segment(self, sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate, on_chunk,
                  chunk_s):
@@ -780,10 +897,15 @@ class EKF:
             (lt,) = win(level_t)
             o = slice(k0 + s0, k0 + b)
             keep = rec.row(k0 + s0)
+            srec = None
+            if self._srec is not None:
+                srec = smoother_records(b - s0, len(gt) + len(bt) + len(mt) + 2 * len(lt))
+                self._srec.append((k0 + s0, t[s0:b].copy(), srec))
             status, kk = ekf_run(t[s0:b], f_m[s0:b], w_m[s0:b], q_samp[s0:b], x, P, par, opts,
                                  gates, gt, gp,
                                  gv, bt, bz, mt, mm, lt, gstate, rec.x[o], rec.P[o],
-                                 rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o])
+                                 rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o],
+                                 srec)
             if a > 0:  # the overlap row was the last chunk's: keep its update records
                 rec.restore(k0 + s0, keep)
             if status:

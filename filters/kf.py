@@ -155,6 +155,10 @@ def kinematic_output(cfg, streams, t, X, P, nis, rej, resets):
 class KF:
     """Constant-velocity Kalman filter on GPS and baro (see the module docstring)."""
 
+    #: set True before ``run`` to keep each step's F, Q and full x, P for an RTS smoother
+    #: (:mod:`uavfusion.filters.smoother`)
+    record_smoother = False
+
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
 
@@ -174,6 +178,8 @@ class KF:
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
         resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
         k, t_prev, j, trans = -1, t0, 0, {}
+        Fs = np.tile(np.eye(10), (n, 1, 1)) if self.record_smoother else None
+        Qs = np.zeros((n, 10, 10)) if self.record_smoother else None
         for t in times:
             k += 1
             dt = t - t_prev
@@ -183,6 +189,8 @@ class KF:
                     trans[key] = transition(dt, cfg, am)
                 F, Q = trans[key]
                 kf.predict(F=F, Q=Q)
+                if Fs is not None:
+                    Fs[k], Qs[k] = F, Q
             t_prev = t
             while j < len(ev) and ev[j][0] == t:
                 _, which, i = ev[j]
@@ -202,4 +210,11 @@ class KF:
                     lockout.accepted()
                 kf.update(z, R=R, H=H)
             X[k], P[k] = kf.x, kf.P
-        return kinematic_output(cfg, streams, np.array(times), X, P, nis, rej, resets)
+        out = kinematic_output(cfg, streams, np.array(times), X, P, nis, rej, resets)
+        if Fs is not None:
+            out.extras["smoother"] = {
+                "kind": "kf", "X": X, "P": P, "F": Fs, "Q": Qs, "resets": resets,
+                "output": lambda Xs, Ps: kinematic_output(
+                    cfg, streams, np.array(times), Xs, Ps, np.full_like(nis, np.nan),
+                    np.zeros_like(rej), resets)}
+        return out

@@ -233,6 +233,9 @@ class UkfConfig(K.EkfConfig):
 class UKF:
     """Unscented error-state GPS/INS filter (see the module docstring)."""
 
+    #: set True before ``run`` to keep what an RTS smoother needs (as the EKF's)
+    record_smoother = False
+
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
 
@@ -241,10 +244,15 @@ class UKF:
         par = K._params(self.assumed, cfg)
         opts = K.run_options(streams, cfg)
         scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
+        self._srec = [] if self.record_smoother else None
 
         def segment(sub, x, P, init, k0, b0, rec, gstate):
             return self._segment(sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate)
-        return K.run_segments(streams, cfg, self.assumed, par, segment)
+        out = K.run_segments(streams, cfg, self.assumed, par, segment)
+        if self._srec is not None:
+            out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
+                                      "flat": bool(streams.flat), "origin": streams.origin}
+        return out
 
     def _segment(self, sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate):
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``)."""
@@ -274,6 +282,10 @@ class UKF:
         H = {"gps": np.zeros((6, K.NS)), "baro": np.zeros((1, K.NS)), "mag": np.zeros((1, K.NS))}
         h_tilt, acc_n = np.empty(2), np.zeros(3)
         w1 = w_m[0]
+        srec = None
+        if self._srec is not None:  # the EKF's records: its linearization at this estimate
+            srec = K.smoother_records(n, sum(len(a[0]) for a in aid.values()) + len(level_t))
+            self._srec.append((k0, np.array(t), srec))
         try:
             for k in range(n):
                 kk = k0 + k
@@ -294,6 +306,10 @@ class UKF:
                                                  f_m[a], f_m[k], w_m[a], w_m[k], dt, flat, g,
                                                  par)
                     w1 = w_m[k] - x[K.XBG:K.XBG + 3]
+                    if srec is not None:
+                        K.record_linearization(srec, k, x, f_m[k], w_m[k], dt, flat, par)
+                if srec is not None:
+                    srec[6][1] = k
                 quat_to_dcm(x[6:10], C)
                 acc_n[:] = C @ (f_m[k] - x[K.XBA:K.XBA + 3])
                 g_k = g if flat else gravity(x[0], x[2])
@@ -335,7 +351,7 @@ class UKF:
                         if s == "gps":
                             gstate[K.G_REJ0] = np.nan
                         self._update(ukf, x, z, R, zs, zp, S, flat,
-                                     (K.IA, K.IA + 2) if s == "mag" else None)
+                                     (K.IA, K.IA + 2) if s == "mag" else None, srec, Hs)
                 while ptr["level"] < len(level_t) and level_t[ptr["level"]] <= t[k] + 1e-9:
                     ptr["level"] += 1
                     z = np.empty(2)
@@ -344,7 +360,9 @@ class UKF:
                     ukf.redraw()
                     zs = ukf.sigmas_f @ Hf.T
                     zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)
-                    self._update(ukf, x, z, Rf, zs, zp, S, flat)
+                    self._update(ukf, x, z, Rf, zs, zp, S, flat, None, srec, Hf)
+                if srec is not None:
+                    K._record_rows(srec, k, ukf.P)
                 if not record(x, ukf.x, ukf.P, flat, kk, rec.x, rec.P, rec.d):
                     raise np.linalg.LinAlgError("non-finite state or covariance")
         except np.linalg.LinAlgError:
@@ -367,8 +385,10 @@ class UKF:
         return False
 
     @staticmethod
-    def _update(ukf, x, z, R, zs, zp, S, flat, consider=None):
+    def _update(ukf, x, z, R, zs, zp, S, flat, consider=None, srec=None, H=None):
         ukf.update_with(z, R, zs, zp, S, consider)
+        if srec is not None:  # the models are linear in the error: H is the update's
+            K._record_update(srec, ukf.y, H, ukf.K, np.linalg.inv(S))
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
         K._correct(x, ukf.x, flat)  # fold the error into the nominal
         ukf.x = np.zeros(K.NS)

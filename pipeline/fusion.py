@@ -299,6 +299,7 @@ class FusionResult:
     #: the autopilot's estimate against a simulator log's truth (set by ``uavfusion fuse``)
     onboard: dict | None = None
     notes: list = field(default_factory=list)  #: what the run could not observe
+    smoothed: object = None  #: the RTS-smoothed run's FusionResult (``smooth=True``)
 
 
 #: the modules whose code makes a run's numbers: the filters, what they are fed, the errors
@@ -348,8 +349,10 @@ def run_id(cfg, selection):
 
 
 def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None, write=True,
-               recorder=None):
-    """Run one filter on one seed and (by default) store its estimates table."""
+               recorder=None, smooth=False):
+    """Run one filter on one seed and (by default) store its estimates table; with
+    ``smooth``, also its RTS-smoothed run (:mod:`uavfusion.filters.smoother`) as the filter
+    ``<filter id>-rts``, returned as the result's ``smoothed``."""
     traj = load_trajectory(store, traj_id)
     cfg, cls = make_filter(table, source, have=log_sensors(store, traj_id))
     filter_id = run_id(cfg, selection)
@@ -369,9 +372,19 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                     cols, _ = estimates_table(part, traj, tables["imu"])
                     recorder.chunk(cols, part)
                 kwargs["on_chunk"] = on_chunk
+        if smooth:
+            _smoothable(cfg, flt)
+            flt.record_smoother = True
         t0 = time.perf_counter()
         out = flt.run(streams, **kwargs)
         seconds = time.perf_counter() - t0
+        if smooth:
+            from uavfusion.filters.smoother import smooth as rts_smooth
+
+            t1 = time.perf_counter()
+            s_out = rts_smooth(out)
+            s_seconds = time.perf_counter() - t1
+            out.extras.pop("smoother")
     cols, dof = estimates_table(out, traj, tables["imu"])
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out, notes=out.notes)
@@ -390,8 +403,46 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
         write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
                     plain=EVALUATED_COLUMNS)
         res.path = path
+    if smooth:
+        res.smoothed = _smoothed_result(store, traj, seed, cfg, filter_id, selection, s_out,
+                                        s_seconds, tables, write)
     if recorder is not None:
         recorder.finish(res)
+    return res
+
+
+def _smoothable(cfg, flt):
+    if not hasattr(flt, "record_smoother"):
+        from uavfusion.filters.smoother import SMOOTHABLE
+
+        raise UavfusionError(f"filter {cfg.name or cfg.type} ({cfg.type}) has no smoother "
+                             f"(smoothing: {', '.join(SMOOTHABLE)})")
+
+
+def _smoothed_result(store, traj, seed, cfg, filter_id, selection, out, seconds, tables,
+                     write):
+    """The :class:`FusionResult` of a smoothed run, stored as ``<filter_id>-rts``."""
+    from uavfusion.filters.smoother import SUFFIX
+
+    fid = filter_id + SUFFIX
+    cols, dof = estimates_table(out, traj, tables["imu"])
+    res = FusionResult(traj.traj_id, seed, fid, cols, dof, seconds, len(out.t), out.diverged,
+                       tables["gps"], output=out, notes=out.notes)
+    res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof, sparse_truth=traj.is_log)
+    if write:
+        meta = {"kind": "estimates", "trajectory": traj.traj_id, "seed": seed, "filter": fid,
+                "filter_type": cfg.type, "filter_name": (cfg.name or cfg.type) + SUFFIX,
+                "smoothed": filter_id, "smoothing_s": seconds,
+                "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
+                "diverged": out.diverged or "", "nees_dof": dof, "notes": out.notes,
+                "scored": traj.truth is not None, "reference": traj.is_reference,
+                "generation": generation_key(store, traj.traj_id, seed), "code": code_key(),
+                "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
+                                                        **(selection or {})}.items()}}
+        path = store.estimates_path(traj.traj_id, seed, fid)
+        write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
+                    plain=EVALUATED_COLUMNS)
+        res.path = path
     return res
 
 
