@@ -209,18 +209,23 @@ def cmd_fuse(args):
         recorder = make_recorder(store, path=args.rrd or None, live=args.live,
                                  particles_every=args.particles_every)
     res = run_fusion(store, traj_id, args.seed, table, source=source, selection=selection,
-                     recorder=recorder)
+                     recorder=recorder, smooth=args.smooth)
     res.onboard = onboard_metrics(store, load_trajectory(store, traj_id))
+    sm = res.smoothed
     if args.json:
         _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
                      "estimates": str(res.path), "diverged": res.diverged, "notes": res.notes,
                      "filter_choice": choice,
                      "rrd": getattr(res, "rrd", None), **res.metrics,
-                     "seconds": res.seconds, "steps": res.steps})
+                     "seconds": res.seconds, "steps": res.steps,
+                     **({"smoothed": {"filter": sm.filter_id, "estimates": str(sm.path),
+                                      "seconds": sm.seconds, **sm.metrics}} if sm else {})})
     else:
         print(format_summary(res))
         if getattr(res, "rrd", None):
             print(f"  recording      {res.rrd}")
+        if sm is not None:
+            print(format_summary(sm))
     if res.diverged:
         print(f"uavfusion: error: {res.diverged}", file=sys.stderr)
         sys.exit(3)
@@ -389,6 +394,8 @@ def build_parser():
                     metavar="ADDR", help="stream to a running Rerun viewer (gRPC)")
     sp.add_argument("--particles-every", type=int, default=1, metavar="K",
                     help="record the PF cloud every K-th step (default every step)")
+    sp.add_argument("--smooth", action="store_true",
+                    help="also store the RTS-smoothed run (kf, ekf, ukf) as <filter id>-rts")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     def executor_args(sp):

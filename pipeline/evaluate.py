@@ -555,6 +555,10 @@ def evaluate(exp, store, traj_id, *, figures=True):
     for table in exp.filters:
         cfg, _ = make_filter(table, exp.source, have=have)
         filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
+        if exp.smoothed(table):  # the RTS-smoothed run, scored as a filter of its own
+            from uavfusion.filters.smoother import SUFFIX
+
+            filter_ids.append((filter_ids[-1][0] + SUFFIX, filter_ids[-1][1] + SUFFIX))
     ev = exp.evaluation
     parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
     parts, grid = score_grid(parts, ev.score_rate_hz, is_log=store.is_log(traj_id))

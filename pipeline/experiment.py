@@ -17,6 +17,8 @@
     score_rate_hz = 10                        # every filter scored on this time grid
     [record]
     rrd = "first_seed"                        # none | first_seed | all
+    smooth = true                             # (top level) also the RTS-smoothed kf/ekf/ukf,
+                                              # scored as filters named `<name>-rts`
 
 ``seeds = { count = N, root = R }`` means the seeds ``R, R + 1, ..., R + N - 1``; the root is
 stored with the experiment.  Everything is validated before any job runs.
@@ -40,7 +42,7 @@ from uavfusion.frames.config import (
 from uavfusion.pipeline.seeds import parse_seeds
 from uavfusion.sensors.config import SELECT_KEYS, Selection, SensorsConfig, sensor_from_table
 
-TOP = {"name", "trajectory", "seeds", "sensors", "filter", "evaluation", "record"}
+TOP = {"name", "trajectory", "seeds", "sensors", "filter", "evaluation", "record", "smooth"}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,6 +96,13 @@ class Experiment:
     resolved: str = ""  # the file with the trajectory id and the seed list written out
     traj_id: str = ""
     sensor_keys: dict = field(default_factory=dict)  # sensor -> the keys its table gave
+    smooth: bool = False  #: also run the RTS smoother of each kf/ekf/ukf (filters.smoother)
+
+    def smoothed(self, table):
+        """Whether the filter of ``table`` is also smoothed in this experiment."""
+        from uavfusion.filters.smoother import SMOOTHABLE
+
+        return self.smooth and table.get("type") in SMOOTHABLE
 
     def check_trajectory(self, store, traj_id):
         """What can only be checked against the stored trajectory, before any job runs: an
@@ -203,6 +212,10 @@ def experiment_from_dict(data, source, base_dir):
     if unknown:
         raise UavfusionError(f"`filters` in [record] of {source}: no filter named "
                              f"{', '.join(unknown)} (have {', '.join(sorted(names))})")
+    smooth = data.get("smooth", False)
+    if not isinstance(smooth, bool):
+        raise UavfusionError(f"`smooth` at the top level of {source} must be true or false, "
+                             f"got {smooth!r}")
     traj = data["trajectory"]
     if not isinstance(traj, str):
         raise UavfusionError(f"`trajectory` in {source} must be a spec file or a trajectory id")
@@ -222,12 +235,14 @@ def experiment_from_dict(data, source, base_dir):
                            "seeds": list(seeds), "sensors": {
                                s.name: {**to_dict(s.params), **to_dict(selection[s.name])}
                                for s in sensor_specs},
-                           "filter": list(filters), "evaluation": _hashed(ev)})
+                           "filter": list(filters), "evaluation": _hashed(ev),
+                           **({"smooth": True} if smooth else {})})
     return Experiment(name=str(data["name"]), source=source, trajectory=traj, seeds=seeds,
                       seed_root=root, sensors=SensorsConfig(tuple(sensor_specs)),
                       selection=selection, filters=tuple(filters), evaluation=ev, record=rec,
                       text=canonical, resolved=dump_toml(resolved), traj_id=traj_id,
-                      sensor_keys={n: set(t) for n, t in data.get("sensors", {}).items()})
+                      sensor_keys={n: set(t) for n, t in data.get("sensors", {}).items()},
+                      smooth=smooth)
 
 
 def load_experiment(path):

@@ -27,6 +27,7 @@ class Job:
     table: dict
     filter_id: str
     record: bool
+    smooth: bool = False  #: also store the RTS-smoothed run (``<filter_id>-rts``)
 
     @property
     def key(self):
@@ -49,7 +50,7 @@ ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THRE
               "POLARS_MAX_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
 
 
-def _job(root, traj_id, seed, table, selection, record):
+def _job(root, traj_id, seed, table, selection, record, smooth=False):
     """One fusion job in a worker process: returns (ok, message, seconds in the worker).
 
     The worker is one of N parallel jobs: BLAS, pyarrow and polars get one thread each
@@ -67,7 +68,8 @@ def _job(root, traj_id, seed, table, selection, record):
     try:
         with threadpool_limits(1):
             rec = make_recorder(store) if record else None
-            res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec)
+            res = run_fusion(store, traj_id, seed, table, selection=selection, recorder=rec,
+                             smooth=smooth)
         return True, res.diverged, time.perf_counter() - t0
     except Exception as exc:  # reported with the job's key; the others go on
         return False, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
@@ -78,6 +80,7 @@ def plan(exp, store, traj_id, notes=None):
 
     A job whose estimates file cannot be read (truncated, empty, a bad footer or
     metadata) is to do again; ``notes``, a list, gets one line for each such file."""
+    from uavfusion.filters.smoother import SUFFIX
     from uavfusion.pipeline.fusion import (
         code_key,
         generation_key,
@@ -95,18 +98,22 @@ def plan(exp, store, traj_id, notes=None):
         fid = run_id(cfg, exp.selection)
         name = cfg.name or cfg.type
         for seed in exp.seeds:
-            job = Job(seed, name, table, fid, exp.record.wants(seed, first, name))
+            job = Job(seed, name, table, fid, exp.record.wants(seed, first, name),
+                      exp.smoothed(table))
             jobs.append(job)
-            path = store.estimates_path(traj_id, seed, fid)
-            meta, bad = metadata_or_reason(path) if path.is_file() else (None, None)
-            if bad is not None and notes is not None:
-                notes.append(f"re-running {path}: unreadable ({bad})")
-            if meta is not None:
-                if seed not in gens:
+            fids = (fid, fid + SUFFIX) if job.smooth else (fid,)
+            current = True
+            for f in fids:
+                path = store.estimates_path(traj_id, seed, f)
+                meta, bad = metadata_or_reason(path) if path.is_file() else (None, None)
+                if bad is not None and notes is not None:
+                    notes.append(f"re-running {path}: unreadable ({bad})")
+                if meta is not None and seed not in gens:
                     gens[seed] = generation_key(store, traj_id, seed)
-                if meta.get("generation") == gens[seed] and meta.get("code") == code_key() and (
-                        not job.record or _recording(store, traj_id, job).is_file()):
-                    continue
+                current = current and meta is not None and meta.get(
+                    "generation") == gens[seed] and meta.get("code") == code_key()
+            if current and (not job.record or _recording(store, traj_id, job).is_file()):
+                continue
             todo.append(job)
     return jobs, _submission_order(todo)
 
@@ -222,7 +229,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
         bar = Bar(progress, len(todo), exp.exp_id, unit="jobs")
         try:
             futs = {ex.submit(_job, str(store.root), traj_id, j.seed, j.table, exp.selection,
-                              j.record): j for j in todo}
+                              j.record, j.smooth): j for j in todo}
             for f in as_completed(futs):
                 j = futs[f]
                 try:
