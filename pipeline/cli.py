@@ -29,6 +29,10 @@ def cmd_simulate(args):
 
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
+    if args.from_log:
+        return _simulate_from_log(args)
+    if not args.spec:
+        raise UavfusionError("simulate: give a trajectory spec (TOML) or --from-log LOG_ID")
     spec = load_spec(args.spec)
     store = _store(args)
     t0 = time.perf_counter()
@@ -39,6 +43,34 @@ def cmd_simulate(args):
     else:
         note = "" if written else " (already in the store; --force rewrites)"
         print(f"{traj_id}{note}")
+
+
+def _simulate_from_log(args):
+    from uavfusion.datasets.store import read_columns, write_text
+    from uavfusion.pipeline.truth.replay import ReplayConfig, measured_sensors, replay_to_store
+
+    store = _store(args)
+    log_id = store.resolve(args.from_log)
+    cfg = ReplayConfig(rate_hz=args.rate_hz, source=args.source)
+    traj_id, written, info = replay_to_store(store, log_id, cfg, force=args.force)
+    out = {"trajectory": traj_id, "written": written, "log": log_id, **info}
+    if args.sensors_out:
+        truth = read_columns(store.truth_path(traj_id))
+        text, measured = measured_sensors(store, log_id, truth, info["t0_log_s"])
+        write_text(args.sensors_out, text)
+        out["sensors_file"], out["measured"] = str(args.sensors_out), measured
+    if args.json:
+        _print_json(out)
+        return
+    note = "" if written else " (already in the store; --force rewrites)"
+    print(f"{traj_id}{note}")
+    r = info
+    print(f"  replay of {log_id}'s {r['followed']} ({r['samples']} samples); spline residual "
+          f"rms N/E/D {' / '.join(f'{x:.3f}' for x in r['residual_rms_m'])} m, max "
+          f"{r['residual_max_m']:.3f} m; velocity vs the log's rms "
+          f"{' / '.join(f'{x:.3f}' for x in r['vel_rms_mps'])} m/s", file=sys.stderr)
+    if args.sensors_out:
+        print(f"  sensors with the log's measured noise: {args.sensors_out}", file=sys.stderr)
 
 
 # -- datasets -----------------------------------------------------------------------------
@@ -369,7 +401,18 @@ def build_parser():
 
     sp = add("simulate", cmd_simulate, "simulate a trajectory spec (TOML) into a truth flight "
              "in the store and print its trajectory id")
-    sp.add_argument("spec", help="trajectory spec file (TOML)")
+    sp.add_argument("spec", nargs="?", help="trajectory spec file (TOML)")
+    sp.add_argument("--from-log", metavar="LOG_ID",
+                    help="replay an imported log (its simulator truth, else its onboard "
+                    "estimate) as a truth flight that sensors can be generated on")
+    sp.add_argument("--rate-hz", type=float, default=200.0,
+                    help="--from-log: the truth's rate (default 200 Hz)")
+    sp.add_argument("--source", choices=("auto", "truth", "reference"), default="auto",
+                    help="--from-log: follow the log's truth or its reference (default: "
+                    "the truth where it has one)")
+    sp.add_argument("--sensors-out", metavar="FILE",
+                    help="--from-log: write a sensors file with the noise measured in the "
+                    "log's own sensors")
     sp.add_argument("--force", action="store_true", help="rewrite even if already stored")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
