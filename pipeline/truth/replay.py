@@ -54,16 +54,22 @@ class ReplayConfig:
 
     rate_hz: float = 200.0
     source: str = "auto"  #: "truth" (a simulator's), "reference" (onboard), "auto": truth first
-    knot_s: float = 0.1  #: knot spacing of the position spline (s)
+    #: knot spacing of the position spline (s); 0: 0.1 s or twice the log's sample spacing,
+    #: the larger (more coefficients than samples would fit the samples' noise)
+    knot_s: float = 0.0
     pos_sigma_m: float = 0.05  #: weight of the log's positions in the fit (1 sigma, m)
     vel_sigma_mps: float = 0.05  #: weight of the log's velocities (1 sigma, m/s)
+    #: the smoothness prior: the jerk as white noise of this PSD ((m/s^3)^2 s); it decides
+    #: the spline only where the log has no samples (gaps of an onboard estimate)
+    jerk_psd: float = 100.0
 
     def __post_init__(self):
         positive(self.rate_hz, "rate_hz")
         require(self.source in SOURCES, "source", f"one of {', '.join(SOURCES)}")
-        positive(self.knot_s, "knot_s")
+        require(self.knot_s >= 0, "knot_s", "must be >= 0")
         positive(self.pos_sigma_m, "pos_sigma_m")
         positive(self.vel_sigma_mps, "vel_sigma_mps")
+        positive(self.jerk_psd, "jerk_psd")
 
 
 def source_table(store, log_id, source="auto"):
@@ -114,9 +120,8 @@ def replay_truth(src, origin, cfg):
     if len(t) < 10:
         raise UavfusionError(f"--from-log: only {len(t)} usable samples to replay")
     t_lo, t_hi = t[0], t[-1]
-    k0 = np.ceil(t_lo * cfg.rate_hz - 1e-9)
-    grid = np.arange(k0, np.floor(t_hi * cfg.rate_hz + 1e-9) + 1) / cfg.rate_hz
-    grid = grid[(grid >= t_lo) & (grid <= t_hi)]
+    t_rel = np.arange(int(np.floor((t_hi - t_lo) * cfg.rate_hz + 1e-9)) + 1) / cfg.rate_hz
+    grid = t_lo + t_rel
     lat0, lon0, h0 = origin
     g0 = float(E.gravity(np.radians(lat0), h0))
     p_s, v_s, a_s, resid, v_at = [], [], [], [], []
@@ -142,11 +147,12 @@ def replay_truth(src, origin, cfg):
     qq[qq[:, 3] < 0] *= -1.0
     rpy = quat_to_euler_fast(np.ascontiguousarray(qq))
     lat, lon, h = E.ned_to_geodetic(p_s, np.radians(lat0), np.radians(lon0), h0)
-    cols = [grid - t_lo, *p_s.T, *v_s.T, *qq.T, *rpy.T, *f_b.T, *w_b.T, np.degrees(lat),
+    cols = [t_rel, *p_s.T, *v_s.T, *qq.T, *rpy.T, *f_b.T, *w_b.T, np.degrees(lat),
             np.degrees(lon), h]
     truth = dict(zip(TRUTH, (np.ascontiguousarray(c, dtype=float) for c in cols), strict=True))
     fin = np.all(np.isfinite(vel), axis=1)
     info = {"t0_log_s": float(t_lo), "samples": int(len(t)),
+            "knot_s": cfg.knot_s or max(0.1, 2.0 * float(np.median(np.diff(t)))),
             "residual_rms_m": np.sqrt(np.mean(resid**2, axis=0)).tolist(),
             "residual_max_m": float(np.abs(resid).max()),
             "vel_rms_mps": (np.sqrt(np.mean((v_at[fin] - vel[fin]) ** 2, axis=0)).tolist()
@@ -155,32 +161,49 @@ def replay_truth(src, origin, cfg):
     return truth, info
 
 
+def _derivative_design(x, knots, k, nu):
+    """The sparse matrix (len(x), n basis) of the ``nu``-th derivative of the degree-``k``
+    B-spline basis on ``knots`` at ``x``: ``s' = sum_i k (c_i - c_{i-1}) / (t_{i+k} - t_i)
+    N_{i,k-1}`` on the knots less one at each end, applied ``nu`` times."""
+    import scipy.sparse as sp
+    from scipy.interpolate import BSpline
+
+    nb = len(knots) - k - 1
+    D = sp.identity(nb, format="csr")
+    kk, kn = k, knots
+    for _ in range(nu):
+        m = len(kn) - kk - 1
+        w = kk / (kn[kk + 1:kk + m] - kn[1:m])
+        D = sp.diags([-w, w], [0, 1], shape=(m - 1, m)) @ D
+        kn, kk = kn[1:-1], kk - 1
+    return (BSpline.design_matrix(x, kn, kk).tocsr() @ D).tocsr()
+
+
 def fit_position(t, p, v, cfg, k=5):
-    """A degree-``k`` B-spline of one position axis, knots every ``cfg.knot_s``, fitting the
+    """A degree-``k`` B-spline of one position axis, knots every ``cfg.knot_s`` (0: see
+    :class:`ReplayConfig`), fitting the
     samples ``p`` (m) and ``v`` (m/s; NaN: none) at ``t`` by weighted least squares
-    (``cfg.pos_sigma_m``, ``cfg.vel_sigma_mps``), with a small penalty on the coefficients'
-    third differences so that a knot interval without data stays determined.  Sparse
+    (``cfg.pos_sigma_m``, ``cfg.vel_sigma_mps``) with the jerk prior ``cfg.jerk_psd`` (so
+    that a knot interval without data stays determined, and smooth).  Sparse
     normal equations: linear in the number of samples."""
     import scipy.sparse as sp
     from scipy.interpolate import BSpline
     from scipy.sparse.linalg import spsolve
 
     t0, t1 = float(t[0]), float(t[-1])
-    n_int = max(1, int(np.ceil((t1 - t0) / cfg.knot_s)))
+    knot_s = cfg.knot_s or max(0.1, 2.0 * float(np.median(np.diff(t))))
+    n_int = max(1, int(np.ceil((t1 - t0) / knot_s)))
     inner = np.linspace(t0, t1, n_int + 1)
     knots = np.r_[[t0] * k, inner, [t1] * k]
-    nb = len(knots) - k - 1
     A0 = BSpline.design_matrix(t, knots, k).tocsr()
-    # s' = sum_i k (c_i - c_{i-1}) / (t_{i+k} - t_i) N_{i, k-1} on the knots [1:-1]
-    M = BSpline.design_matrix(t, knots[1:-1], k - 1).tocsr()
-    w = k / (knots[k + 1:k + nb] - knots[1:nb])
-    D = sp.diags([-w, w], [0, 1], shape=(nb - 1, nb))
-    A1 = (M @ D).tocsr()
+    A1 = _derivative_design(t, knots, k, 1)
     fin = np.isfinite(v)
+    # the jerk prior: sum over a grid of 4 points a knot interval of j^2 dt / psd
+    tg = np.linspace(t0, t1, 4 * n_int + 1)
+    A3 = _derivative_design(tg, knots, k, 3) * np.sqrt((tg[1] - tg[0]) / cfg.jerk_psd)
     A = sp.vstack([A0 / cfg.pos_sigma_m, A1[fin] / cfg.vel_sigma_mps]).tocsr()
     b = np.r_[p / cfg.pos_sigma_m, v[fin] / cfg.vel_sigma_mps]
-    D3 = sp.diags([-1.0, 3.0, -3.0, 1.0], [0, 1, 2, 3], shape=(nb - 3, nb))
-    N = (A.T @ A + 1e-6 * (D3.T @ D3)).tocsc()
+    N = (A.T @ A + A3.T @ A3).tocsc()
     c = spsolve(N, A.T @ b)
     return BSpline(knots, c, k)
 
@@ -212,6 +235,7 @@ def replay_to_store(store, log_id, cfg=None, *, force=False):
     spec = dump_toml({"name": traj_id.rsplit("-", 1)[0], "kind": "replay", "log": log_id,
                       "followed": kind, "rate_hz": cfg.rate_hz, "knot_s": cfg.knot_s,
                       "pos_sigma_m": cfg.pos_sigma_m, "vel_sigma_mps": cfg.vel_sigma_mps,
+                      "jerk_psd": cfg.jerk_psd,
                       "origin": list(origin),
                       "earth": "flat"})
     meta = {"kind": "truth", "trajectory": traj_id, "origin": list(origin), "earth": "flat",
