@@ -205,31 +205,21 @@ def mbf_segment(lin, Pr, rows, u_step, u_m, u_H, u_K, u_Si, u_y, n_upd, breaks, 
     B = np.empty((ns, ns))
     G = np.empty((ns, 6))
     W = np.empty((6, 6))
-    A = np.empty((nr, ns))
     P = np.empty((nr, ns))
     u = n_upd - 1
     for k in range(n - 1, -1, -1):
         for r in range(nr):
             for j in range(ns):
                 P[r, j] = Pr[k, r, j]
+        # the smoothed error -P lambda and covariance P - P Lambda P^T (BLAS products:
+        # the loops' strided column reads cost 4 times more)
+        d = P @ lam
+        A = P @ Lam
+        S = A @ P.T
         for r in range(nr):
-            s = 0.0
-            for j in range(ns):
-                s += P[r, j] * lam[j]
-            dX[k, r] = -s
-            for j in range(ns):
-                s = 0.0
-                for i in range(ns):
-                    s += P[r, i] * Lam[i, j]
-                A[r, j] = s
-        for r in range(nr):
-            for c in range(r + 1):
-                s = 0.0
-                for j in range(ns):
-                    s += A[r, j] * P[c, j]
-                v = P[r, rows[c]] - s
-                Ps[k, r, c] = v
-                Ps[k, c, r] = v
+            dX[k, r] = -d[r]
+            for c in range(nr):
+                Ps[k, r, c] = P[r, rows[c]] - 0.5 * (S[r, c] + S[c, r])
         while u >= 0 and u_step[u] == k:
             _undo_update(lam, Lam, u_H[u], u_K[u], u_Si[u], u_y[u], u_m[u], G, W)
             u -= 1
@@ -266,7 +256,7 @@ def _ins_output(out, rec):
         keep = u_step[:nu] < m
         d = np.zeros((m, nr))
         p = np.zeros((m, nr, nr))
-        mbf_segment(lin[:m], Pr[:m].astype(np.float64), rows, u_step[:nu][keep],
+        mbf_segment(lin[:m], Pr[:m], rows, u_step[:nu][keep],
                     u_m[:nu][keep], u_H[:nu][keep], u_K[:nu][keep], u_Si[:nu][keep],
                     u_y[:nu][keep], int(keep.sum()), resets[jj], d, p)
         dX[jj], Ps[jj], done[jj] = d, p, True
