@@ -268,7 +268,7 @@ def propagate_cov(P, F, dt, ea, qd, A):
         P[i, i] += qd[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def fill_F(F, C, fn, f1, w1, w_ie, w_en):
     """The first :data:`ND` rows F (ND, NS) of the continuous error dynamics at the attitude
     C (C_nb), the corrected specific force ``f1`` (``fn = C f1``) and body rate ``w1``, and
