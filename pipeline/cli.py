@@ -407,9 +407,11 @@ def build_parser():
                     "estimate) as a truth flight that sensors can be generated on")
     sp.add_argument("--rate-hz", type=float, default=200.0,
                     help="--from-log: the truth's rate (default 200 Hz)")
-    sp.add_argument("--source", choices=("auto", "truth", "reference"), default="auto",
-                    help="--from-log: follow the log's truth or its reference (default: "
-                    "the truth where it has one)")
+    sp.add_argument("--source", default="auto",
+                    help="--from-log: what to follow: truth, reference, or "
+                    "estimates:FILTER_ID, a stored run on the log such as an RTS-smoothed "
+                    "one (`fuse LOG --smooth`); default the truth where the log has one, "
+                    "else the reference")
     sp.add_argument("--sensors-out", metavar="FILE",
                     help="--from-log: write a sensors file with the noise measured in the "
                     "log's own sensors")

@@ -53,7 +53,10 @@ class ReplayConfig:
     """How a log is replayed: the truth's rate and which of the log's tables to follow."""
 
     rate_hz: float = 200.0
-    source: str = "auto"  #: "truth" (a simulator's), "reference" (onboard), "auto": truth first
+    #: "truth" (a simulator's), "reference" (onboard), "auto" (truth first), or
+    #: "estimates:<filter id>": a stored run on the log, e.g. an RTS-smoothed one
+    #: (``uavfusion fuse LOG --smooth``: ``estimates:ekf-1a2b3c-rts``) as the pseudo-truth
+    source: str = "auto"
     #: knot spacing of the position spline (s); 0: 0.1 s or twice the log's sample spacing,
     #: the larger (more coefficients than samples would fit the samples' noise)
     knot_s: float = 0.0
@@ -65,7 +68,9 @@ class ReplayConfig:
 
     def __post_init__(self):
         positive(self.rate_hz, "rate_hz")
-        require(self.source in SOURCES, "source", f"one of {', '.join(SOURCES)}")
+        require(self.source in SOURCES or (self.source.startswith("estimates:") and len(
+            self.source) > 10), "source", f"one of {', '.join(SOURCES)} or "
+            "estimates:<filter id>")
         require(self.knot_s >= 0, "knot_s", "must be >= 0")
         positive(self.pos_sigma_m, "pos_sigma_m")
         positive(self.vel_sigma_mps, "vel_sigma_mps")
@@ -78,6 +83,18 @@ def source_table(store, log_id, source="auto"):
     if not store.has_trajectory(log_id) or not store.is_log(log_id):
         raise UavfusionError(f"--from-log: {log_id} is not an imported log in {store.root} "
                              "(`uavfusion import LOG` first; `uavfusion datasets list`)")
+    if source.startswith("estimates:"):
+        fid = source.split(":", 1)[1]
+        path = store.estimates_path(log_id, 0, fid)
+        if not path.is_file():
+            raise UavfusionError(f"--source {source}: no estimates {fid} on {log_id} (run "
+                                 f"`uavfusion fuse {log_id} --smooth` first; its id ends "
+                                 "in -rts)")
+        cols = read_columns(path)
+        if not np.any(np.isfinite(cols["q_w"])):
+            raise UavfusionError(f"--source {source}: {fid} has no attitude (a kf or pf "
+                                 "run): replay needs an INS filter's estimates")
+        return cols, source
     paths = {"truth": store.truth_path(log_id), "reference": store.reference_path(log_id)}
     order = ("truth", "reference") if source == "auto" else (source,)
     for kind in order:

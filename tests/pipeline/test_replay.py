@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 from uavfusion.datasets.store import Store, read_columns
 from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.importer import import_log
-from uavfusion.pipeline.truth.replay import measured_sensors, replay_to_store
+from uavfusion.pipeline.truth.replay import ReplayConfig, measured_sensors, replay_to_store
 
 MISSION = ROOT / "tests" / "data" / "real_quad_mission_esc_status.ulg"
 SITL = Path(os.environ.get("UAVFUSION_REALDATA", REALDATA)) / "px4" / "sitl_quad_position.ulg"
@@ -267,3 +267,32 @@ def test_ekf_on_the_real_sensors_and_on_synthetic_ones(sitl, tmp_path):
     print(json.dumps({k: {m: v.get(m) for m in keys} for k, v in rows.items()}, indent=1))
     for r in rows.values():
         assert np.isfinite(r["rmse_pos_h"]) and r["rmse_pos_h"] < 1.0
+
+
+def test_a_smoothed_run_as_the_pseudo_truth(sitl):
+    """On a log, the RTS-smoothed EKF (``fuse --smooth``) can be the replay's source
+    (``estimates:<id>-rts``).  PX4 SITL against the simulator's truth: the smoothed EKF's
+    replay is off by 0.078 m horizontally, 0.046 m/s, 0.66 deg of tilt, where the replay of
+    the onboard estimate (EKF2, 5 Hz rows) is off by 0.105 m, 0.096 m/s, 1.59 deg."""
+    store, log_id, _, _ = sitl
+    from uavfusion.pipeline.fusion import run_fusion
+
+    res = run_fusion(store, log_id, 0, {"type": "ekf"}, smooth=True)
+    fid = res.smoothed.filter_id
+    truth = read_columns(store.truth_path(log_id))
+    errs = {}
+    for source in (f"estimates:{fid}", "reference"):
+        traj_id, _, info = replay_to_store(store, log_id, ReplayConfig(source=source))
+        assert info["followed"] == source
+        tr = read_columns(store.truth_path(traj_id))
+        ts = truth["t"] - info["t0_log_s"]
+        m = (ts >= 0) & (ts <= tr["t"][-1])
+        e = {c: np.interp(ts[m], tr["t"], tr[c]) - truth[c][m] for c in (
+            "pos_n", "pos_e", "vel_n", "vel_e", "vel_d", "roll", "pitch")}
+        errs[source] = (float(np.sqrt(np.mean(e["pos_n"] ** 2 + e["pos_e"] ** 2))),
+                        float(np.sqrt(np.mean(e["vel_n"] ** 2 + e["vel_e"] ** 2
+                                              + e["vel_d"] ** 2))),
+                        float(np.degrees(np.sqrt(np.mean(e["roll"] ** 2 + e["pitch"] ** 2)))))
+    print(errs)
+    smoothed, onboard = errs[f"estimates:{fid}"], errs["reference"]
+    assert smoothed[0] < 0.15 and all(a < b for a, b in zip(smoothed, onboard, strict=True))
