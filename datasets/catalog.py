@@ -22,6 +22,8 @@ def describe(store, traj_id, detail=False):
             traj_id, 0) else store.sensors(traj_id, 0)[0]))
     t0, t1, n = _t_range(truth) if truth is not None else (0.0, 0.0, 0)
     meta = read_metadata(truth) if truth is not None else {}
+    if kind == "simulated" and "replay" in meta:  # a log replayed as truth (simulate --from-log)
+        kind = "replay"
     size = sum(file_size(store.root / sub / f"trajectory={traj_id}") for sub in (
         "truth", "forces", "reference", "measurements", "estimates", "recordings"))
     seeds = store.seeds(traj_id)
