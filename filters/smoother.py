@@ -303,8 +303,9 @@ def _kf_output(out, rec):
     Xs, Ps = rts(rec["X"], rec["P"], rec["F"], rec["Q"])
     s = rec["output"](Xs, Ps)
     return dataclasses.replace(
-        s, diverged=out.diverged, notes=[*out.notes, "RTS smoothed (fixed interval, all "
-                                         "data): not a real-time estimate"])
+        s, nis={}, rejected={}, innovations={}, diverged=out.diverged,
+        notes=[*out.notes, "RTS smoothed (fixed interval, all data): not a real-time "
+               "estimate"])
 
 
 def smooth(out):
