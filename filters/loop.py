@@ -45,6 +45,10 @@ GPS, BARO = 0, 1  #: event kinds, the columns of the NIS / rejected buffers
 class KinematicFilter:
     """Base of the GPS + baro filters: the fusion loop (see the module docstring)."""
 
+    #: set True before ``run`` to keep each step's F, Q and full x, P for an RTS smoother
+    #: (:mod:`uavfusion.filters.smoother`: a linear filter's estimate and covariance)
+    record_smoother = False
+
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -108,11 +112,16 @@ class KinematicFilter:
         nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
         resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
         t_prev, j = t0, 0
+        Fs = np.tile(np.eye(10), (n, 1, 1)) if self.record_smoother else None
+        Qs = np.zeros((n, 10, 10)) if self.record_smoother else None
         for k, t in enumerate(times):
             dt = t - t_prev
             t_prev = t
             if dt > 0:
-                self.predict(*self.transition(dt))
+                F, Q = self.transition(dt)
+                self.predict(F, Q)
+                if Fs is not None:
+                    Fs[k], Qs[k] = F, Q
             while j < len(ev) and ev[j][0] == t:
                 _, which, i = ev[j]
                 j += 1
@@ -131,5 +140,11 @@ class KinematicFilter:
             self.end_step(k)
             X[k], P[k] = self.estimate()
         out = kinematic_output(cfg, streams, np.array(times), X, P, nis, rej, resets)
+        if Fs is not None:
+            out.extras["smoother"] = {
+                "kind": "kf", "X": X, "P": P, "F": Fs, "Q": Qs, "resets": resets,
+                "output": lambda Xs, Ps: kinematic_output(
+                    cfg, streams, np.array(times), Xs, Ps, np.full_like(nis, np.nan),
+                    np.zeros_like(rej), resets)}
         self.finish(out)
         return out

@@ -29,6 +29,10 @@ def cmd_simulate(args):
 
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
+    if args.from_log:
+        return _simulate_from_log(args)
+    if not args.spec:
+        raise UavfusionError("simulate: give a trajectory spec (TOML) or --from-log LOG_ID")
     spec = load_spec(args.spec)
     store = _store(args)
     t0 = time.perf_counter()
@@ -39,6 +43,34 @@ def cmd_simulate(args):
     else:
         note = "" if written else " (already in the store; --force rewrites)"
         print(f"{traj_id}{note}")
+
+
+def _simulate_from_log(args):
+    from uavfusion.datasets.store import read_columns, write_text
+    from uavfusion.pipeline.truth.replay import ReplayConfig, measured_sensors, replay_to_store
+
+    store = _store(args)
+    log_id = store.resolve(args.from_log)
+    cfg = ReplayConfig(rate_hz=args.rate_hz, source=args.source)
+    traj_id, written, info = replay_to_store(store, log_id, cfg, force=args.force)
+    out = {"trajectory": traj_id, "written": written, "log": log_id, **info}
+    if args.sensors_out:
+        truth = read_columns(store.truth_path(traj_id))
+        text, measured = measured_sensors(store, log_id, truth, info["t0_log_s"])
+        write_text(args.sensors_out, text)
+        out["sensors_file"], out["measured"] = str(args.sensors_out), measured
+    if args.json:
+        _print_json(out)
+        return
+    note = "" if written else " (already in the store; --force rewrites)"
+    print(f"{traj_id}{note}")
+    r = info
+    print(f"  replay of {log_id}'s {r['followed']} ({r['samples']} samples); spline residual "
+          f"rms N/E/D {' / '.join(f'{x:.3f}' for x in r['residual_rms_m'])} m, max "
+          f"{r['residual_max_m']:.3f} m; velocity vs the log's rms "
+          f"{' / '.join(f'{x:.3f}' for x in r['vel_rms_mps'])} m/s", file=sys.stderr)
+    if args.sensors_out:
+        print(f"  sensors with the log's measured noise: {args.sensors_out}", file=sys.stderr)
 
 
 # -- datasets -----------------------------------------------------------------------------
@@ -211,18 +243,23 @@ def cmd_fuse(args):
         recorder = make_recorder(store, path=args.rrd or None, live=args.live,
                                  particles_every=args.particles_every)
     res = run_fusion(store, traj_id, args.seed, table, source=source, selection=selection,
-                     recorder=recorder)
+                     recorder=recorder, smooth=args.smooth)
     res.onboard = onboard_metrics(store, load_trajectory(store, traj_id))
+    sm = res.smoothed
     if args.json:
         _print_json({"trajectory": traj_id, "seed": args.seed, "filter": res.filter_id,
                      "estimates": str(res.path), "diverged": res.diverged, "notes": res.notes,
                      "filter_choice": choice,
                      "rrd": getattr(res, "rrd", None), **res.metrics,
-                     "seconds": res.seconds, "steps": res.steps})
+                     "seconds": res.seconds, "steps": res.steps,
+                     **({"smoothed": {"filter": sm.filter_id, "estimates": str(sm.path),
+                                      "seconds": sm.seconds, **sm.metrics}} if sm else {})})
     else:
         print(format_summary(res))
         if getattr(res, "rrd", None):
             print(f"  recording      {res.rrd}")
+        if sm is not None:
+            print(format_summary(sm))
     if res.diverged:
         print(f"uavfusion: error: {res.diverged}", file=sys.stderr)
         sys.exit(3)
@@ -366,7 +403,20 @@ def build_parser():
 
     sp = add("simulate", cmd_simulate, "simulate a trajectory spec (TOML) into a truth flight "
              "in the store and print its trajectory id")
-    sp.add_argument("spec", help="trajectory spec file (TOML)")
+    sp.add_argument("spec", nargs="?", help="trajectory spec file (TOML)")
+    sp.add_argument("--from-log", metavar="LOG_ID",
+                    help="replay an imported log (its simulator truth, else its onboard "
+                    "estimate) as a truth flight that sensors can be generated on")
+    sp.add_argument("--rate-hz", type=float, default=200.0,
+                    help="--from-log: the truth's rate (default 200 Hz)")
+    sp.add_argument("--source", default="auto",
+                    help="--from-log: what to follow: truth, reference, or "
+                    "estimates:FILTER_ID, a stored run on the log such as an RTS-smoothed "
+                    "one (`fuse LOG --smooth`); default the truth where the log has one, "
+                    "else the reference")
+    sp.add_argument("--sensors-out", metavar="FILE",
+                    help="--from-log: write a sensors file with the noise measured in the "
+                    "log's own sensors")
     sp.add_argument("--force", action="store_true", help="rewrite even if already stored")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
@@ -391,6 +441,8 @@ def build_parser():
                     metavar="ADDR", help="stream to a running Rerun viewer (gRPC)")
     sp.add_argument("--particles-every", type=int, default=1, metavar="K",
                     help="record the PF cloud every K-th step (default every step)")
+    sp.add_argument("--smooth", action="store_true",
+                    help="also store the RTS-smoothed run (kf, ekf, ukf) as <filter id>-rts")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     def executor_args(sp):
