@@ -832,6 +832,7 @@ class EKF:
     #: set True before ``run`` to keep what an RTS smoother needs in
     #: ``Output.extras["smoother"]`` (:mod:`uavfusion.filters.smoother`)
     record_smoother = False
+    smoothable = True
 
     def __init__(self, config, assumed, rng=None):
         self.config = config

@@ -48,6 +48,7 @@ class KinematicFilter:
     #: set True before ``run`` to keep each step's F, Q and full x, P for an RTS smoother
     #: (:mod:`uavfusion.filters.smoother`: a linear filter's estimate and covariance)
     record_smoother = False
+    smoothable = True  #: the estimate is a linear filter's: the KF's RTS smooths it
 
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed

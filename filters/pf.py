@@ -239,6 +239,8 @@ class PF(KinematicFilter):
     at the fix after the step's prediction, fusing none of the step's measurements.
     """
 
+    smoothable = False  #: a particle cloud, not a linear filter's estimate
+
     def __init__(self, config, assumed, rng=None):
         super().__init__(config, assumed, rng)
         self.keep_particles = False  #: set by the pipeline when the run is recorded

@@ -236,6 +236,7 @@ class UKF:
 
     #: set True before ``run`` to keep what an RTS smoother needs (as the EKF's)
     record_smoother = False
+    smoothable = True
 
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed

@@ -648,13 +648,15 @@ INTEGRITY_COUNTS = ("mi_h", "hmi_h", "mi_v", "hmi_v", "over_hpl", "over_vpl", "m
 
 
 def _gate_probs(exp, filter_ids):
-    from uavfusion.pipeline.fusion import make_filter
+    from uavfusion.filters.smoother import SUFFIX
+    from uavfusion.pipeline.fusion import make_filter, run_id
 
     out = {}
-    for table, (_, fid) in zip(exp.filters, filter_ids, strict=True):
+    for table in exp.filters:
         cfg, _ = make_filter(table, exp.source)
-        out[fid] = cfg.gate_prob
-    return out
+        fid = run_id(cfg, exp.selection)
+        out[fid] = out[fid + SUFFIX] = cfg.gate_prob  # a smoothed run: its filter's gate
+    return {fid: out[fid] for _, fid in filter_ids if fid in out}
 
 
 def fault_levels(parts, exp, filter_ids):

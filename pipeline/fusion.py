@@ -412,7 +412,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
 
 
 def _smoothable(cfg, flt):
-    if not hasattr(flt, "record_smoother"):
+    if not getattr(flt, "smoothable", False):
         from uavfusion.filters.smoother import SMOOTHABLE
 
         raise UavfusionError(f"filter {cfg.name or cfg.type} ({cfg.type}) has no smoother "
