@@ -14,6 +14,11 @@ velocity ``v_n``, attitude ``q_nb`` ``[x, y, z, w]`` and the inertial body rate
 Classic RK4 with the forces at the step ends and the midpoint (the midpoint forces are
 interpolated to 4th order from the output samples), compiled with numba because it is
 inherently sequential.
+
+Multirotor specs take their profile from :mod:`~uavfusion.pipeline.truth.multirotor`, fixed
+wings from :mod:`~uavfusion.pipeline.truth.trajectory`; both then run the same integration
+into the same table.  The wind (:mod:`~uavfusion.pipeline.truth.wind`) and the air-relative
+velocity ``v_n - wind_n`` are columns of it (zeros and ``v_n`` in still air).
 """
 
 import numpy as np
@@ -22,12 +27,15 @@ from numba import njit
 from uavfusion.filters.ins import gravity_s2
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
+from uavfusion.pipeline.truth import multirotor
+from uavfusion.pipeline.truth import trajectory as fixed_wing
 from uavfusion.pipeline.truth.kinematics import geodetic_to_ned
-from uavfusion.pipeline.truth.trajectory import compile_phases, profile
+from uavfusion.pipeline.truth.wind import wind_field
 
 TRUTH_COLUMNS = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
                  "q_x", "q_y", "q_z", "q_w", "roll", "pitch", "yaw",
-                 "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z", "lat", "lon", "alt"]
+                 "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z", "lat", "lon", "alt",
+                 "wind_n", "wind_e", "wind_d", "vel_air_n", "vel_air_e", "vel_air_d"]
 FORCE_COLUMNS = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
@@ -156,9 +164,20 @@ def integrate_rk4(x0, F, M, dt, mass, inertia, flat, g_ref):
     return out
 
 
-def output_times(spec):
+def compile_phases(spec):
+    """The spec's phases and reference gravity, by vehicle type."""
+    return (multirotor if spec.multirotor else fixed_wing).compile_phases(spec)
+
+
+def profile(spec, t, phases=None, g_ref=None):
+    """The kinematic profile and inverse dynamics on ``t``, by vehicle type."""
+    return (multirotor if spec.multirotor else fixed_wing).profile(spec, t, phases, g_ref)
+
+
+def output_times(spec, phases=None):
     """The truth sample times (s): every ``1/rate_hz`` from 0 to the end of the flight."""
-    phases, _ = compile_phases(spec)
+    if phases is None:
+        phases, _ = compile_phases(spec)
     end = phases[-1].t0 + phases[-1].T
     n = int(np.floor(end * spec.rate_hz + 1e-9)) + 1
     return np.arange(n) / spec.rate_hz
@@ -178,7 +197,7 @@ def simulate(spec):
         The kinematic profile at the output times (:func:`trajectory.profile`).
     """
     phases, g_ref = compile_phases(spec)
-    t_out = output_times(spec)
+    t_out = output_times(spec, phases)
     dt = 1.0 / spec.rate_hz
     prof = profile(spec, t_out, phases, g_ref)
     flat = spec.earth == "flat"
@@ -203,8 +222,9 @@ def simulate(spec):
     rpy = quat_to_euler_fast(q)
     F_b, M_b = prof["F_b"], prof["M_b"]
     f_b = F_b / spec.vehicle.mass_kg
+    wind_n = wind_field(spec, t_out, h, rpy[:, 2], X[:, 3:6])
     cols = [t_out, *pos_n.T, *X[:, 3:6].T, *q.T, *rpy.T, *f_b.T, *X[:, 10:13].T,
-            np.degrees(lat), np.degrees(lon), h]
+            np.degrees(lat), np.degrees(lon), h, *wind_n.T, *(X[:, 3:6] - wind_n).T]
     truth = dict(zip(TRUTH_COLUMNS, cols, strict=True))
     forces = dict(zip(FORCE_COLUMNS, [t_out, *F_b.T, *M_b.T], strict=True))
     return truth, forces, prof

@@ -14,17 +14,30 @@ frame is the path frame turned by the accumulated single-axis rotations: ``C_nb 
 acceleration, attitude, body rates and their derivatives, the specific force and, by inverse
 dynamics for the vehicle's mass and inertia, the forces ``F_b`` (N) and moments ``M_b`` (N m)
 that :mod:`uavfusion.pipeline.truth.flight` integrates forward.
+
+In a steady wind (``[wind]``, :mod:`~uavfusion.pipeline.truth.wind`) the maneuvers are flown
+relative to the air while the ground track keeps the commanded course ``chi``: ``V`` is the
+airspeed, the body heads ``psi = chi - delta`` with the wind correction angle
+``delta = asin(w_perp / (V cos gamma))`` (``w_perp`` the wind component to the right of the
+course), and the ground velocity is the air velocity plus the wind.  The heading's rate and
+acceleration take ``delta``'s by finite differences; in a turn the bank is the still-air one,
+so the correction angle's rate shows as a small lateral specific force (``V d(delta)/dt``).
+Turbulence and gusts are not flown (an ideal autopilot rejects them): they appear in the
+truth's wind and air-relative velocity only.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.integrate import simpson
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.pipeline.truth import kinematics as K
+from uavfusion.pipeline.truth import wind as W
+from uavfusion.pipeline.truth.waypoints import leg_vectors
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(96)
 AXES = {"roll": 0, "pitch": 1, "yaw": 2}
@@ -83,6 +96,29 @@ class _Compiler:
         self.q_wb = Rotation.identity()
         self.phases = []
         self.spec = spec
+        self.psi, self.ne = np.radians(st.heading_deg), np.zeros(2)  # still-air track
+
+    _STATE = ("V", "gam", "h", "t", "q_wb", "psi", "ne")
+
+    def snapshot(self):
+        return {k: getattr(self, k) for k in self._STATE}, len(self.phases)
+
+    def restore(self, snap):
+        state, n = snap
+        for k, v in state.items():
+            setattr(self, k, v)
+        del self.phases[n:]
+
+    def advance(self, p, m=801):
+        """Heading and horizontal position after phase ``p`` (still air, fine grid)."""
+        tau = np.linspace(0.0, p.T, m)
+        row = np.array([[0.0, p.T, p.V0, p.V1, p.gam0, p.gam1, p.phi0, p.phi1, p.dalpha]])
+        r = K.ramps(tau, np.zeros(m, np.int64), row, self.g)
+        psi = K.cumulative_simpson(r[:, 11].copy(), tau[1], self.psi)
+        vh = r[:, 0] * np.cos(r[:, 2])
+        self.ne = self.ne + np.array([simpson(vh * np.cos(psi), x=tau),
+                                      simpson(vh * np.sin(psi), x=tau)])
+        self.psi = float(psi[-1])
 
     def add(self, T, *, V1=None, gam1=None, phi0=0.0, phi1=0.0, axis=-1, dalpha=0.0, seg):
         V1 = self.V if V1 is None else V1
@@ -90,6 +126,7 @@ class _Compiler:
         p = Phase(self.t, T, self.V, V1, self.gam, gam1, phi0, phi1, axis, dalpha,
                   tuple(self.q_wb.as_quat()), seg)
         self.h += self.dh(p)
+        self.advance(p)
         self.phases.append(p)
         self.t += T
         self.V, self.gam = V1, gam1
@@ -217,6 +254,65 @@ class _Compiler:
         self.add(T_f, V1=v_td, gam1=gam_td, seg=i)
 
 
+    def waypoints(self, i, s):
+        """Fly over each waypoint, then turn straight at the next (see spec.Waypoints)."""
+        st = self.spec.start
+        lat0, lon0, h0 = np.radians(st.lat_deg), np.radians(st.lon_deg), st.alt_m
+        flat = self.spec.earth == "flat"
+        if flat:
+            lat, lon, h = E.ned_to_geodetic(np.array([[*self.ne, h0 - self.h]]), lat0, lon0,
+                                            h0)
+            here = (float(lat[0]), float(lon[0]), float(h[0]))
+        else:
+            r_n, r_e = E.radii(lat0)
+            here = (lat0 + self.ne[0] / (r_n + h0),
+                    lon0 + self.ne[1] / ((r_e + h0) * np.cos(lat0)), self.h)
+        legs = leg_vectors(here, np.asarray(s.points), flat)
+        targets = self.ne + np.cumsum(legs[:, :2], axis=0)
+        for j, (tgt, pt) in enumerate(zip(targets, s.points, strict=True)):
+            if abs(self.gam) > 1e-12:
+                self.fail(i, "type", "waypoints must start from level flight")
+            self._turn_toward(i, s, j, tgt)
+            if pt[3] > 0 and abs(pt[3] - self.V) > 1e-9:
+                self.add(abs(pt[3] - self.V) / s.accel_mps2, V1=pt[3], seg=i)
+            dh = pt[2] - self.h
+            if abs(dh) > 1e-3:
+                rate = np.sign(dh) * min(s.climb_rate_mps, 0.5 * self.V)
+                self._path_change(i, dh, np.arcsin(rate / self.V), np.radians(2.0))
+            rem = tgt - self.ne
+            u = np.array([np.cos(self.psi), np.sin(self.psi)])
+            along = float(rem @ u)
+            if along < 0:
+                self.fail(i, "points", f"waypoint {j} is passed before the aircraft reaches "
+                          f"its speed and altitude ({-along:.0f} m too close): move it "
+                          "further or raise climb_rate_mps")
+            self.add(along / self.V, seg=i)
+            miss = float(np.hypot(*(tgt - self.ne)))
+            if miss > s.acceptance_m:
+                self.fail(i, "points", f"the route misses waypoint {j} by {miss:.1f} m "
+                          f"(acceptance_m {s.acceptance_m})")
+
+    def _turn_toward(self, i, s, j, tgt):
+        def heading_error():
+            d = tgt - self.ne
+            return (np.arctan2(d[1], d[0]) - self.psi + np.pi) % (2 * np.pi) - np.pi
+
+        dpsi = heading_error()
+        if abs(dpsi) < 1e-9:
+            return
+        snap = self.snapshot()
+        for _ in range(60):
+            self.turn(i, s, dpsi=dpsi, bank_deg=s.bank_deg, roll_rate_dps=s.roll_rate_dps)
+            err = heading_error()
+            if abs(err) < 1e-10:
+                return
+            self.restore(snap)
+            dpsi += err
+        radius = self.V**2 / (self.g * np.tan(np.radians(s.bank_deg)))
+        self.fail(i, "points", f"waypoint {j} lies inside the turn (radius {radius:.0f} m at "
+                  f"{s.bank_deg} deg of bank): move it further or raise bank_deg")
+
+
 def compile_phases(spec):
     """The spec's segments as a list of :class:`Phase` and the reference gravity (m/s^2)."""
     c = _Compiler(spec)
@@ -272,7 +368,24 @@ def profile(spec, t, phases=None, g_ref=None):
     r = K.ramps(t, k, table, g)
     dt = t[1] - t[0] if len(t) > 1 else 1.0
     psi = K.cumulative_simpson(r[:, 11].copy(), dt, np.radians(st.heading_deg))
+    crab = spec.wind is not None and spec.wind.speed_mps > 0 and len(t) > 2
+    if crab:  # psi is the course; head into the wind by the correction angle
+        h_air = K.cumulative_simpson(r[:, 0] * np.sin(r[:, 2]), dt, h0)
+        w_s, dw_dh = W.steady(spec.wind, h_air - W.ground_alt(spec))
+        vh = r[:, 0] * np.cos(r[:, 2])
+        w_perp = -w_s[:, 0] * np.sin(psi) + w_s[:, 1] * np.cos(psi)
+        if np.any(np.abs(w_perp) >= 0.95 * vh):
+            raise UavfusionError(f"[wind]: a crosswind of {np.abs(w_perp).max():.1f} m/s "
+                                 f"is too strong for the airspeed {vh.min():.1f} m/s")
+        delta = np.arcsin(w_perp / vh)
+        d1 = np.gradient(delta, t, edge_order=2)
+        psi = psi - delta
+        r[:, 11] -= d1
+        r[:, 12] -= np.gradient(d1, t, edge_order=2)
     v_n, a_n, q_nb, w_nb, dw_nb = K.path_kinematics(r, psi, k, axis, q_wb0)
+    if crab:
+        v_n += w_s
+        a_n += dw_dh * (r[:, 0] * np.sin(r[:, 2]))[:, None]
     flat = spec.earth == "flat"
     if flat:
         pos_n = np.stack([K.cumulative_simpson(v_n[:, j].copy(), dt, 0.0) for j in range(3)],

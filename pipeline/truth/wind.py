@@ -1,0 +1,105 @@
+"""Wind: a steady wind with shear, Dryden turbulence and discrete gusts, in NED.
+
+* steady: ``speed_mps`` from ``from_deg`` at ``ref_height_m`` above ground, times
+  ``(h_agl / ref_height_m) ** shear_exponent`` (power law; ``h_agl`` floored at 0.5 m);
+* Dryden turbulence, MIL-F-8785C low-altitude model (h in ft, W20 the wind at 20 ft: 15, 30,
+  45 kt for light, moderate, severe): ``L_w = h``, ``L_u = L_v = h / (0.177 + 0.000823 h)
+  ** 1.2``, ``sigma_w = 0.1 W20``, ``sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)
+  ** 0.4``, with ``h`` clamped to [10, 1000] ft.  Frozen turbulence passed at the speed
+  ``V`` turns the spatial spectra into the time filters (tau = L / V)
+  ``H_u = sigma_u sqrt(2 tau) / (1 + tau s)`` and
+  ``H_v = sigma_v sqrt(tau) (1 + sqrt(3) tau s) / (1 + tau s)^2`` (``H_w`` likewise), whose
+  outputs for unit white noise have the variances ``sigma^2`` and the autocorrelations
+  ``exp(-|dt| / tau)`` and ``(1 - |dt| / (2 tau)) exp(-|dt| / tau)``.  One filter per
+  flight: ``V`` the median air-relative speed (at least 1 m/s), ``h`` the median height
+  above ground; ``u`` along the heading, ``v`` to the right, ``w`` down;
+* gusts: ``A (1 - cos(2 pi (t - t_s) / duration_s)) / 2`` during ``[t_s, t_s + duration]``.
+
+The turbulence realization is part of the trajectory (the truth is stored per trajectory):
+it is drawn from ``numpy.random.default_rng([wind.seed, DRYDEN_STREAM])``.
+"""
+
+import numpy as np
+from scipy import signal
+
+FT, KNOT = 0.3048, 0.514444
+W20_KT = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
+DRYDEN_STREAM = 0x44525944  # "DRYD": keeps the turbulence stream apart from other uses
+
+
+def ground_alt(spec):
+    w = spec.wind
+    return spec.start.alt_m if w.ground_alt_m is None else w.ground_alt_m
+
+
+def steady(wind, h_agl):
+    """Steady wind ``(n, 3)`` NED (m/s) at the heights ``h_agl`` (m) above ground, and its
+    derivative with respect to height ``(n, 3)`` (1/s)."""
+    h = np.maximum(np.asarray(h_agl, float), 0.5)
+    k = (h / wind.ref_height_m) ** wind.shear_exponent
+    dk = np.where(np.asarray(h_agl) > 0.5, wind.shear_exponent * k / h, 0.0)
+    to = np.radians(wind.from_deg) + np.pi
+    d = wind.speed_mps * np.array([np.cos(to), np.sin(to), 0.0])
+    return k[:, None] * d, dk[:, None] * d
+
+
+def dryden_parameters(level, h_agl):
+    """Sigma ``(3,)`` (m/s) and length scales ``(3,)`` (m) of u, v, w for the turbulence
+    ``level`` at the height ``h_agl`` (m), MIL-F-8785C low altitude."""
+    h = float(np.clip(h_agl / FT, 10.0, 1000.0))
+    s_w = 0.1 * W20_KT[level] * KNOT
+    k = 0.177 + 0.000823 * h
+    s_u = s_w / k**0.4
+    L_u = h / k**1.2 * FT
+    return np.array([s_u, s_u, s_w]), np.array([L_u, L_u, h * FT])
+
+
+def dryden(n, dt, sigma, length, speed, rng):
+    """Dryden turbulence ``(n, 3)`` (m/s), axes u, v, w, at steps of ``dt`` (s), for the
+    air-relative ``speed`` (m/s); the filters start in their stationary state (a warm-up of
+    ten correlation times is run and dropped)."""
+    out = np.empty((n, 3))
+    for j in range(3):
+        tau = length[j] / speed
+        if j == 0:
+            num, den = [sigma[j] * np.sqrt(2 * tau)], [tau, 1.0]
+        else:
+            num = sigma[j] * np.sqrt(tau) * np.array([np.sqrt(3.0) * tau, 1.0])
+            den = [tau * tau, 2 * tau, 1.0]
+        b, a, _ = signal.cont2discrete((num, den), dt, method="zoh")
+        warm = int(np.ceil(10 * tau / dt))
+        x = rng.standard_normal(n + warm) / np.sqrt(dt)
+        out[:, j] = signal.lfilter(np.ravel(b), a, x)[warm:]
+    return out
+
+
+def gusts(wind, t):
+    """The sum of the discrete gusts ``(n, 3)`` NED (m/s) at the times ``t``."""
+    out = np.zeros((len(t), 3))
+    for g in wind.gust:
+        x = (t - g.t_s) / g.duration_s
+        on = (x >= 0) & (x <= 1)
+        shape = 0.5 * (1.0 - np.cos(2 * np.pi * x[on]))
+        out[on] += shape[:, None] * np.array([g.north_mps, g.east_mps, g.down_mps])
+    return out
+
+
+def wind_field(spec, t, h, yaw, v_n):
+    """The wind ``(n, 3)`` NED (m/s) along the flight: steady at the height, turbulence
+    (turned from the heading axes) and gusts.  Zeros without a ``[wind]`` table."""
+    n = len(t)
+    if spec.wind is None:
+        return np.zeros((n, 3))
+    w = spec.wind
+    h_agl = np.asarray(h, float) - ground_alt(spec)
+    out = steady(w, h_agl)[0] + gusts(w, t)
+    if w.turbulence != "none" and n > 1:
+        speed = max(float(np.median(np.linalg.norm(v_n - out, axis=1))), 1.0)
+        sigma, length = dryden_parameters(w.turbulence, float(np.median(h_agl)))
+        rng = np.random.default_rng([w.seed, DRYDEN_STREAM])
+        uvw = dryden(n, float(t[1] - t[0]), sigma, length, speed, rng)
+        c, s = np.cos(yaw), np.sin(yaw)
+        out[:, 0] += c * uvw[:, 0] - s * uvw[:, 1]
+        out[:, 1] += s * uvw[:, 0] + c * uvw[:, 1]
+        out[:, 2] += uvw[:, 2]
+    return out
