@@ -204,7 +204,7 @@ class _Planner:
         else:
             toward = self.yaw + sg * 0.5 * np.pi
         c = self.p[:2] + R * np.array([np.cos(toward), np.sin(toward)])
-        th0 = toward + np.pi
+        th0 = toward - np.pi  # so that the yaw facing the centre, th + pi, starts at toward
         Tr, V, Tc = self.speed_profile(R * np.radians(s.angle_deg), s.speed_mps, s.accel_mps2)
         arc, th = 0.0, th0
         for T, kind in ((Tr, "up"), (Tc, "cruise"), (Tr, "down")):
