@@ -20,8 +20,9 @@ relative to the air while the ground track keeps the commanded course ``chi``: `
 airspeed, the body heads ``psi = chi - delta`` with the wind correction angle
 ``delta = asin(w_perp / (V cos gamma))`` (``w_perp`` the wind component to the right of the
 course), and the ground velocity is the air velocity plus the wind.  The heading's rate and
-acceleration take ``delta``'s by finite differences; in a turn the bank is the still-air one,
-so the correction angle's rate shows as a small lateral specific force (``V d(delta)/dt``).
+acceleration take ``delta``'s by finite differences, and the bank becomes the coordinated
+one for the air heading's rate, ``tan(phi) = V psi_dot / g`` (a ground-track circle flown
+in wind needs a bank that varies around the still-air one).
 Turbulence and gusts are not flown (an ideal autopilot rejects them): they appear in the
 truth's wind and air-relative velocity only.
 """
@@ -382,6 +383,10 @@ def profile(spec, t, phases=None, g_ref=None):
         psi = psi - delta
         r[:, 11] -= d1
         r[:, 12] -= np.gradient(d1, t, edge_order=2)
+        # the bank that keeps the turn coordinated at the air heading's rate
+        r[:, 5] = np.arctan(r[:, 0] * r[:, 11] / g)
+        r[:, 6] = np.gradient(r[:, 5], t, edge_order=2)
+        r[:, 7] = np.gradient(r[:, 6], t, edge_order=2)
     v_n, a_n, q_nb, w_nb, dw_nb = K.path_kinematics(r, psi, k, axis, q_wb0)
     if crab:
         v_n += w_s
