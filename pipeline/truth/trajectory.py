@@ -269,14 +269,15 @@ class _Compiler:
             here = (lat0 + self.ne[0] / (r_n + h0),
                     lon0 + self.ne[1] / ((r_e + h0) * np.cos(lat0)), self.h)
         legs = leg_vectors(here, np.asarray(s.points), flat)
-        targets = self.ne + np.cumsum(legs[:, :2], axis=0)
-        for j, (tgt, pt) in enumerate(zip(targets, s.points, strict=True)):
+        targets = np.array([*self.ne, self.h]) + np.cumsum(legs * [1, 1, -1], axis=0)
+        for j, (tgt3, pt) in enumerate(zip(targets, s.points, strict=True)):
+            tgt = tgt3[:2]  # and tgt3[2] the height as the flight integrates it
             if abs(self.gam) > 1e-12:
                 self.fail(i, "type", "waypoints must start from level flight")
             self._turn_toward(i, s, j, tgt)
             if pt[3] > 0 and abs(pt[3] - self.V) > 1e-9:
                 self.add(abs(pt[3] - self.V) / s.accel_mps2, V1=pt[3], seg=i)
-            dh = pt[2] - self.h
+            dh = tgt3[2] - self.h
             if abs(dh) > 1e-3:
                 rate = np.sign(dh) * min(s.climb_rate_mps, 0.5 * self.V)
                 self._path_change(i, dh, np.arcsin(rate / self.V), np.radians(2.0))
