@@ -1,4 +1,7 @@
-"""Benchmark: the 10-minute racetrack_landing truth flight at 200 Hz and 1000 Hz output.
+"""Benchmark: the 10-minute racetrack_landing truth flight at 200 Hz and 1000 Hz output, and
+each truth source's seconds for about 10 minutes of flight at 200 Hz, side by side: fixed-wing
+maneuvers, the same flight in wind with turbulence, multirotor maneuvers and a multirotor
+waypoint mission (the copter mission flown twice, then a hover to 10 minutes).
 
 Prints JSON: wall seconds (best of 3, after one warm-up that compiles the numba kernels),
 truth samples per second, and the split between the kinematic profile / inverse dynamics
@@ -16,10 +19,30 @@ import numpy as np
 from machine import Steal
 
 from uavfusion.pipeline.truth import flight
-from uavfusion.pipeline.truth.spec import load_spec
+from uavfusion.pipeline.truth.spec import CopterStraight, Hover, Wind, load_spec
 from uavfusion.pipeline.truth.trajectory import compile_phases, profile
 
-SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+SPEC = EXAMPLES / "racetrack_landing.toml"
+
+
+def sources():
+    """(label, spec) of about ten minutes each, at 200 Hz."""
+    fw = load_spec(SPEC)
+    windy = dataclasses.replace(fw, name="racetrack_windy", wind=Wind(
+        speed_mps=10.0, from_deg=0.0, ground_alt_m=0.0, turbulence="moderate"))
+    mission = load_spec(EXAMPLES / "copter_mission.toml")
+    twice = dataclasses.replace(mission, segments=mission.segments * 2)
+    pad = 600.0 - flight.output_times(twice)[-1]
+    twice = dataclasses.replace(twice, segments=(*twice.segments, Hover(duration_s=pad)))
+    moves = dataclasses.replace(mission, name="copter_maneuvers", wind=None, segments=(
+        mission.segments[0], *[s for s in mission.segments[2:] if s.type != "hover"],
+        Hover(duration_s=1.0)) * 1)
+    n = int(np.ceil(600.0 / flight.output_times(moves)[-1]))
+    moves = dataclasses.replace(moves, segments=moves.segments * n)
+    moves = dataclasses.replace(moves, segments=(*moves.segments, CopterStraight(duration_s=1)))
+    return [("fixed_wing_maneuvers", fw), ("fixed_wing_wind_turbulence", windy),
+            ("multirotor_maneuvers", moves), ("multirotor_waypoint_mission", twice)]
 
 
 def best(fn, repeat=3):
@@ -48,8 +71,17 @@ def main():
                             "profile_s": round(prof_s, 4),
                             "integrate_and_table_s": round(wall - prof_s, 4),
                             "x_real_time": round(truth["t"][-1] / wall, 1)})
+        side = []
+        for label, spec in sources():
+            spec = dataclasses.replace(spec, rate_hz=200)
+            flight.simulate(dataclasses.replace(spec, rate_hz=10))  # compile, warm caches
+            wall, (truth, _, _) = best(lambda spec=spec: flight.simulate(spec))
+            side.append({"source": label, "vehicle": spec.vehicle.type,
+                         "wind": spec.wind is not None, "flight_s": float(truth["t"][-1]),
+                         "samples": len(truth["t"]), "wall_s": round(wall, 4),
+                         "s_per_10_min": round(wall * 600.0 / truth["t"][-1], 4)})
     print(json.dumps({"benchmark": "truth", "spec": SPEC.name, "results": results,
-                      "steal_s": steal.seconds,
+                      "sources_200hz": side, "steal_s": steal.seconds,
                       "target": "1000 Hz flight under 1 s",
                       "reference": "JSBSim c172x at 120 Hz: ~48,000 steps/s here"}, indent=2))
 
