@@ -27,14 +27,17 @@ from uavfusion.frames.config import (
     suggest,
     to_dict,
 )
-from uavfusion.sensors import baro, gps, imu, mag
+from uavfusion.sensors import airspeed, baro, gps, imu, mag
 
 MODELS = {
     "imu": (imu.ImuParams, imu.simulate, imu.PRESETS),
     "gps": (gps.GpsParams, gps.simulate, {}),
     "baro": (baro.BaroParams, baro.simulate, {}),
     "mag": (mag.MagParams, mag.simulate, {}),
+    "airspeed": (airspeed.AirspeedParams, airspeed.simulate, {}),
 }
+#: sensors a generation has unless a sensors file says otherwise
+DEFAULT_SENSORS = ("imu", "gps", "baro", "mag")
 DEFAULT_PRESET = {"imu": "consumer"}
 
 
@@ -147,8 +150,8 @@ def sensors_from_dict(data, source):
 
 
 def default_config():
-    """All four sensors with their defaults (the consumer IMU)."""
-    return sensors_from_dict({n: {} for n in MODELS}, "<defaults>")
+    """The four default sensors with their defaults (the consumer IMU)."""
+    return sensors_from_dict({n: {} for n in DEFAULT_SENSORS}, "<defaults>")
 
 
 def load_sensor_file(path):
