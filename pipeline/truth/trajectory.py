@@ -110,15 +110,28 @@ class _Compiler:
             setattr(self, k, v)
         del self.phases[n:]
 
+    def ground_speed(self, vh, chi, h):
+        """Ground speed (m/s) along the course ``chi`` at horizontal airspeed ``vh`` and
+        height ``h`` in the steady wind (the crab of the module docstring)."""
+        w = self.spec.wind
+        if w is None or w.speed_mps == 0:
+            return vh
+        w_s = W.steady(w, np.atleast_1d(h) - W.ground_alt(self.spec))[0]
+        w_perp = -w_s[:, 0] * np.sin(chi) + w_s[:, 1] * np.cos(chi)
+        w_along = w_s[:, 0] * np.cos(chi) + w_s[:, 1] * np.sin(chi)
+        return np.sqrt(np.maximum(vh**2 - w_perp**2, 0.0)) + w_along
+
     def advance(self, p, m=801):
-        """Heading and horizontal position after phase ``p`` (still air, fine grid)."""
+        """Course and horizontal position after phase ``p`` (in the steady wind, on a fine
+        grid), from the height at its start."""
         tau = np.linspace(0.0, p.T, m)
         row = np.array([[0.0, p.T, p.V0, p.V1, p.gam0, p.gam1, p.phi0, p.phi1, p.dalpha]])
         r = K.ramps(tau, np.zeros(m, np.int64), row, self.g)
         psi = K.cumulative_simpson(r[:, 11].copy(), tau[1], self.psi)
-        vh = r[:, 0] * np.cos(r[:, 2])
-        self.ne = self.ne + np.array([simpson(vh * np.cos(psi), x=tau),
-                                      simpson(vh * np.sin(psi), x=tau)])
+        h = K.cumulative_simpson(r[:, 0] * np.sin(r[:, 2]), tau[1], self.h)
+        vg = self.ground_speed(r[:, 0] * np.cos(r[:, 2]), psi, h)
+        self.ne = self.ne + np.array([simpson(vg * np.cos(psi), x=tau),
+                                      simpson(vg * np.sin(psi), x=tau)])
         self.psi = float(psi[-1])
 
     def add(self, T, *, V1=None, gam1=None, phi0=0.0, phi1=0.0, axis=-1, dalpha=0.0, seg):
@@ -126,8 +139,8 @@ class _Compiler:
         gam1 = self.gam if gam1 is None else gam1
         p = Phase(self.t, T, self.V, V1, self.gam, gam1, phi0, phi1, axis, dalpha,
                   tuple(self.q_wb.as_quat()), seg)
-        self.h += self.dh(p)
         self.advance(p)
+        self.h += self.dh(p)
         self.phases.append(p)
         self.t += T
         self.V, self.gam = V1, gam1
@@ -288,7 +301,8 @@ class _Compiler:
                 self.fail(i, "points", f"waypoint {j} is passed before the aircraft reaches "
                           f"its speed and altitude ({-along:.0f} m too close): move it "
                           "further or raise climb_rate_mps")
-            self.add(along / self.V, seg=i)
+            self.add(along / float(self.ground_speed(self.V, self.psi, self.h)[0]) if
+                     self.spec.wind is not None else along / self.V, seg=i)
             miss = float(np.hypot(*(tgt - self.ne)))
             if miss > s.acceptance_m:
                 self.fail(i, "points", f"the route misses waypoint {j} by {miss:.1f} m "

@@ -75,6 +75,20 @@ def test_fixed_wing_route_passes_each_waypoint(earth):
     assert speed.max() == pytest.approx(60.0, rel=1e-6)
 
 
+def test_fixed_wing_route_in_wind_still_passes_each_waypoint():
+    text = PLANE.format(earth="wgs84").replace("[[segment]]", "[wind]\nspeed_mps = 12.0\n"
+                                               "from_deg = 300\nshear_exponent = 0.14\n"
+                                               "ground_alt_m = 300.0\n\n[[segment]]", 1)
+    spec = spec_from_toml(text, "plane_wind.toml")
+    truth, _, _ = simulate(spec)
+    miss = closest_approach(truth, spec.segments[1].points)
+    assert np.all(miss < spec.segments[1].acceptance_m), miss
+    # and it crabbed: heading and course part by up to asin(12 w(h) / 50)
+    course = np.arctan2(truth["vel_e"], truth["vel_n"])
+    crab = np.abs((course - truth["yaw"] + np.pi) % (2 * np.pi) - np.pi)
+    assert crab.max() > np.arcsin(12.0 / 60.0)
+
+
 def test_copter_mission_passes_each_waypoint_within_its_acceptance_radius():
     spec = load_spec(EXAMPLES / "copter_mission.toml")
     truth, _, prof = simulate(spec)
