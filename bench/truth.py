@@ -1,7 +1,8 @@
 """Benchmark: the 10-minute racetrack_landing truth flight at 200 Hz and 1000 Hz output, and
 each truth source's seconds for about 10 minutes of flight at 200 Hz, side by side: fixed-wing
-maneuvers, the same flight in wind with turbulence, multirotor maneuvers and a multirotor
-waypoint mission (the copter mission flown twice, then a hover to 10 minutes).
+maneuvers, the same flight in wind with turbulence, multirotor maneuvers, a multirotor
+waypoint mission (the copter mission flown twice, then a hover to 10 minutes) and, when the
+jsbsim package is installed, the JSBSim c172x example with three laps at 120 Hz.
 
 Prints JSON: wall seconds (best of 3, after one warm-up that compiles the numba kernels),
 truth samples per second, and the split between the kinematic profile / inverse dynamics
@@ -41,8 +42,16 @@ def sources():
     n = int(np.ceil(600.0 / flight.output_times(moves)[-1]))
     moves = dataclasses.replace(moves, segments=moves.segments * n)
     moves = dataclasses.replace(moves, segments=(*moves.segments, CopterStraight(duration_s=1)))
-    return [("fixed_wing_maneuvers", fw), ("fixed_wing_wind_turbulence", windy),
-            ("multirotor_maneuvers", moves), ("multirotor_waypoint_mission", twice)]
+    out = [("fixed_wing_maneuvers", fw), ("fixed_wing_wind_turbulence", windy),
+           ("multirotor_maneuvers", moves), ("multirotor_waypoint_mission", twice)]
+    try:
+        import jsbsim  # noqa: F401
+    except ImportError:
+        return out
+    c172 = load_spec(EXAMPLES / "jsbsim_c172.toml")
+    segs = tuple(dataclasses.replace(s, laps=3) if s.type == "racetrack" else s
+                 for s in c172.segments)
+    return [*out, ("jsbsim_c172x", dataclasses.replace(c172, segments=segs))]
 
 
 def best(fn, repeat=3):
@@ -73,10 +82,12 @@ def main():
                             "x_real_time": round(truth["t"][-1] / wall, 1)})
         side = []
         for label, spec in sources():
-            spec = dataclasses.replace(spec, rate_hz=200)
+            if spec.vehicle.dynamics == "kinematic":
+                spec = dataclasses.replace(spec, rate_hz=200)
             flight.simulate(dataclasses.replace(spec, rate_hz=10))  # compile, warm caches
             wall, (truth, _, _) = best(lambda spec=spec: flight.simulate(spec))
             side.append({"source": label, "vehicle": spec.vehicle.type,
+                         "dynamics": spec.vehicle.dynamics, "rate_hz": spec.rate_hz,
                          "wind": spec.wind is not None, "flight_s": float(truth["t"][-1]),
                          "samples": len(truth["t"]), "wall_s": round(wall, 4),
                          "s_per_10_min": round(wall * 600.0 / truth["t"][-1], 4)})

@@ -15,9 +15,11 @@ Classic RK4 with the forces at the step ends and the midpoint (the midpoint forc
 interpolated to 4th order from the output samples), compiled with numba because it is
 inherently sequential.
 
-Multirotor specs take their profile from :mod:`~uavfusion.pipeline.truth.multirotor`, fixed
-wings from :mod:`~uavfusion.pipeline.truth.trajectory`; both then run the same integration
-into the same table.  The wind (:mod:`~uavfusion.pipeline.truth.wind`) and the air-relative
+JSBSim specs (``dynamics = "jsbsim"``) are flown by :mod:`~uavfusion.pipeline.truth.jsbsim`
+instead.  Multirotor specs take their profile from
+:mod:`~uavfusion.pipeline.truth.multirotor`, fixed wings from
+:mod:`~uavfusion.pipeline.truth.trajectory`; both then run the same integration into the same
+table.  The wind (:mod:`~uavfusion.pipeline.truth.wind`) and the air-relative
 velocity ``v_n - wind_n`` are columns of it (zeros and ``v_n`` in still air).
 """
 
@@ -198,6 +200,10 @@ def simulate(spec):
     """
     phases, g_ref = compile_phases(spec)
     t_out = output_times(spec, phases)
+    if spec.vehicle.dynamics == "jsbsim":
+        from uavfusion.pipeline.truth import jsbsim
+
+        return jsbsim.simulate(spec, t_out, TRUTH_COLUMNS)
     dt = 1.0 / spec.rate_hz
     prof = profile(spec, t_out, phases, g_ref)
     flat = spec.earth == "flat"

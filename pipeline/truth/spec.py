@@ -62,15 +62,26 @@ _VEHICLE_DEFAULTS = {"fixed_wing": (25.0, (2.0, 3.0, 4.5)),
 @dataclass(frozen=True, kw_only=True)
 class Vehicle:
     """Vehicle type and rigid-body properties: mass (kg) and principal inertia Ixx, Iyy, Izz
-    (kg m^2), by default 25 kg for a fixed wing and 1.5 kg for a multirotor."""
+    (kg m^2), by default 25 kg for a fixed wing and 1.5 kg for a multirotor.
+    ``dynamics = "jsbsim"`` flies a fixed-wing spec with the JSBSim model ``aircraft``
+    instead (its own mass and inertia)."""
 
     type: str = "fixed_wing"
     mass_kg: float | None = None
     inertia_kgm2: tuple | None = None
+    dynamics: str = "kinematic"
+    aircraft: str = "c172x"
 
     def __post_init__(self):
         require(self.type in VEHICLE_TYPES, "type",
                 f"must be one of {', '.join(VEHICLE_TYPES)}, got {self.type!r}")
+        require(self.dynamics in ("kinematic", "jsbsim"), "dynamics",
+                f"must be kinematic or jsbsim, got {self.dynamics!r}")
+        require(self.dynamics == "kinematic" or self.type == "fixed_wing", "dynamics",
+                "jsbsim flies fixed wings only")
+        require(isinstance(self.aircraft, str) and self.aircraft.replace("_", "").replace(
+            "-", "").isalnum(), "aircraft", f"must be a JSBSim model name, got "
+            f"{self.aircraft!r}")
         mass, inertia = _VEHICLE_DEFAULTS[self.type]
         if self.mass_kg is None:
             object.__setattr__(self, "mass_kg", mass)
@@ -459,6 +470,8 @@ class TrajectorySpec:
         d = to_dict(self)
         if d["vehicle"]["type"] == "fixed_wing":  # the ids of specs older than the key
             del d["vehicle"]["type"]
+        if d["vehicle"]["dynamics"] == "kinematic":
+            del d["vehicle"]["dynamics"], d["vehicle"]["aircraft"]
         if d["wind"] is not None and not d["wind"]["gust"]:
             del d["wind"]["gust"]
         d["segment"] = [{"type": s.type, **to_dict(s)} for s in self.segments]

@@ -1,5 +1,5 @@
-"""The experiment machinery on the new truth sources: the copter mission and the windy
-racetrack examples, each run end to end on a short variant of its trajectory."""
+"""The experiment machinery on the new truth sources: the copter mission, the windy racetrack
+and the JSBSim Cessna examples, each run end to end on a short variant of its trajectory."""
 
 import json
 import re
@@ -16,6 +16,8 @@ SHORT = {
                        "[47.3984, 8.5466, 512.0, 6.0]]", "[[segment]]\ntype = \"orbit\""),
     # the windy racetrack cut to a straight and one 180 deg turn (about 40 s)
     "windy_racetrack": (None, None, "[[segment]]\ntype = \"racetrack\""),
+    # the JSBSim Cessna cut likewise
+    "jsbsim_c172": (None, None, "[[segment]]\ntype = \"racetrack\""),
 }
 
 
@@ -25,7 +27,7 @@ def _short_experiment(tmp_path, name, exp_name):
     if old:
         spec = spec.replace(old, new)
     spec = spec[:spec.index(cut)]
-    if name == "windy_racetrack":
+    if name in ("windy_racetrack", "jsbsim_c172"):
         spec += "[[segment]]\ntype = \"turn\"\nheading_change_deg = 180\n"
     spec = re.sub(r'name = "[a-z_]+"', f'name = "{name}_short"', spec, count=1)
     (tmp_path / f"{name}_short.toml").write_text(spec)
@@ -40,8 +42,11 @@ def _short_experiment(tmp_path, name, exp_name):
 @pytest.mark.parametrize("name, exp_name, rmse_h_max", [
     ("copter_mission", "copter_mission_ekf", 5.0),
     ("windy_racetrack", "windy_racetrack_ekf", 8.0),
+    ("jsbsim_c172", "jsbsim_c172_ekf", 8.0),
 ])
 def test_example_experiment_runs_on_the_source(tmp_path, capsys, name, exp_name, rmse_h_max):
+    if name.startswith("jsbsim"):
+        pytest.importorskip("jsbsim")
     f = _short_experiment(tmp_path, name, exp_name)
     assert main(["--store", str(tmp_path / "store"), "run", str(f), "--json"]) in (None, 0)
     out = json.loads(capsys.readouterr().out)
