@@ -493,7 +493,7 @@ _TOP_KEYS = {"name", "rate_hz", "earth", "start", "vehicle", "wind", "segment"}
 
 def _wind(table, source):
     if not isinstance(table, dict):
-        raise UavfusionError(f"[wind] of {source} must be a table")
+        raise UavfusionError(f"[wind] of {source} must be a table, got {table!r}")
     gusts = table.get("gust", [])
     if not isinstance(gusts, list):
         raise UavfusionError(f"`gust` in [wind] of {source} must be an array of tables "
@@ -518,6 +518,13 @@ def spec_from_dict(data, source):
     if isinstance(vtable, str):
         vtable = {"type": vtable}
     vehicle = build(Vehicle, vtable, where="[vehicle]", source=source)
+    if vehicle.type == "fixed_wing" and not start.speed_mps > 0:
+        raise UavfusionError(f"`speed_mps` in [start] of {source}: must be a positive number "
+                             f"for a fixed wing (0 starts a multirotor at rest), got "
+                             f"{start.speed_mps}")
+    if vehicle.type == "multirotor" and start.speed_mps != 0:
+        raise UavfusionError(f"`speed_mps` in [start] of {source}: a multirotor starts at "
+                             f"rest, must be 0, got {start.speed_mps}")
     wind = _wind(data["wind"], source) if "wind" in data else None
     types = MULTIROTOR_SEGMENT_TYPES if vehicle.type == "multirotor" else SEGMENT_TYPES
     raw = data["segment"]

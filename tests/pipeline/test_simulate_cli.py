@@ -77,7 +77,10 @@ BASE = (EXAMPLES / "turn.toml").read_text()
       "duration_s = -10\n\n[[segment]]\ntype = \"turn\""), ["segment 0", "`duration_s`",
                                                             "positive"]),
     (("speed_mps = 40.0", "speed_mps = 0.0"), ["[start]", "`speed_mps`", "positive"]),
-    (("rate_hz = 100", "rate_hz = 100\nwind = 3"), ["unknown key `wind`"]),
+    # `wind` became a key (the [wind] table); an unknown key is still one clear line
+    (("rate_hz = 100", "rate_hz = 100\nwinds = 3"), ["unknown key `winds`",
+                                                    "did you mean `wind`"]),
+    (("rate_hz = 100", "rate_hz = 100\nwind = 3"), ["[wind]", "must be a table"]),
 ])
 def test_bad_spec_is_one_clear_line_and_writes_nothing(tmp_path, capsys, edit, expect):
     bad = tmp_path / "bad.toml"
