@@ -87,6 +87,8 @@ class Vehicle:
             object.__setattr__(self, "mass_kg", mass)
         if self.inertia_kgm2 is None:
             object.__setattr__(self, "inertia_kgm2", inertia)
+        elif isinstance(self.inertia_kgm2, list):
+            object.__setattr__(self, "inertia_kgm2", tuple(self.inertia_kgm2))
         positive(self.mass_kg, "mass_kg")
         require(len(self.inertia_kgm2) == 3 and all(
             isinstance(v, int | float) and v > 0 for v in self.inertia_kgm2),

@@ -209,3 +209,17 @@ def test_bad_multirotor_specs_name_the_segment_and_key(edit, expect):
     with pytest.raises(UavfusionError, match=expect.replace("(", r"\(").replace(")", r"\)")):
         spec = spec_from_toml(text, "copter.toml")
         multirotor.compile_phases(spec)
+
+
+@pytest.mark.parametrize("name", ["copter_mission", "windy_racetrack", "jsbsim_c172",
+                                  "racetrack_landing"])
+def test_canonical_spec_round_trips(name):
+    from conftest import EXAMPLES
+
+    from uavfusion.pipeline.truth.spec import load_spec
+
+    spec = load_spec(EXAMPLES / f"{name}.toml")
+    again = spec_from_toml(spec.to_toml(), "stored.toml")
+    assert again == spec and again.traj_id == spec.traj_id
+    if name == "racetrack_landing":  # ids of specs older than the new keys are unchanged
+        assert spec.traj_id == "racetrack_landing-64cc2f"
