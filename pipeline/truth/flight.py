@@ -228,7 +228,8 @@ def simulate(spec):
     rpy = quat_to_euler_fast(q)
     F_b, M_b = prof["F_b"], prof["M_b"]
     f_b = F_b / spec.vehicle.mass_kg
-    wind_n = wind_field(spec, t_out, h, rpy[:, 2], X[:, 3:6])
+    h_wind = spec.start.alt_m - pos_n[:, 2] if flat else h  # flat: the tangent plane's
+    wind_n = wind_field(spec, t_out, h_wind, rpy[:, 2], X[:, 3:6])
     cols = [t_out, *pos_n.T, *X[:, 3:6].T, *q.T, *rpy.T, *f_b.T, *X[:, 10:13].T,
             np.degrees(lat), np.degrees(lon), h, *wind_n.T, *(X[:, 3:6] - wind_n).T]
     truth = dict(zip(TRUTH_COLUMNS, cols, strict=True))

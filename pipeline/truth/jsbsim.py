@@ -103,7 +103,7 @@ def _simulate(spec, t_out, columns):
     v_ref = np.linalg.norm(ref["v_n"], axis=1)[idx] if spec.wind is None else None
     if v_ref is None:  # airspeed: the reference's ground velocity less the steady wind
         from uavfusion.pipeline.truth import wind as W
-        w_s = W.steady(spec.wind, ref["h"] - W.ground_alt(spec))[0]
+        w_s = W.steady(spec.wind, ref["h"] - W.ground_alt(spec))[0]  # at the reference
         v_ref = np.linalg.norm(ref["v_n"] - w_s, axis=1)[idx]
     wind = wind_field(spec, t_out, ref["h"], yaw_ref, ref["v_n"])
     course = np.arctan2(ref["v_n"][:, 1], ref["v_n"][:, 0])

@@ -15,9 +15,12 @@ transport rate, ~1e-6 of it, left out), and the commanded yaw ``psi`` fixes the 
 ``C_nb = Rz(psi) Ry(theta) Rx(phi)`` with ``Rz(-psi) b3 = (cos phi sin theta, -sin phi,
 cos phi cos theta)``.  Jerk and snap give the Euler rates and accelerations in closed form;
 :func:`~uavfusion.pipeline.truth.kinematics.path_kinematics` turns them into the body rates,
-and the Earth terms and the inverse dynamics are those of the fixed wing.  Rotor drag is not
-modelled: a multirotor in wind keeps its ground track and attitude, the wind shows in its
-air-relative velocity only.
+and the Earth terms and the inverse dynamics are those of the fixed wing.  With
+``[vehicle] drag_coeff_per_s = c`` > 0 the rotors' induced drag ``-c (v_n - w_n)`` acts in the
+horizontal plane (a rotor-drag model with the steady wind; turbulence and gusts are not
+flown): the thrust is ``f_n`` less that drag, so the vehicle tilts into the wind and its
+accelerometers read the drag in body x and y.  Without it (``c = 0``, the default) the
+wind shows in the air-relative velocity only.
 """
 
 from dataclasses import dataclass
@@ -347,6 +350,20 @@ def thrust_attitude(f, f1, f2, yaw, yaw1, yaw2):
     return phi, phi1, phi2, theta, theta1, theta2
 
 
+def _steady_wind_derivatives(spec, h, v_n, a_n):
+    """The steady wind at the heights ``h`` and its first two time derivatives (n, 3), by
+    the chain rule through ``h' = -v_d``, ``h'' = -a_d``."""
+    n = len(h)
+    if spec.wind is None or spec.wind.speed_mps == 0:
+        z = np.zeros((n, 3))
+        return z, z, z
+    from uavfusion.pipeline.truth import wind as W
+
+    w, dw_dh, d2w_dh2 = W.steady(spec.wind, h - W.ground_alt(spec))
+    h1, h2 = -v_n[:, 2:3], -a_n[:, 2:3]
+    return w, dw_dh * h1, d2w_dh2 * h1 * h1 + dw_dh * h2
+
+
 def profile(spec, t, phases=None, g_ref=None):
     """The multirotor's kinematic profile and inverse dynamics on the time grid ``t``: the
     same dictionary as :func:`uavfusion.pipeline.truth.trajectory.profile`."""
@@ -373,6 +390,12 @@ def profile(spec, t, phases=None, g_ref=None):
         f += np.cross(om2, v_n)
         f1 += np.cross(om2, a_n)
         f2 += np.cross(om2, pv[3])
+    c = float(spec.vehicle.drag_coeff_per_s)
+    if c > 0:  # rotor drag -c (v - w) horizontally: the thrust makes up the rest
+        # the height the wind sees: on a flat Earth the tangent plane's, h0 - pos_d
+        w, w1, w2 = _steady_wind_derivatives(spec, h0 - pos_n[:, 2] if flat else h, v_n, a_n)
+        for x, d in ((f, v_n - w), (f1, a_n - w1), (f2, pv[3] - w2)):
+            x[:, :2] += c * d[:, :2]
     phi, phi1, phi2, th, th1, th2 = thrust_attitude(f, f1, f2, yw[0], yw[1], yw[2])
     r = np.zeros((len(t), 13))
     r[:, 2], r[:, 3], r[:, 4] = th, th1, th2

@@ -64,13 +64,15 @@ class Vehicle:
     """Vehicle type and rigid-body properties: mass (kg) and principal inertia Ixx, Iyy, Izz
     (kg m^2), by default 25 kg for a fixed wing and 1.5 kg for a multirotor.
     ``dynamics = "jsbsim"`` flies a fixed-wing spec with the JSBSim model ``aircraft``
-    instead (its own mass and inertia)."""
+    instead (its own mass and inertia).  ``drag_coeff_per_s``: a multirotor's rotor drag
+    (1/s, specific force per m/s of horizontal airspeed; about 0.2-0.5 for small quads)."""
 
     type: str = "fixed_wing"
     mass_kg: float | None = None
     inertia_kgm2: tuple | None = None
     dynamics: str = "kinematic"
     aircraft: str = "c172x"
+    drag_coeff_per_s: float = 0.0
 
     def __post_init__(self):
         require(self.type in VEHICLE_TYPES, "type",
@@ -79,6 +81,9 @@ class Vehicle:
                 f"must be kinematic or jsbsim, got {self.dynamics!r}")
         require(self.dynamics == "kinematic" or self.type == "fixed_wing", "dynamics",
                 "jsbsim flies fixed wings only")
+        non_negative(self.drag_coeff_per_s, "drag_coeff_per_s")
+        require(self.drag_coeff_per_s == 0 or self.type == "multirotor", "drag_coeff_per_s",
+                "is a multirotor's rotor drag (a fixed wing's aerodynamics are JSBSim's)")
         require(isinstance(self.aircraft, str) and self.aircraft.replace("_", "").replace(
             "-", "").isalnum(), "aircraft", f"must be a JSBSim model name, got "
             f"{self.aircraft!r}")
@@ -474,6 +479,8 @@ class TrajectorySpec:
             del d["vehicle"]["type"]
         if d["vehicle"]["dynamics"] == "kinematic":
             del d["vehicle"]["dynamics"], d["vehicle"]["aircraft"]
+        if d["vehicle"]["drag_coeff_per_s"] == 0:
+            del d["vehicle"]["drag_coeff_per_s"]
         if d["wind"] is not None and not d["wind"]["gust"]:
             del d["wind"]["gust"]
         d["segment"] = [{"type": s.type, **to_dict(s)} for s in self.segments]

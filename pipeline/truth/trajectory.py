@@ -387,7 +387,7 @@ def profile(spec, t, phases=None, g_ref=None):
     crab = spec.wind is not None and spec.wind.speed_mps > 0 and len(t) > 2
     if crab:  # psi is the course; head into the wind by the correction angle
         h_air = K.cumulative_simpson(r[:, 0] * np.sin(r[:, 2]), dt, h0)
-        w_s, dw_dh = W.steady(spec.wind, h_air - W.ground_alt(spec))
+        w_s, dw_dh, _ = W.steady(spec.wind, h_air - W.ground_alt(spec))
         vh = r[:, 0] * np.cos(r[:, 2])
         w_perp = -w_s[:, 0] * np.sin(psi) + w_s[:, 1] * np.cos(psi)
         if np.any(np.abs(w_perp) >= 0.95 * vh):

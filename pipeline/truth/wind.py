@@ -1,7 +1,8 @@
 """Wind: a steady wind with shear, Dryden turbulence and discrete gusts, in NED.
 
 * steady: ``speed_mps`` from ``from_deg`` at ``ref_height_m`` above ground, times
-  ``(h_agl / ref_height_m) ** shear_exponent`` (power law; ``h_agl`` floored at 0.5 m);
+  ``(h_eff / ref_height_m) ** shear_exponent`` (power law, ``h_eff = sqrt(h_agl^2 + 1 m^2)``
+  smooth through the ground);
 * Dryden turbulence, MIL-F-8785C low-altitude model (h in ft, W20 the wind at 20 ft: 15, 30,
   45 kt for light, moderate, severe): ``L_w = h``, ``L_u = L_v = h / (0.177 + 0.000823 h)
   ** 1.2``, ``sigma_w = 0.1 W20``, ``sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)
@@ -24,6 +25,7 @@ from scipy import signal
 
 FT, KNOT = 0.3048, 0.514444
 W20_KT = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
+H0 = 1.0  # m, the shear law's smoothing height at the ground
 DRYDEN_STREAM = 0x44525944  # "DRYD": keeps the turbulence stream apart from other uses
 
 
@@ -34,13 +36,23 @@ def ground_alt(spec):
 
 def steady(wind, h_agl):
     """Steady wind ``(n, 3)`` NED (m/s) at the heights ``h_agl`` (m) above ground, and its
-    derivative with respect to height ``(n, 3)`` (1/s)."""
-    h = np.maximum(np.asarray(h_agl, float), 0.5)
-    k = (h / wind.ref_height_m) ** wind.shear_exponent
-    dk = np.where(np.asarray(h_agl) > 0.5, wind.shear_exponent * k / h, 0.0)
+    first and second derivatives with respect to height ``(n, 3)`` (1/s, 1/(m s)).
+
+    The power law runs on ``h_eff = sqrt(h_agl^2 + H0^2)`` (H0 = 1 m): smooth through the
+    ground, where the plain law's slope is infinite (a multirotor taking off with rotor drag
+    would see a step in its attitude rate).
+    """
+    h = np.asarray(h_agl, float)
+    he2 = h * h + H0 * H0
+    he = np.sqrt(he2)
+    p = wind.shear_exponent
+    k = (he / wind.ref_height_m) ** p
+    g = h / he2  # d(ln h_eff)/dh
+    dk = p * k * g
+    d2k = p * (dk * g + k * (1.0 / he2 - 2.0 * h * h / (he2 * he2)))
     to = np.radians(wind.from_deg) + np.pi
     d = wind.speed_mps * np.array([np.cos(to), np.sin(to), 0.0])
-    return k[:, None] * d, dk[:, None] * d
+    return k[:, None] * d, dk[:, None] * d, d2k[:, None] * d
 
 
 def dryden_parameters(level, h_agl):

@@ -223,3 +223,47 @@ def test_canonical_spec_round_trips(name):
     assert again == spec and again.traj_id == spec.traj_id
     if name == "racetrack_landing":  # ids of specs older than the new keys are unchanged
         assert spec.traj_id == "racetrack_landing-64cc2f"
+
+
+WINDY = COPTER.replace('vehicle = "multirotor"', '[vehicle]\ntype = "multirotor"\n'
+                       'drag_coeff_per_s = 0.3\n[wind]\nspeed_mps = 5.0\nfrom_deg = 270.0\n'
+                       'shear_exponent = 0.2\nground_alt_m = 490.0')
+
+
+@cache
+def windy(earth):
+    spec = spec_from_toml(WINDY.format(earth=earth), "windy_copter.toml")
+    return (spec, *simulate(spec))
+
+
+def test_rotor_drag_tilts_the_hovering_copter_into_the_wind():
+    spec, truth, _, prof = windy("flat")
+    hover = truth["t"] < 3.0
+    w = 5.0 * (np.sqrt(10.0**2 + 1.0) / 10.0) ** 0.2  # 10 m above ground at the start
+    tilt = np.arctan(0.3 * w / prof["g_ref"])
+    C = Rotation.from_quat(stack(truth, *QUAT)[hover]).as_matrix()
+    np.testing.assert_allclose(np.arccos(C[:, 2, 2]), tilt, atol=1e-9)
+    up_b = -C[:, :, 2]  # the body's top, in NED: leans west, into the wind from the west
+    assert np.all(up_b[:, 1] < -0.1)
+    # the accelerometers read the drag: c w cos(tilt) in the body's horizontal plane
+    f = stack(truth, *ACC)[hover]
+    np.testing.assert_allclose(np.hypot(f[:, 0], f[:, 1]), 0.3 * w * np.cos(tilt), atol=1e-9)
+
+
+def test_windy_copter_with_drag_is_self_consistent():
+    for earth in ("flat", "wgs84"):
+        spec, truth, _, prof = windy(earth)
+        t = truth["t"]
+        assert np.abs(stack(truth, *POS) - prof["pos_n"]).max() < 0.01
+        assert np.abs(rotation_error(stack(truth, *QUAT), prof["q_nb"])).max() < 1e-6
+        C_nb = Rotation.from_quat(stack(truth, *QUAT))
+        lat, h = np.radians(truth["lat"]), truth["alt"]
+        v_n = stack(truth, *VEL)
+        w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n) if earth == "wgs84" else 0 * v_n
+        w_nb = stack(truth, *GYR) - C_nb.inv().apply(w_in)
+        step = (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None]
+        mean = (13 * (w_nb[1:-2] + w_nb[2:-1]) - w_nb[:-3] - w_nb[3:]) / 24
+        assert np.abs(step[1:-1] - mean).max() < 1e-5
+    # and the drag is what separates it from the still-air copter's attitude
+    _, calm, _, _ = flown("flat")
+    assert np.abs(truth["roll"] - calm["roll"]).max() > 0.05

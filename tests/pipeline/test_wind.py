@@ -98,14 +98,20 @@ def test_too_strong_a_crosswind_is_an_error():
         simulate(spec)
 
 
-def test_shear_follows_the_power_law():
+def test_shear_follows_the_power_law_smoothed_at_the_ground():
     w = Wind(speed_mps=5.0, from_deg=270.0, shear_exponent=1 / 7, ref_height_m=10.0)
-    ws, dw = W.steady(w, np.array([10.0, 80.0]))
+    ws, dw, d2w = W.steady(w, np.array([np.sqrt(99.0), 80.0, 0.0]))
     np.testing.assert_allclose(ws[0], [0.0, 5.0, 0.0], atol=1e-12)  # from the west: east
-    np.testing.assert_allclose(ws[1, 1], 5.0 * 8 ** (1 / 7), rtol=1e-12)
-    h = np.array([40.0])
+    # h_eff = sqrt(h^2 + 1): the power law up high, finite slope at the ground
+    np.testing.assert_allclose(ws[1, 1], 5.0 * (np.sqrt(6401.0) / 10) ** (1 / 7), rtol=1e-12)
+    assert dw[2, 1] == 0.0 and 0 < ws[2, 1] < 5.0
+    h = np.array([0.3, 2.0, 40.0])
     num = (W.steady(w, h + 1e-4)[0] - W.steady(w, h - 1e-4)[0]) / 2e-4
-    np.testing.assert_allclose(W.steady(w, h)[1], num, rtol=1e-6)
+    np.testing.assert_allclose(dw_at := W.steady(w, h)[1], num, rtol=1e-6)
+    num2 = (W.steady(w, h + 1e-4)[1] - W.steady(w, h - 1e-4)[1]) / 2e-4
+    np.testing.assert_allclose(W.steady(w, h)[2], num2, rtol=1e-5, atol=1e-12)
+    assert np.all(dw_at[:, 1] > 0)
+    assert np.all(np.isfinite(d2w))
 
 
 def test_gust_is_one_minus_cosine():
