@@ -24,6 +24,7 @@ import io
 import math
 import os
 import sys
+import tempfile
 
 import numpy as np
 
@@ -85,11 +86,11 @@ def _quat_from_euler(phi, theta, psi):
 def simulate(spec, t_out, columns):
     """Fly the spec in JSBSim; returns ``(truth, forces, reference profile)`` like
     :func:`uavfusion.pipeline.truth.flight.simulate` (``columns``: its truth columns)."""
-    with _quiet():
-        return _simulate(spec, t_out, columns)
+    with _quiet(), tempfile.TemporaryDirectory() as scratch:
+        return _simulate(spec, t_out, columns, scratch)
 
 
-def _simulate(spec, t_out, columns):
+def _simulate(spec, t_out, columns, scratch):
     jsbsim = _jsbsim()
     st = spec.start
     dt = 1.0 / spec.rate_hz
@@ -110,6 +111,7 @@ def _simulate(spec, t_out, columns):
 
     fdm = jsbsim.FGFDMExec(None)
     fdm.set_debug_level(0)
+    fdm.set_output_path(scratch)  # the model's output.xml writes JSBout*.csv there
     loaded = fdm.load_model(spec.vehicle.aircraft)
     if not loaded:
         raise UavfusionError(f"`aircraft` in [vehicle]: JSBSim has no model "

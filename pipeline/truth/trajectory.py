@@ -267,7 +267,6 @@ class _Compiler:
         self.add(T_g, V1=v_app, seg=i)
         self.add(T_f, V1=v_td, gam1=gam_td, seg=i)
 
-
     def waypoints(self, i, s):
         """Fly over each waypoint, then turn straight at the next (see spec.Waypoints)."""
         st = self.spec.start
