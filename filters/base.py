@@ -29,10 +29,12 @@ from uavfusion.frames.config import (
 )
 
 REGISTRY = {}
-#: the aiding sensors, in the order every table, recording and report lists them; with the
-#: IMU, every sensor a generation, a log import or a filter knows
+#: the aiding sensors the filters fuse, in the order every table, recording and report lists
+#: them; with the IMU, what a filter may take (``FUSABLE``); with the sensors measured but
+#: not fused yet, every sensor a generation or a log import knows (``SENSORS``)
 AIDING = ("gps", "baro", "mag")
-SENSORS = ("imu", *AIDING)
+FUSABLE = ("imu", *AIDING)
+SENSORS = (*FUSABLE, "airspeed")
 
 
 def register(type_name, config_cls):
@@ -57,12 +59,12 @@ class FilterConfig:
     init_pos_sigma_m: float = 0.0  #: 0: from the GPS model
     init_vel_sigma_mps: float = 0.0  #: 0: from the GPS model
     #: the sensors the filter can fuse (on an imported log it fuses all of these it has)
-    fusable: ClassVar[tuple] = SENSORS
+    fusable: ClassVar[tuple] = FUSABLE
 
     def __post_init__(self):
         for s in self.sensors:
-            require(s in SENSORS, "sensors", f"unknown sensor `{s}`"
-                    f"{suggest(str(s), SENSORS)}")
+            require(s in FUSABLE, "sensors", f"unknown sensor `{s}`"
+                    f"{suggest(str(s), FUSABLE)} (filters fuse {', '.join(FUSABLE)})")
         require(0.5 < self.gate_prob <= 1.0, "gate_prob", "must be in (0.5, 1]")
         positive(self.process_noise_scale, "process_noise_scale")
         positive(self.measurement_noise_scale, "measurement_noise_scale")

@@ -148,7 +148,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
                              f"`uavfusion generate {traj.traj_id} --seeds {seed}`")
     tables, params, dense_dt = {}, {}, None
     integrated = not traj.is_log  # a generation's IMU is decimated by integration
-    for name in base.SENSORS:
+    for name in base.FUSABLE:
         # the magnetometer is read even when not fused: it can initialize the heading
         if name not in have or (name not in sensors and name != "mag"):
             tables[name], params[name] = None, None
@@ -182,7 +182,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
         g = tables["gps"]
         assumed = dataclasses.replace(assumed, maneuver_psd=maneuver_psd(
             g["t"], np.column_stack([g["vel_n"], g["vel_e"], g["vel_d"]])))
-    for name in base.SENSORS:
+    for name in base.FUSABLE:
         # every measurement is fused at its time of validity, the stamp less the sensor's
         # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon
         lag = getattr(assumed, f"{name}_latency")

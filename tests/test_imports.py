@@ -96,8 +96,8 @@ def test_no_package_imports_upward_or_sideways():
 
 
 def test_the_sensor_list_is_declared_once_and_every_part_knows_it():
-    # filters.base.SENSORS is the list; the generation's models (sensors.config.MODELS)
-    # cover exactly those, in the same order
+    # filters.base.SENSORS is the list (FUSABLE: those a filter fuses); the generation's
+    # models (sensors.config.MODELS) cover exactly those, in the same order
     from uavfusion.filters.base import SENSORS
     from uavfusion.sensors.config import MODELS
     assert tuple(MODELS) == SENSORS

@@ -5,7 +5,10 @@ moments) as :func:`uavfusion.pipeline.truth.flight.simulate`.
 The spec's maneuvers give the reference flight (:func:`~uavfusion.pipeline.truth.trajectory.
 profile`: position, velocity and bank over time); JSBSim's aircraft follows it as a real
 aircraft can, on JSBSim's rotating WGS84 Earth, with its own aerodynamics, engine and mass
-(fuel burns off), in the wind given.  Optional dependency: ``pip install uavfusion[jsbsim]``.
+(fuel burns off), in the spec's ``[wind]`` (steady, turbulence and gusts, passed to JSBSim's
+atmosphere every step) or a steady ``wind_n_mps``.  A spec flies it with ``[vehicle]
+dynamics = "jsbsim"`` (``aircraft``: one of :data:`AIRCRAFT`).  Optional dependency:
+``pip install uavfusion[jsbsim]``.
 
 The autopilot follows the reference's ground path at the reference's speed through the
 air (state feedback on JSBSim's exact state, every step), as a mission autopilot does: in
@@ -44,13 +47,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from uavfusion.datasets.schema import FORCES, TRUTH, WIND
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
-from uavfusion.frames.config import require
-from uavfusion.pipeline.truth.flight import FORCE_COLUMNS, TRUTH_COLUMNS, output_times
+from uavfusion.frames.config import FieldError, require
+from uavfusion.pipeline.truth import wind as W
 from uavfusion.pipeline.truth.kinematics import geodetic_to_ned
-from uavfusion.pipeline.truth.trajectory import compile_phases, profile
+from uavfusion.pipeline.truth.trajectory import compile_phases, duration, profile
 
 FT = 0.3048  #: m per foot
 LBF = 4.4482216152605  #: N per pound-force
@@ -86,9 +90,9 @@ class JsbsimParams:
                 "wind_n_mps", "must be three finite numbers (north, east, down m/s)")
 
 
-def _fdm(spec, params, terrain_m, outdir):
-    """A trimmed JSBSim at the spec's start, the ground at ``terrain_m`` (m), its CSV
-    outputs (if any) in ``outdir``."""
+def _fdm(spec, params, terrain_m, outdir, w):
+    """A trimmed JSBSim at the spec's start in the wind ``w`` (3,) (NED m/s), the ground at
+    ``terrain_m`` (m), its CSV outputs (if any) in ``outdir``."""
     try:
         import jsbsim
     except ImportError:
@@ -104,7 +108,6 @@ def _fdm(spec, params, terrain_m, outdir):
     fdm.disable_output()
     fdm.set_dt(1.0 / spec.rate_hz)
     st = spec.start
-    w = np.asarray(params.wind_n_mps, float)
     # the start: the ground track along the heading, the airspeed the start speed; in a
     # crosswind the nose points into the wind by the crab angle
     chi = math.radians(st.heading_deg)
@@ -112,7 +115,7 @@ def _fdm(spec, params, terrain_m, outdir):
     uw = float(u @ w)
     disc = uw * uw - float(w @ w) + st.speed_mps**2
     if disc <= 0.0 or uw + math.sqrt(disc) <= 1.0:
-        raise UavfusionError(f"wind_n_mps {tuple(params.wind_n_mps)} is too strong for "
+        raise UavfusionError(f"the wind {tuple(np.round(w, 2))} m/s is too strong for "
                              f"{st.speed_mps} m/s of airspeed along heading {st.heading_deg}")
     v_g = (uw + math.sqrt(disc)) * u
     v_air = v_g - w
@@ -153,7 +156,7 @@ class Path:
     (1/m), slope (-v_d / v_h) and the airspeed (m/s) at each reference sample, and the
     index of the point abreast of the aircraft."""
 
-    def __init__(self, ref, rate_hz):
+    def __init__(self, ref, airspeed):
         v = ref["v_n"]
         vh = np.maximum(np.hypot(v[:, 0], v[:, 1]), 1e-3)
         chi = np.unwrap(np.arctan2(v[:, 1], v[:, 0]))
@@ -162,7 +165,7 @@ class Path:
         self.chi = chi.tolist()
         self.kappa = (np.gradient(chi, t) / vh).tolist() if len(t) > 1 else [0.0]
         self.slope = (-v[:, 2] / vh).tolist()
-        self.speed = np.linalg.norm(v, axis=1).tolist()
+        self.speed = np.asarray(airspeed, float).tolist()
         self.h = ref["h"].tolist()
         self.window = 5  #: points past the nearest one the search looks at
         self.j = 0
@@ -333,24 +336,56 @@ def simulate_jsbsim(spec, params):
         raise UavfusionError("dynamics = \"jsbsim\" needs earth = \"wgs84\" (JSBSim's Earth "
                              f"is round and rotates), got earth = {spec.earth!r}")
     phases, g_ref = compile_phases(spec)
-    ref = profile(spec, output_times(spec), phases, g_ref)
+    t_ref = np.arange(int(np.floor(duration(spec) * spec.rate_hz + 1e-9)) + 1) / spec.rate_hz
+    ref = profile(spec, t_ref, phases, g_ref)
+    if spec.wind is not None and any(params.wind_n_mps):
+        raise UavfusionError("a JSBSim flight takes its wind from the spec's [wind] or from "
+                             "wind_n_mps, not both")
+    if spec.wind is not None:
+        # the spec's wind (steady with shear, turbulence, gusts) along the reference; its
+        # profile flies relative to the air, so the airspeed is the ground velocity less the
+        # steady wind
+        yaw = quat_to_euler_fast(ref["q_nb"])[:, 2]
+        wind = W.wind_field(spec, ref["t"], ref["h"], yaw, ref["v_n"])
+        w_s = W.steady(spec.wind, ref["h"] - W.ground_alt(spec))[0]
+        airspeed = np.linalg.norm(ref["v_n"] - w_s, axis=1)
+    else:  # a still-air profile: its speed is the airspeed, the wind a steady one
+        wind = np.tile(np.asarray(params.wind_n_mps, float), (len(ref["t"]), 1))
+        airspeed = np.linalg.norm(ref["v_n"], axis=1)
     with tempfile.TemporaryDirectory(prefix="uavfusion-jsbsim-") as outdir:
-        return _fly(spec, params, ref, outdir)
+        return _fly(spec, params, ref, wind, airspeed, outdir)
 
 
-def _fly(spec, params, ref, outdir):
+def simulate(spec, t_out, columns):
+    """:func:`uavfusion.pipeline.truth.flight.simulate` for ``[vehicle] dynamics = "jsbsim"``:
+    the spec's ``aircraft`` and ``[wind]``.  Returns ``(truth, forces, ref)``, the truth
+    with ``columns``; ``t_out`` (the reference's times) is not the truth's: the flight lasts
+    as long as the path takes."""
+    try:
+        params = JsbsimParams(aircraft=spec.vehicle.aircraft)
+    except FieldError as exc:
+        raise UavfusionError(f"`aircraft` in [vehicle]: {exc.message}") from None
+    truth, forces, info = simulate_jsbsim(spec, params)
+    missing = [c for c in columns if c not in truth]
+    if missing:
+        raise UavfusionError(f"JSBSim truth lacks columns {missing} (internal)")
+    ref = {**info["ref"], "jsbsim_mass_kg": float(info["mass_kg"].mean())}
+    return {c: truth[c] for c in columns}, forces, ref
+
+
+def _fly(spec, params, ref, wind, airspeed, outdir):
     lands = spec.segments[-1].type == "landing"
     landing = ref["segment"] == len(spec.segments) - 1 if lands else np.zeros(len(ref["t"]),
                                                                                 bool)
     runway = float(ref["h"][-1])
     below = float(ref["h"].min()) - 300.0  # the ground before any landing
-    fdm = _fdm(spec, params, below, outdir)
+    fdm = _fdm(spec, params, below, outdir, wind[0])
     lift = gear_height(fdm) if lands else 0.0
     ref = {**ref, "pos_n": ref["pos_n"] - np.where(landing, lift, 0.0)[:, None] * [0, 0, 1]}
     st = spec.start
     lat0, lon0, h0 = math.radians(st.lat_deg), math.radians(st.lon_deg), st.alt_m
     g = float(E.gravity(lat0, h0))
-    path = Path(ref, spec.rate_hz)
+    path = Path(ref, airspeed)
     ap = Autopilot(fdm, 1.0 / spec.rate_hz, path, g)
     ned = TangentPlane(lat0, lon0, h0)
     in_landing = landing.tolist()
@@ -358,8 +393,16 @@ def _fly(spec, params, ref, outdir):
     S, Fo = np.empty((n_max, 12)), np.empty((n_max, 7))
     J = np.empty(n_max, np.int64)
     k, ground, touchdown = 0, below, None
+    n_ref = len(wind)
+    gusty = bool(np.any(wind != wind[0]))
+    w_l = (wind / FT).tolist()
     while True:
         if k:
+            if gusty:  # the wind of this time of the flight (steady + turbulence + gusts)
+                wk = w_l[min(k, n_ref - 1)]
+                fdm["atmosphere/wind-north-fps"] = wk[0]
+                fdm["atmosphere/wind-east-fps"] = wk[1]
+                fdm["atmosphere/wind-down-fps"] = wk[2]
             fdm.run()  # the state at t_k (moved by the accelerations at t_k-1), its forces
         S[k], Fo[k] = _state(fdm), _forces(fdm)
         row = S[k]
@@ -383,9 +426,8 @@ def _fly(spec, params, ref, outdir):
             break
         if k == n_max:
             raise UavfusionError(f"the JSBSim {params.aircraft} did not reach the end of "
-                                 f"{spec.name} in {MAX_DURATION:g} x its planned time (wind "
-                                 f"{params.wind_n_mps} m/s against a "
-                                 f"{st.speed_mps} m/s flight?)")
+                                 f"{spec.name} in {MAX_DURATION:g} x its planned time (a wind "
+                                 f"too strong for a {st.speed_mps} m/s flight?)")
     S, Fo = S[:k], Fo[:k]
     t = np.arange(k) / spec.rate_hz
     lat, lon, h = S[:, 0], S[:, 1], S[:, 2]
@@ -394,10 +436,11 @@ def _fly(spec, params, ref, outdir):
     q = q * np.where(q[:, 3:4] < 0, -1.0, 1.0)  # one hemisphere, w >= 0
     rpy = quat_to_euler_fast(q)
     f_b = Fo[:, 0:3] / Fo[:, 6:7]
+    w_k = wind[np.minimum(np.arange(k), n_ref - 1)]
     cols = [t, *pos_n.T, *S[:, 3:6].T, *q.T, *rpy.T, *f_b.T, *S[:, 9:12].T,
-            np.degrees(lat), np.degrees(lon), h]
-    truth = dict(zip(TRUTH_COLUMNS, cols, strict=True))
-    forces = dict(zip(FORCE_COLUMNS, [t, *Fo[:, 0:3].T, *Fo[:, 3:6].T], strict=True))
+            np.degrees(lat), np.degrees(lon), h, *w_k.T, *(S[:, 3:6] - w_k).T]
+    truth = dict(zip([*TRUTH, *WIND], cols, strict=True))
+    forces = dict(zip(FORCES, [t, *Fo[:, 0:3].T, *Fo[:, 3:6].T], strict=True))
     j = J[:k]
     chi = np.asarray(path.chi)[j]
     d = pos_n - ref["pos_n"][j]

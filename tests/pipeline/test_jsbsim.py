@@ -186,3 +186,79 @@ def test_landing_touches_down_on_the_runway_mains_first():
     assert truth["vel_d"][k] < 1.5
     d = np.hypot(truth["pos_n"][k] - ref["pos_n"][-1, 0], truth["pos_e"][k] - ref["pos_n"][-1, 1])
     assert d < 200.0
+
+
+# --- through the spec: [vehicle] dynamics = "jsbsim" and the spec's [wind] ----------------
+C172 = """
+name = "c172_short"
+rate_hz = 120
+[start]
+lat_deg = 40.4
+lon_deg = -3.6
+alt_m = 900.0
+speed_mps = 50.0
+heading_deg = 90.0
+[vehicle]
+dynamics = "jsbsim"
+{wind}
+[[segment]]
+type = "straight"
+duration_s = 40
+[[segment]]
+type = "turn"
+heading_change_deg = 90
+bank_deg = 20
+roll_rate_dps = 5
+[[segment]]
+type = "straight"
+duration_s = 20
+"""
+CROSSWIND = "[wind]\nspeed_mps = 8.0\nfrom_deg = 0.0\nground_alt_m = 600.0"
+
+
+def test_spec_flies_jsbsim_in_its_crosswind():
+    from uavfusion.pipeline.truth.flight import TRUTH_COLUMNS, simulate
+
+    spec = spec_from_toml(C172.format(wind=CROSSWIND), "c172.toml")
+    truth, forces, ref = simulate(spec)
+    assert list(truth) == TRUTH_COLUMNS
+    leg = (truth["t"] > 10) & (truth["t"] < 35)
+    course = np.arctan2(truth["vel_e"], truth["vel_n"])[leg]
+    assert np.degrees(np.abs(course - np.radians(90.0))).max() < 1.0  # the track holds
+    crab = np.degrees(course - truth["yaw"][leg]).mean()
+    va = np.linalg.norm(stack(truth, "vel_air_n", "vel_air_e", "vel_air_d")[leg], axis=1)
+    # heads into the wind from the north: heading left of the course by asin(w / V_air)
+    assert abs(crab - np.degrees(np.arcsin(8.0 / va.mean()))) < 0.5
+    np.testing.assert_allclose(stack(truth, "wind_n", "wind_e", "wind_d")[leg],
+                               np.tile([-8.0, 0, 0], (leg.sum(), 1)), atol=1e-9)
+    assert abs(va.mean() - 50.0) < 1.0  # the maneuvers' speed is the airspeed
+    after = truth["t"] > truth["t"][-1] - 5.0  # after the 90 deg right turn: south
+    south = np.degrees(np.arctan2(truth["vel_e"], truth["vel_n"]))[after] % 360.0
+    assert np.abs(south - 180.0).max() < 3.0
+
+
+def test_spec_turbulence_buffets_the_aircraft():
+    from uavfusion.pipeline.truth.flight import simulate
+
+    turb = CROSSWIND + '\nturbulence = "moderate"'
+    truth, _, _ = simulate(spec_from_toml(C172.format(wind=turb), "c172.toml"))
+    calm, _, _ = simulate(spec_from_toml(C172.format(wind=CROSSWIND), "c172.toml"))
+    k = (truth["t"] > 5) & (truth["t"] < 35)
+    kc = (calm["t"] > 5) & (calm["t"] < 35)
+    assert np.std(truth["wind_e"][k]) > 0.3  # the turbulence is in the truth's wind
+    # and flown: the vertical specific force scatters more than in the steady wind
+    assert np.std(truth["acc_z"][k]) > 3.0 * np.std(calm["acc_z"][kc])
+
+
+def test_spec_errors_name_the_key():
+    from uavfusion.pipeline.truth.flight import simulate
+
+    with pytest.raises(UavfusionError, match=r"`dynamics` in \[vehicle\] of c.toml: jsbsim "
+                       "flies fixed wings only"):
+        spec_from_toml(C172.format(wind="").replace('dynamics = "jsbsim"', 'dynamics = '
+                       '"jsbsim"\ntype = "multirotor"'), "c.toml")
+    bad = spec_from_toml(C172.format(wind="").replace('dynamics = "jsbsim"',
+                                                      'dynamics = "jsbsim"\naircraft = "c999"'),
+                         "c.toml")
+    with pytest.raises(UavfusionError, match=r"`aircraft` in \[vehicle\]: must be one of c172x"):
+        simulate(bad)
