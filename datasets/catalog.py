@@ -1,15 +1,19 @@
 """Describe and verify what a store holds (for ``uavfusion datasets``)."""
 
-from pathlib import Path
-
-import pyarrow.parquet as pq
-
 from uavfusion.datasets.schema import expected_columns
-from uavfusion.datasets.store import file_size, metadata_or_reason, read_metadata, reason_of
+from uavfusion.datasets.store import (
+    PUBLISHED,
+    file_size,
+    metadata_or_reason,
+    parquet_metadata,
+    read_metadata,
+    read_table,
+    reason_of,
+)
 
 
 def _t_range(path):
-    t = pq.read_table(path, columns=["t"]).column("t").to_numpy()
+    t = read_table(path, columns=["t"]).column("t").to_numpy()
     return (float(t[0]), float(t[-1]), len(t)) if len(t) else (0.0, 0.0, 0)
 
 
@@ -37,7 +41,7 @@ def describe(store, traj_id, detail=False):
             sensors = {}
             for name in store.sensors(traj_id, seed):
                 p = store.measurement_path(traj_id, seed, name)
-                sensors[name] = {"rows": pq.read_metadata(p).num_rows,
+                sensors[name] = {"rows": parquet_metadata(p).num_rows,
                                  "size_bytes": p.stat().st_size}
             gens.append({"seed": seed, "sensors": sensors})
         info["generations"] = gens
@@ -74,16 +78,22 @@ def check(store, traj_ids):
             d = store.root / sub / f"trajectory={traj_id}"
             files += sorted(d.rglob("*.parquet")) if d.is_dir() else []
         found += _leftovers(store, traj_id)
+        for seed in store.unpublished_seeds(traj_id):
+            d = store.seed_dir(traj_id, seed)
+            found.append({"trajectory": traj_id, "path": d, "unreadable": None, "seed": seed,
+                          "unpublished": True, "problem": f"{d}: a generation that was not "
+                          f"published (no {PUBLISHED}: its writer was stopped); a run "
+                          "generates it again, --repair deletes it"})
         for f in files:
             checked += 1
             meta, bad = metadata_or_reason(f)
             if bad is None:
                 try:
-                    table = pq.read_table(f)
+                    table = read_table(f)
                 except Exception as exc:  # any failure to read is a finding, not an error
                     bad = reason_of(exc)
             problems = [f"unreadable ({bad})"] if bad else _check_file(table, meta, traj_id)
-            found += [{"trajectory": traj_id, "path": Path(f), "unreadable": bad,
+            found += [{"trajectory": traj_id, "path": f, "unreadable": bad,
                        "problem": f"{f}: {p}"} for p in problems]
     return found, checked
 

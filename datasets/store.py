@@ -1,4 +1,5 @@
-"""The dataset store: a directory of hive-partitioned Parquet files and TOML specs.
+"""The dataset store: hive-partitioned Parquet files and TOML specs, in a local directory
+or under an object-store prefix (``s3://bucket/prefix``, any fsspec filesystem).
 
 Layout (see DESIGN.md)::
 
@@ -11,6 +12,16 @@ Layout (see DESIGN.md)::
 Every Parquet file carries its provenance as key-value metadata (``uavfusion.*`` keys).
 Writes go to a temporary file in the same directory and are renamed into place, so a
 reader never sees half a file and an interrupted write leaves nothing behind.
+
+On an object store there is no rename: a file is written to a local temporary file and
+uploaded to its key, and the object appears only when the upload completes (one PUT, or
+the CompleteMultipartUpload of a large one), so a reader again sees it whole or not at all.
+What takes several files is published by the file written last: a trajectory by its spec
+(after truth and forces), an evaluation by its ``summary.json``, and a seed's generation by
+``measurements/trajectory=<id>/seed=<n>/_published.json``, written once all its sensor files
+are there (:meth:`Store.publish_seed`); on an object store a seed without it is not listed.
+Paths of a remote store are ``upath.UPath`` objects (pathlib's API over fsspec), so the
+code that builds and tests paths is the same for both.
 """
 
 import json
@@ -29,6 +40,8 @@ import pyarrow.parquet as pq
 from uavfusion.frames import UavfusionError
 
 DEFAULT_STORE = "uavfusion-store"
+#: the object published last in a seed's directory on an object store (Store.publish_seed)
+PUBLISHED = "_published.json"
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -43,29 +56,69 @@ def package_version():
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
 
 
+#: fsspec protocols that cannot hold a store: read-only, archives, or wrappers
+_NOT_A_STORE = {"http", "https", "zip", "tar", "libarchive", "github", "git", "gist",
+                "reference", "data", "cached", "blockcache", "filecache", "simplecache",
+                "dir", "generic", "async_wrapper", "asyncwrapper", "jupyter", "jlab",
+                "pyscript", "dask", "wandb", "hf"}
+#: where a protocol's filesystem comes from (the one-line hint when it is not installed)
+_PACKAGE = {"s3": "s3fs (pip install uavfusion[s3])", "s3a": "s3fs (pip install uavfusion[s3])",
+            "gs": "gcsfs", "gcs": "gcsfs", "az": "adlfs", "abfs": "adlfs", "abfss": "adlfs"}
+
+
+def is_remote(path):
+    """Whether a store path is on an object store (not a local ``pathlib.Path``)."""
+    return not isinstance(path, (Path, str))
+
+
+def _remote_root(value, scheme):
+    """An ``upath.UPath`` for a remote root; refused in one line when it cannot be one.
+
+    Endpoint and credentials come as each filesystem takes them: for S3 the
+    ``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``, ``AWS_SECRET_ACCESS_KEY`` (and ``AWS_*``
+    profile) environment that botocore and polars both read, and fsspec's own config
+    (``FSSPEC_S3_*`` variables or ``~/.config/fsspec``).  Listings are not cached: other
+    processes write the store while this one reads it.
+    """
+    import fsspec
+
+    if scheme not in fsspec.available_protocols() or scheme in _NOT_A_STORE:
+        raise UavfusionError(f"store `{value}`: `{scheme}://` is not a filesystem a store can "
+                             "live on (a local directory, file:///dir, or an object store "
+                             "such as s3://bucket/prefix)")
+    try:
+        fsspec.get_filesystem_class(scheme)
+        from upath import UPath
+    except ImportError:
+        need = _PACKAGE.get(scheme, f"the fsspec filesystem for `{scheme}://`")
+        raise UavfusionError(f"store `{value}`: `{scheme}://` needs {need}") from None
+    return UPath(value.rstrip("/"), use_listings_cache=False)
+
+
 def default_root(store=None):
     """The store root: ``store`` if given, else ``$UAVFUSION_STORE``, else ``./uavfusion-store``.
 
-    A ``file://`` URI is its local path; any other ``scheme://`` root (``s3://``,
-    ``gs://``, ``http://``, ...) is refused rather than taken as a local folder named
-    ``s3:``.
+    A path or a ``file://`` URI is a local directory (a ``pathlib.Path``); an object-store
+    URI (``s3://bucket/prefix``, any writable fsspec protocol whose package is installed)
+    is an ``upath.UPath``; any other ``scheme://`` is refused in one line rather than taken
+    as a local folder named ``s3:``.
     """
-    if isinstance(store, Path):
+    if isinstance(store, Path) or (store is not None and is_remote(store)):
         return store
     value = str(store or os.environ.get("UAVFUSION_STORE") or DEFAULT_STORE)
     m = _SCHEME.match(value)
     if m is None:
         return Path(value)
-    if m.group(1).lower() == "file":
+    scheme = m.group(1).lower()
+    if scheme == "file":
         from urllib.parse import unquote, urlsplit
 
         parts = urlsplit(value)
         if parts.netloc in ("", "localhost") and parts.path:
             return Path(unquote(parts.path))
         raise UavfusionError(f"store `{value}`: a file:// URI names a local path "
-                             "(file:///abs/dir); only local directories are supported yet")
-    raise UavfusionError(f"store `{value}`: only local directories are supported yet, not "
-                         f"`{m.group(1)}://` (object stores are a later part of issue 17)")
+                             "(file:///abs/dir)")
+    return _remote_root(value, scheme)
 
 
 def table_from_columns(columns, metadata=None, float32=()):
@@ -84,7 +137,16 @@ def table_from_columns(columns, metadata=None, float32=()):
 
 
 def write_atomic(path, write):
-    """Call ``write(tmp_path)`` then rename onto ``path`` (same directory, so atomic)."""
+    """Call ``write(tmp_path)`` then rename onto ``path`` (same directory, so atomic).
+
+    On an object store ``tmp_path`` is a local temporary file, uploaded to ``path`` after
+    ``write`` returns: the object appears only once the upload completes."""
+    if is_remote(path):
+        with tempfile.TemporaryDirectory(prefix="uavfusion-") as d:
+            tmp = os.path.join(d, path.name)
+            write(tmp)
+            put_file(tmp, path)
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -116,6 +178,42 @@ def write_table(path, table, plain=()):
         use_byte_stream_split=floats or False))
 
 
+def put_file(local, path):
+    """Upload a local file to a remote store path (rename-free: it appears whole)."""
+    try:
+        path.fs.put_file(str(local), path.path)
+    except FileNotFoundError:
+        raise UavfusionError(f"{path}: cannot write (no such bucket or container)") from None
+
+
+def _pq_args(path):
+    """``(where, filesystem)`` of a store path for pyarrow's readers."""
+    return (path.path, path.fs) if is_remote(path) else (path, None)
+
+
+def read_table(path, columns=None):
+    """A stored Parquet file as a pyarrow Table (local or remote)."""
+    where, fs = _pq_args(path)
+    return pq.read_table(where, columns=columns, filesystem=fs)
+
+
+def parquet_metadata(path):
+    """The Parquet footer (``pyarrow.parquet.FileMetaData``) of a stored file."""
+    where, fs = _pq_args(path)
+    if fs is None:
+        return pq.read_metadata(where)
+    with fs.open(where, "rb") as f:
+        return pq.read_metadata(f)
+
+
+def _read_schema(path):
+    where, fs = _pq_args(path)
+    if fs is None:
+        return pq.read_schema(where)
+    with fs.open(where, "rb") as f:
+        return pq.read_schema(f)
+
+
 def write_text(path, text):
     def w(tmp):
         Path(tmp).write_text(text)
@@ -124,7 +222,7 @@ def write_text(path, text):
 
 def read_metadata(path):
     """The ``uavfusion.*`` key-value metadata of a Parquet file (JSON values decoded)."""
-    return _decode_metadata(pq.read_schema(path).metadata)
+    return _decode_metadata(_read_schema(path).metadata)
 
 
 def _decode_metadata(meta):
@@ -155,7 +253,7 @@ def metadata_or_reason(path):
     here rather than a traceback later.
     """
     try:
-        schema = pq.read_schema(path)
+        schema = _read_schema(path)
     except FileNotFoundError:
         return None, "no such file"
     except Exception as exc:  # any failure to read is the answer, not an error
@@ -174,7 +272,7 @@ def unreadable(path, full=False):
     _, reason = metadata_or_reason(path)
     if reason is None and full:
         try:
-            pq.read_table(path)
+            read_table(path)
         except Exception as exc:  # as above
             reason = reason_of(exc)
     return reason
@@ -183,7 +281,7 @@ def unreadable(path, full=False):
 def read_columns(path, columns=None):
     """Read a Parquet file into ``{name: numpy array}`` (float32 widened to float64)."""
     try:
-        table = pq.read_table(path, columns=columns)
+        table = read_table(path, columns=columns)
     except FileNotFoundError:
         raise UavfusionError(f"{path}: no such file in the store") from None
     except (pa.ArrowInvalid, OSError) as exc:
@@ -196,7 +294,8 @@ def read_columns(path, columns=None):
 
 
 class Store:
-    """Paths and read/write helpers over one store root directory."""
+    """Paths and read/write helpers over one store root (a directory or an object-store
+    prefix)."""
 
     def __init__(self, root=None):
         self.root = default_root(root)
@@ -278,27 +377,94 @@ class Store:
         return spec.get("kind") == "log"
 
     def seeds(self, traj_id):
+        """The seeds with a generation; on an object store only the published ones."""
         d = self.root / "measurements" / f"trajectory={traj_id}"
+        if self.remote:
+            return sorted(int(p.parent.name[5:]) for p in d.glob(f"seed=*/{PUBLISHED}"))
         if not d.is_dir():
             return []
         return sorted(int(p.name[5:]) for p in d.glob("seed=*") if p.is_dir())
 
     def sensors(self, traj_id, seed):
+        """The sensors of a seed's generation; on an object store those its
+        ``_published.json`` names (a seed not published has none)."""
         d = self.seed_dir(traj_id, seed)
+        if self.remote:
+            try:
+                return sorted(json.loads((d / PUBLISHED).read_text())["sensors"])
+            except FileNotFoundError:
+                return []
+            except (ValueError, KeyError, TypeError):  # damaged: what the files say
+                return sorted(p.stem for p in d.glob("*.parquet"))
         return sorted(p.stem for p in d.glob("*.parquet")) if d.is_dir() else []
+
+    @property
+    def remote(self):
+        return is_remote(self.root)
+
+    def publish_seed(self, traj_id, seed):
+        """Publish a seed's generation once its files are written (an object store: write
+        ``_published.json`` naming its sensor files, last; a local store needs nothing,
+        each file being renamed into place)."""
+        if not self.remote:
+            return
+        d = self.seed_dir(traj_id, seed)
+        files = {p.stem: p.stat().st_size for p in d.glob("*.parquet")}
+        write_text(d / PUBLISHED, json.dumps({"sensors": files}, sort_keys=True))
+
+    def unpublished_seeds(self, traj_id):
+        """Seeds with files but no ``_published.json`` (a generation killed before it was
+        published; an object store only)."""
+        if not self.remote:
+            return []
+        d = self.root / "measurements" / f"trajectory={traj_id}"
+        have = {int(p.parent.name[5:]) for p in d.glob("seed=*/*.parquet")}
+        return sorted(have - set(self.seeds(traj_id)))
+
+    def remove_unpublished(self, traj_id, seed):
+        """Delete the files of a generation that was never published."""
+        if seed in self.unpublished_seeds(traj_id):
+            self._rmtree(self.seed_dir(traj_id, seed))
+
+    def check(self):
+        """Raise one line when a remote store's bucket cannot be reached."""
+        if not self.remote:
+            return
+        bucket = self.root.path.split("/", 1)[0]
+        try:
+            ok = self.root.fs.exists(bucket)
+        except Exception as exc:  # any failure to reach it is the answer
+            raise UavfusionError(f"store {self.root}: cannot reach it ({reason_of(exc)})") \
+                from None
+        if not ok:
+            raise UavfusionError(f"store {self.root}: no bucket `{bucket}` (create it first, "
+                                 "or check AWS_ENDPOINT_URL)")
+
+    def _rmtree(self, d):
+        if self.remote:
+            try:
+                d.fs.rm(d.path, recursive=True)
+            except FileNotFoundError:
+                pass
+        else:
+            shutil.rmtree(d, ignore_errors=True)
 
     def remove_trajectory(self, traj_id):
         for sub in ("truth", "forces", "reference", "measurements", "estimates", "recordings"):
-            shutil.rmtree(self.root / sub / f"trajectory={traj_id}", ignore_errors=True)
+            self._rmtree(self.root / sub / f"trajectory={traj_id}")
         self.spec_path(traj_id).unlink(missing_ok=True)
 
     def remove_seed(self, traj_id, seed):
         for sub in ("measurements", "estimates", "recordings"):
-            shutil.rmtree(self.root / sub / f"trajectory={traj_id}" / f"seed={seed}",
-                          ignore_errors=True)
+            self._rmtree(self.root / sub / f"trajectory={traj_id}" / f"seed={seed}")
 
 
 def file_size(path):
+    if is_remote(path):
+        try:
+            return int(path.fs.du(path.path))
+        except FileNotFoundError:
+            return 0
     p = Path(path)
     if p.is_file():
         return p.stat().st_size

@@ -14,7 +14,14 @@ from uavfusion.frames import UavfusionError
 def _store(args):
     from uavfusion.datasets.store import Store
 
-    return Store(args.store)
+    store = Store(args.store)
+    store.check()  # an object store's bucket, in one line
+    return store
+
+
+def _executor_kind(args):
+    """``--scheduler ADDR`` means the Dask executor."""
+    return "dask" if getattr(args, "scheduler", None) else args.executor
 
 
 def _print_json(obj):
@@ -141,8 +148,17 @@ def cmd_generate(args):
     traj_id = store.resolve(args.trajectory)
     cfg = load_sensor_file(args.sensors) if args.sensors else load_sensor_file(None)
     seeds = parse_seeds(args.seeds)
-    done = generate_seeds(store, traj_id, seeds, cfg, workers=args.workers,
-                          progress=not args.json)
+    ex = close = None
+    if _executor_kind(args) == "dask":
+        from uavfusion.pipeline.montecarlo import executor
+
+        ex, close = executor("dask", args.workers, args.scheduler)
+    try:
+        done = generate_seeds(store, traj_id, seeds, cfg, workers=args.workers,
+                              progress=not args.json, executor=ex)
+    finally:
+        if close is not None:
+            close()
     if args.json:
         _print_json({"trajectory": traj_id, "generated": done["generated"],
                      "skipped": done["skipped"]})
@@ -255,13 +271,15 @@ def cmd_view(args):
 
 
 def _run_and_report(exp, args):
-    from uavfusion.pipeline.evaluate import evaluate, format_table
-    from uavfusion.pipeline.montecarlo import run_experiment
+    from uavfusion.pipeline.evaluate import format_table
+    from uavfusion.pipeline.montecarlo import evaluate_on, run_experiment
 
     store = _store(args)
-    report = run_experiment(exp, store, workers=args.workers, executor_kind=args.executor,
+    kind = _executor_kind(args)
+    report = run_experiment(exp, store, workers=args.workers, executor_kind=kind,
                             scheduler=args.scheduler, progress=not args.json)
-    summary, _ = evaluate(exp, store, report.traj_id)
+    summary, _ = evaluate_on(exp, store, report.traj_id, executor_kind=kind,
+                             scheduler=args.scheduler)
     summary["jobs"] = {"done": len(report.done), "skipped": len(report.skipped),
                        "failed": [{"job": k, "error": m} for k, m in report.failed]}
     summary["seconds"] = report.seconds
@@ -305,13 +323,15 @@ def cmd_demo(args):
 
 
 def cmd_evaluate(args):
-    from uavfusion.pipeline.evaluate import evaluate, format_table
+    from uavfusion.pipeline.evaluate import format_table
     from uavfusion.pipeline.experiment import find_experiment
+    from uavfusion.pipeline.montecarlo import evaluate_on
 
     store = _store(args)
     exp = find_experiment(store, args.experiment)
     traj_id = store.resolve(exp.traj_id)
-    summary, _ = evaluate(exp, store, traj_id)
+    summary, _ = evaluate_on(exp, store, traj_id, executor_kind=_executor_kind(args),
+                             scheduler=args.scheduler)
     if args.json:
         _print_json(summary)
     else:
@@ -352,8 +372,8 @@ def build_parser():
         prog="uavfusion",
         description="UAV sensor-fusion experiments: simulate truth flights, generate sensor "
                     "data, fuse with KF/EKF/UKF/PF, evaluate Monte Carlo runs.")
-    p.add_argument("--store", help="store directory (default $UAVFUSION_STORE or "
-                   "./uavfusion-store)")
+    p.add_argument("--store", help="store: a directory or an object-store URI such as "
+                   "s3://bucket/prefix (default $UAVFUSION_STORE or ./uavfusion-store)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name, func, help_):
@@ -374,6 +394,10 @@ def build_parser():
     sp.add_argument("--seeds", default="0", help="seeds: N, A-B or a comma list (default 0)")
     sp.add_argument("--sensors", help="sensors file (TOML); default: the consumer presets")
     sp.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sp.add_argument("--executor", choices=("local", "dask"), default="local",
+                    help="local processes (default) or Dask distributed")
+    sp.add_argument("--scheduler", help="address of a running Dask scheduler (implies "
+                    "--executor dask)")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     sp = add("fuse", cmd_fuse, "run one filter on one seed of a trajectory and store its "
@@ -396,7 +420,8 @@ def build_parser():
                         help="worker processes (default: the cores)")
         sp.add_argument("--executor", choices=("local", "dask"), default="local",
                         help="local process pool (default) or Dask distributed")
-        sp.add_argument("--scheduler", help="address of a running Dask scheduler")
+        sp.add_argument("--scheduler", help="address of a running Dask scheduler (implies "
+                        "--executor dask)")
         sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     sp = add("run", cmd_run, "run a whole experiment file: simulate, generate every seed, "
@@ -409,6 +434,9 @@ def build_parser():
     sp = add("evaluate", cmd_evaluate, "evaluate an experiment over the store: RMSE, NEES/NIS, "
              "t-tests, integrity, figures, report")
     sp.add_argument("experiment", help="experiment file or the name of a stored experiment")
+    sp.add_argument("--executor", choices=("local", "dask"), default="local",
+                    help="evaluate here (default) or, with --scheduler, on a Dask worker")
+    sp.add_argument("--scheduler", help="address of a running Dask scheduler")
     sp.add_argument("--json", action="store_true", help="machine-readable output")
 
     sp = add("import", cmd_import, "import a real flight log (PX4 .ulg, ArduPilot .bin/.log, "

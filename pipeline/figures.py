@@ -24,8 +24,13 @@ def _plt():
 
 
 def _save(fig, path):
+    from uavfusion.datasets.store import is_remote, write_atomic
+
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    if is_remote(path):  # an object store: a local file, uploaded
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    else:
+        fig.savefig(path, dpi=110)
     _plt().close(fig)
     return path.name
 

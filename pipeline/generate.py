@@ -81,6 +81,7 @@ def write_seed(store, traj_id, seed, config, truth, sensors):
                 "preset": spec.preset or ""}
         write_table(store.measurement_path(traj_id, seed, name),
                     table_from_columns(cols, meta, float32=FLOAT32.get(name, ())))
+    store.publish_seed(traj_id, seed)
 
 
 _W = {}
@@ -97,9 +98,21 @@ def _work(traj_id, seed, config, sensors):
     return seed
 
 
+def _work_on(root, traj_id, seed, config, sensors):
+    """One seed on an executor's worker (a Dask worker: no initializer), the truth read
+    once per worker process and trajectory."""
+    if _W.get("key") != (str(root), traj_id):
+        _init_worker(root, traj_id)
+        _W["key"] = (str(root), traj_id)
+    return _work(traj_id, seed, config, sensors)
+
+
 def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, progress=False,
-                   healed=None):
+                   healed=None, executor=None):
     """Generate and store the given seeds; returns ``{"generated": [...], "skipped": [...]}``.
+
+    ``executor``, a ``concurrent.futures`` executor (``montecarlo.executor``: a Dask
+    cluster's), runs the seeds instead of ``workers`` local processes.
 
     Everything is validated before the first file is written (rates against the truth
     rate, conflicting earlier generations).  Unreadable files of the seeds are generated
@@ -122,19 +135,28 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
     plan = {s: _todo(store, traj_id, s, config, force, lines) for s in seeds}
     jobs = [s for s in seeds if plan[s]]
     skipped = [s for s in seeds if not plan[s]]
+    published = set(store.seeds(traj_id))
+    for s in skipped:  # complete, but killed before it was published (an object store)
+        if s not in published:
+            store.publish_seed(traj_id, s)
     bar = Bar(progress, len(jobs), f"generating {traj_id}", unit="seeds")
     if healed is None:
         for line in lines:
             bar.log(line)
     else:
         healed += lines
-    if workers <= 1 or len(jobs) <= 1:
+    if executor is not None:
+        futs = [executor.submit(_work_on, store.root, traj_id, s, config, plan[s]) for s in jobs]
+        for f in as_completed(futs):
+            f.result()
+            bar.advance()
+    elif workers <= 1 or len(jobs) <= 1:
         for s in jobs:
             write_seed(store, traj_id, s, config, truth, plan[s])
             bar.advance()
     else:
         with ProcessPoolExecutor(workers, initializer=_init_worker,
-                                 initargs=(str(store.root), traj_id)) as ex:
+                                 initargs=(store.root, traj_id)) as ex:
             futs = [ex.submit(_work, traj_id, s, config, plan[s]) for s in jobs]
             for f in as_completed(futs):
                 f.result()

@@ -62,7 +62,7 @@ def _job(root, traj_id, seed, table, selection, record):
     from uavfusion.pipeline.fusion import run_fusion
     from uavfusion.pipeline.recording import make_recorder
 
-    store = Store(root)
+    store = Store(root)  # a Path or, for an object store, a UPath with its options
     t0 = time.perf_counter()
     try:
         with threadpool_limits(1):
@@ -133,7 +133,11 @@ def _recording(store, traj_id, job):
 
 
 def executor(kind="local", workers=None, scheduler=None):
-    """A ``concurrent.futures`` executor and a function closing it."""
+    """A ``concurrent.futures`` executor and a function closing it.
+
+    ``dask`` with ``scheduler`` connects to a running cluster (``dask scheduler`` and
+    ``dask worker`` processes, dask-jobqueue, dask-kubernetes); without, it starts a
+    LocalCluster of ``workers`` processes on 127.0.0.1 with no dashboard."""
     workers = workers or os.cpu_count() or 1
     if kind == "local":
         import multiprocessing as mp
@@ -164,7 +168,11 @@ def executor(kind="local", workers=None, scheduler=None):
                          **{f"distributed.nanny.pre-spawn-environ.{k}": v
                             for k, v in ONE_THREAD.items()}})
         if scheduler:
-            client = Client(scheduler)
+            try:
+                client = Client(scheduler, timeout=30)
+            except OSError as exc:
+                raise UavfusionError(f"--scheduler {scheduler}: cannot connect ({exc})") \
+                    from None
             cluster = None
         else:
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -189,8 +197,13 @@ def _say(lines):
 
 
 def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler=None,
-                   progress=True, evaluate=True):
-    """Simulate if needed, generate every seed, run every job, then evaluate."""
+                   progress=True, evaluate=True, console=None):
+    """Simulate if needed, generate every seed, run every job, then evaluate.
+
+    On the ``dask`` executor the generation runs on the cluster too (one task a seed), and
+    the workers read and write the store themselves: an object store (``s3://...``) when
+    they run on other machines.  A worker that dies takes its running task with it; Dask
+    runs it again on another worker (writes are atomic, so nothing half-written stays)."""
     from uavfusion.pipeline.generate import generate_seeds
     from uavfusion.pipeline.repair import heal_seeds, heal_trajectory
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
@@ -207,37 +220,70 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     exp.check_trajectory(store, traj_id)
     exp_dir = store.root / "experiments" / exp.exp_id
     write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
-    if not store.is_log(traj_id):
-        generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
-                       progress=progress, healed=report.healed)
-        report.healed += heal_seeds(store, traj_id, exp.seeds, skip=exp.sensors.names())
-    _say(report.healed)
-    notes = []
-    jobs, todo = plan(exp, store, traj_id, notes)
-    _say(notes)
-    report.healed += notes
-    report.skipped = [j.key for j in jobs if j not in todo]
-    if todo:
-        ex, close = executor(executor_kind, workers, scheduler)
-        bar = Bar(progress, len(todo), exp.exp_id, unit="jobs")
-        try:
-            futs = {ex.submit(_job, str(store.root), traj_id, j.seed, j.table, exp.selection,
-                              j.record): j for j in todo}
-            for f in as_completed(futs):
-                j = futs[f]
-                try:
-                    ok, msg, seconds = f.result()
-                    report.job_seconds.append(seconds)
-                except Exception as exc:  # a worker that died
-                    ok, msg = False, f"{type(exc).__name__}: {exc}"
-                (report.done.append(j.key) if ok else report.failed.append((j.key, msg)))
-                if ok and msg:
-                    bar.log(f"job {j.key}: {msg}")
-                if not ok:
-                    bar.log(f"job {traj_id}/{j.key} failed: {msg}")
-                bar.advance()
-        finally:
-            bar.close()
+    ex = close = None
+    try:
+        if not store.is_log(traj_id):
+            gen_ex = None
+            if executor_kind == "dask":
+                ex, close = executor(executor_kind, workers, scheduler)
+                gen_ex = ex
+            generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
+                           progress=progress, healed=report.healed, executor=gen_ex)
+            report.healed += heal_seeds(store, traj_id, exp.seeds, skip=exp.sensors.names())
+        _say(report.healed)
+        notes = []
+        jobs, todo = plan(exp, store, traj_id, notes)
+        _say(notes)
+        report.healed += notes
+        report.skipped = [j.key for j in jobs if j not in todo]
+        if todo:
+            if ex is None:
+                ex, close = executor(executor_kind, workers, scheduler)
+            _run_jobs(ex, exp, store, traj_id, todo, report,
+                      Bar(progress, len(todo), exp.exp_id, unit="runs", console=console))
+    finally:
+        if close is not None:
             close()
     report.seconds = time.perf_counter() - t0
     return report
+
+
+def _run_jobs(ex, exp, store, traj_id, todo, report, bar):
+    try:
+        futs = {ex.submit(_job, store.root, traj_id, j.seed, j.table, exp.selection,
+                          j.record): j for j in todo}
+        for f in as_completed(futs):
+            j = futs[f]
+            try:
+                ok, msg, seconds = f.result()
+                report.job_seconds.append(seconds)
+            except Exception as exc:  # a worker that died
+                ok, msg = False, f"{type(exc).__name__}: {exc}"
+            (report.done.append(j.key) if ok else report.failed.append((j.key, msg)))
+            if ok and msg:
+                bar.log(f"job {j.key}: {msg}")
+            if not ok:
+                bar.log(f"job {traj_id}/{j.key} failed: {msg}")
+            bar.advance()
+    finally:
+        bar.close()
+
+
+def _evaluate_task(exp, root, traj_id, figures):
+    from uavfusion.pipeline.evaluate import evaluate
+
+    return evaluate(exp, Store(root), traj_id, figures=figures)
+
+
+def evaluate_on(exp, store, traj_id, *, executor_kind="local", scheduler=None, figures=True):
+    """``evaluate`` here, or with a scheduler on one of its Dask workers (next to the data:
+    the store is read there, and only the summary and the per-run table come back)."""
+    if executor_kind != "dask" or not scheduler:
+        from uavfusion.pipeline.evaluate import evaluate
+
+        return evaluate(exp, store, traj_id, figures=figures)
+    ex, close = executor("dask", None, scheduler)
+    try:
+        return ex.submit(_evaluate_task, exp, store.root, traj_id, figures).result()
+    finally:
+        close()

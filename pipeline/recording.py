@@ -26,6 +26,7 @@ With ``--live``, the EKF runs in 5 s chunks and every chunk's steps go to the vi
 the file) as soon as they are computed; other filters send theirs at the end of the run.
 """
 
+import os
 import socket
 import uuid
 from pathlib import Path
@@ -67,11 +68,20 @@ class Recording:
     def __init__(self, name, *, path=None, live=None, recording_id=None):
         rr = _rr()
         self.rr = rr
-        self.path = Path(path) if path else None
+        from uavfusion.datasets.store import is_remote
+
+        self.path = (path if is_remote(path) else Path(path)) if path else None
         self.rec = rr.RecordingStream("uavfusion", recording_id=recording_id or str(
             uuid.uuid4()))
         sinks = []
-        if self.path:
+        if self.path and is_remote(self.path):  # an object store: uploaded on close
+            import tempfile
+
+            fd, tmp = tempfile.mkstemp(prefix="uavfusion-", suffix=".rrd")
+            os.close(fd)
+            self.tmp = Path(tmp)
+            sinks.append(rr.FileSink(str(self.tmp)))
+        elif self.path:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.tmp = self.path.with_name(f".{self.path.name}.tmp")
             sinks.append(rr.FileSink(str(self.tmp)))
@@ -134,7 +144,14 @@ class Recording:
         """Flush and write the footer, then move the file into place (atomic)."""
         self.rec.flush()
         self.rec.disconnect()
-        if self.path:
+        from uavfusion.datasets.store import is_remote, put_file
+
+        if self.path and is_remote(self.path):
+            try:
+                put_file(self.tmp, self.path)
+            finally:
+                self.tmp.unlink(missing_ok=True)
+        elif self.path:
             self.tmp.replace(self.path)
 
 

@@ -14,7 +14,6 @@ files) and by ``uavfusion datasets verify --repair`` (:func:`repair`).
 """
 
 import tomllib
-from pathlib import Path
 
 from uavfusion.datasets.store import metadata_or_reason, unreadable, write_text
 from uavfusion.frames import UavfusionError
@@ -256,9 +255,14 @@ def repair(store, traj_ids):
     done, left = [], []
     for f in found:
         if f.get("leftover"):
-            Path(f["path"]).unlink(missing_ok=True)
+            f["path"].unlink(missing_ok=True)
             done.append(f"deleted {f['path']}: a write that did not finish")
-    others = [f["problem"] for f in found if not f["unreadable"] and not f.get("leftover")]
+        elif f.get("unpublished"):
+            store.remove_unpublished(f["trajectory"], f["seed"])
+            done.append(f"deleted {f['path']}: a generation that was not published (the next "
+                        "run generates it again)")
+    others = [f["problem"] for f in found if not f["unreadable"] and not f.get("leftover")
+              and not f.get("unpublished")]
     for traj_id in traj_ids:
         bad = {f["path"]: f["unreadable"] for f in found
                if f["trajectory"] == traj_id and f["unreadable"]}
@@ -276,7 +280,7 @@ def repair(store, traj_ids):
                          "unreadable" for p, r in bad.items() if p != spec]
                 continue
         is_log = store.is_log(traj_id)
-        rel = {p: Path(p).relative_to(store.root).parts[0] for p in bad}
+        rel = {p: p.relative_to(store.root).parts[0] for p in bad}
         tables = {p: r for p, r in bad.items() if rel[p] in TABLES}
         truth_ok = True
         if tables and is_log:
@@ -293,13 +297,13 @@ def repair(store, traj_ids):
                          for p, r in tables.items()]
         for p, r in bad.items():
             if rel[p] == "estimates":
-                Path(p).unlink(missing_ok=True)
+                p.unlink(missing_ok=True)
                 done.append(f"deleted {p}: unreadable ({r}); the next run re-runs it")
             elif rel[p] == "measurements" and is_log:
                 left.append(f"cannot regenerate {p}: unreadable ({r}); "
                             f"{_log_fix(store, traj_id)}")
             elif rel[p] == "measurements":
-                seed, sensor = int(Path(p).parent.name[5:]), Path(p).stem
+                seed, sensor = int(p.parent.name[5:]), p.stem
                 if not truth_ok:
                     left.append(f"cannot regenerate {p}: unreadable ({r}); its truth cannot "
                                 "be re-simulated")

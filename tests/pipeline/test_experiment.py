@@ -623,9 +623,9 @@ def test_datasets_verify_repair_end_to_end(small, tmp_path, capsys):
     assert_frame_equal(other.select(RUN_COLS), runs.select(RUN_COLS), check_exact=True)
 
 
-@pytest.mark.parametrize("uri", ["s3://b/x", "gs://bucket/prefix", "http://host/store"])
-def test_an_object_store_uri_is_refused_in_one_line(small, tmp_path, capsys, monkeypatch,
-                                                    uri):
+@pytest.mark.parametrize("uri", ["foo://b/x", "http://host/store", "zip://a.zip"])
+def test_a_store_uri_not_understood_is_refused_in_one_line(small, tmp_path, capsys,
+                                                          monkeypatch, uri):
     *_, f = small
     monkeypatch.chdir(tmp_path)
     before = sorted(tmp_path.iterdir())
@@ -633,7 +633,7 @@ def test_an_object_store_uri_is_refused_in_one_line(small, tmp_path, capsys, mon
         main(["--store", uri, "run", str(f), "--workers", "1"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and uri in err and "only local directories" in err
+    assert "\n" not in err and uri in err and f"`{uri.split(':')[0]}://` is not a" in err
     assert sorted(tmp_path.iterdir()) == before  # no folder named `s3:` or any other
 
 
