@@ -92,7 +92,7 @@ def _remote_root(value, scheme):
     except ImportError:
         need = _PACKAGE.get(scheme, f"the fsspec filesystem for `{scheme}://`")
         raise UavfusionError(f"store `{value}`: `{scheme}://` needs {need}") from None
-    return UPath(value.rstrip("/"), use_listings_cache=False)
+    return UPath(scheme + value[len(scheme):].rstrip("/"), use_listings_cache=False)
 
 
 def default_root(store=None):
@@ -186,32 +186,41 @@ def put_file(local, path):
         raise UavfusionError(f"{path}: cannot write (no such bucket or container)") from None
 
 
-def _pq_args(path):
-    """``(where, filesystem)`` of a store path for pyarrow's readers."""
-    return (path.path, path.fs) if is_remote(path) else (path, None)
+#: bytes fetched from a remote file's end to read its footer (one ranged GET; the rare
+#: larger footer costs a second)
+_TAIL = 1 << 16
+
+
+def _remote_tail(path):
+    """A buffer with the end of a remote Parquet file: its footer, in one request."""
+    fs, where = path.fs, path.path
+    try:
+        tail = fs.cat_file(where, start=-_TAIL)
+    except FileNotFoundError:
+        raise
+    except OSError:  # an empty object has no range to give
+        tail = fs.cat_file(where)
+    if len(tail) == _TAIL and tail[-4:] == b"PAR1":
+        need = int.from_bytes(tail[-8:-4], "little") + 8
+        if need > len(tail):
+            tail = fs.cat_file(where, start=-need)
+    return pa.BufferReader(tail)
 
 
 def read_table(path, columns=None):
-    """A stored Parquet file as a pyarrow Table (local or remote)."""
-    where, fs = _pq_args(path)
-    return pq.read_table(where, columns=columns, filesystem=fs)
+    """A stored Parquet file as a pyarrow Table (local, or remote in one GET)."""
+    if is_remote(path):
+        return pq.read_table(pa.BufferReader(path.fs.cat_file(path.path)), columns=columns)
+    return pq.read_table(path, columns=columns)
 
 
 def parquet_metadata(path):
     """The Parquet footer (``pyarrow.parquet.FileMetaData``) of a stored file."""
-    where, fs = _pq_args(path)
-    if fs is None:
-        return pq.read_metadata(where)
-    with fs.open(where, "rb") as f:
-        return pq.read_metadata(f)
+    return pq.read_metadata(_remote_tail(path) if is_remote(path) else path)
 
 
 def _read_schema(path):
-    where, fs = _pq_args(path)
-    if fs is None:
-        return pq.read_schema(where)
-    with fs.open(where, "rb") as f:
-        return pq.read_schema(f)
+    return pq.read_schema(_remote_tail(path) if is_remote(path) else path)
 
 
 def write_text(path, text):
@@ -434,11 +443,11 @@ class Store:
         try:
             ok = self.root.fs.exists(bucket)
         except Exception as exc:  # any failure to reach it is the answer
-            raise UavfusionError(f"store {self.root}: cannot reach it ({reason_of(exc)})") \
-                from None
+            raise UavfusionError(f"store `{self.root}`: cannot reach it "
+                                 f"({reason_of(exc)})") from None
         if not ok:
-            raise UavfusionError(f"store {self.root}: no bucket `{bucket}` (create it first, "
-                                 "or check AWS_ENDPOINT_URL)")
+            raise UavfusionError(f"store `{self.root}`: no bucket `{bucket}` (create it "
+                                 "first, or check AWS_ENDPOINT_URL)")
 
     def _rmtree(self, d):
         if self.remote:

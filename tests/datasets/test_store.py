@@ -14,14 +14,23 @@ from uavfusion.pipeline.cli import main
 
 
 # -- store roots --------------------------------------------------------------------------
-@pytest.mark.parametrize("uri", ["s3://b/x", "S3://b/x", "gs://bucket/p", "http://host/s",
-                                 "https://host/s", "az://c/p", "file://otherhost/x"])
-def test_a_root_with_a_scheme_is_refused(uri):
+@pytest.mark.parametrize("uri, why", [
+    ("foo://b/x", "`foo://` is not a filesystem a store can live on"),
+    ("http://host/s", "`http://` is not a filesystem"), ("https://host/s", "`https://` is not"),
+    ("zip://a.zip", "`zip://` is not"), ("file://otherhost/x", "names a local path")])
+def test_a_root_with_a_scheme_not_understood_is_refused(uri, why):
     with pytest.raises(UavfusionError) as exc:
         Store(uri)
     msg = str(exc.value)
-    assert uri in msg and "only local directories are supported yet" in msg
+    assert uri in msg and why in msg
     assert "\n" not in msg
+
+
+@pytest.mark.parametrize("uri", ["s3://b/x", "S3://b/x/", "s3a://b/x"])
+def test_an_object_store_root_is_a_upath_over_fsspec(uri):
+    store = Store(uri)  # no request is made before the first read or write
+    assert store.remote and store.root.protocol in ("s3", "s3a")
+    assert str(store.spec_path("t")) == uri.lower().rstrip("/") + "/trajectories/t.toml"
 
 
 def test_local_roots_and_file_uris_are_accepted(tmp_path, monkeypatch):
@@ -30,23 +39,23 @@ def test_local_roots_and_file_uris_are_accepted(tmp_path, monkeypatch):
     assert Store("rel/dir").root == Path("rel/dir")
     assert Store(tmp_path / "p").root == tmp_path / "p"
     monkeypatch.setenv("UAVFUSION_STORE", "s3://bucket/prefix")
-    with pytest.raises(UavfusionError, match="s3://bucket/prefix"):
-        default_root()
+    assert str(default_root()) == "s3://bucket/prefix"
     assert default_root("local") == Path("local")  # --store wins over the environment
 
 
-@pytest.mark.parametrize("argv", [["--store", "s3://b/x", "datasets", "list"],
-                                  ["datasets", "verify", "--repair", "--store", "gs://b/x"],
-                                  ["--store", "s3://b/x", "simulate", str(EXAMPLES /
-                                                                          "turn.toml")]])
-def test_the_cli_refuses_an_object_store_in_one_line(tmp_path, monkeypatch, capsys, argv):
+@pytest.mark.parametrize("argv", [["--store", "foo://b/x", "datasets", "list"],
+                                  ["datasets", "verify", "--repair", "--store", "zip://b/x"],
+                                  ["--store", "http://b/x", "simulate", str(EXAMPLES /
+                                                                           "turn.toml")]])
+def test_the_cli_refuses_a_store_uri_not_understood_in_one_line(tmp_path, monkeypatch, capsys,
+                                                               argv):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("uavfusion: error: store `") and "\n" not in err
-    assert "only local directories" in err
+    assert "is not a filesystem a store can live on" in err
     assert list(tmp_path.iterdir()) == []  # no folder named `s3:`
 
 
