@@ -10,11 +10,15 @@ import sys
 import time
 
 import fsspec
+import numpy as np
 import pytest
-from conftest import new_bucket, tiny_experiment
+from conftest import EXAMPLES, new_bucket, tiny_experiment
 
-from uavfusion.datasets.store import PUBLISHED, Store
+from uavfusion.datasets.store import PUBLISHED, Store, read_columns
 from uavfusion.pipeline.cli import main
+from uavfusion.pipeline.evaluate import evaluate
+from uavfusion.pipeline.experiment import load_experiment
+from uavfusion.pipeline.jsonout import dumps
 
 #: what differs between two summaries of the same experiment: where, how long, what ran
 PLACES = ("metrics_parquet", "report", "seconds", "recordings", "jobs")
@@ -42,6 +46,28 @@ def local(tmp_path_factory):
     with contextlib.redirect_stdout(out):
         main(["--store", str(d / "store"), "run", str(f), "--workers", "1", "--json"])
     return f, json.loads(out.getvalue())
+
+
+def _same(a, b):
+    """Two tables of columns equal bit for bit (NaN where the other has NaN)."""
+    return a.keys() == b.keys() and all(
+        np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f") for k in a)
+
+
+def _close(a, b, path=""):
+    """Equal structures, floats to 1e-12 relative."""
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _close(a[k], b[k], f"{path}/{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-15), path
+    else:
+        assert a == b, path
 
 
 def _objects(uri):
@@ -129,3 +155,94 @@ def test_kill_9_of_the_client_mid_run_then_resume_on_s3(local, s3_store, s3_env,
     got = _run_json(capsys, ["--store", s3_store, "run", str(f), "--workers", "1", "--json"])
     assert got["jobs"]["skipped"] == done and got["jobs"]["done"] == 8 - done
     assert _metrics(got) == _metrics(want)
+
+
+# -- a Dask cluster: `dask scheduler` and two `dask worker` processes on 127.0.0.1 ---------
+@pytest.fixture
+def cluster(s3_env):
+    """A scheduler and two workers (no nanny: a worker's pid is the worker), the store's
+    environment theirs; yields (address, {name: Popen}), stops them by their pids."""
+    from pathlib import Path
+
+    from conftest import _free_port
+    from dask.distributed import Client
+
+    from uavfusion.pipeline.montecarlo import ONE_THREAD
+
+    dask = str(Path(sys.executable).with_name("dask"))
+    env = {**os.environ, **s3_env, **ONE_THREAD}
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    procs = {"scheduler": subprocess.Popen(
+        [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)}
+    try:
+        for name in ("w1", "w2"):
+            procs[name] = subprocess.Popen(
+                [dask, "worker", addr, "--name", name, "--nthreads", "1", "--no-nanny",
+                 "--host", "127.0.0.1", "--no-dashboard"], env=env,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with Client(addr, timeout=60) as c:
+            c.wait_for_workers(2, timeout=60)
+        yield addr, procs
+    finally:
+        for p in reversed(procs.values()):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_a_dask_cluster_on_s3_survives_a_killed_worker(local, s3_store, s3_env, cluster,
+                                                       capsys):
+    f, want = local
+    addr, procs = cluster
+    cmd = [sys.executable, "-m", "uavfusion.pipeline.cli", "--store", s3_store, "run", str(f),
+           "--scheduler", addr, "--json"]
+    client = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              env={**os.environ, **s3_env}, text=True)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120:  # the first runs are stored: kill a worker
+        if sum(o.endswith("estimates.parquet") for o in _objects(s3_store)) >= 1:
+            break
+        time.sleep(0.02)
+    os.kill(procs["w1"].pid, signal.SIGKILL)
+    killed_at = sum(o.endswith("estimates.parquet") for o in _objects(s3_store))
+    out, _ = client.communicate(timeout=120)
+    assert procs["w1"].wait(10) == -signal.SIGKILL and client.returncode == 0
+    assert killed_at < 8  # the worker died mid-run
+    got = json.loads(out)
+    assert got["jobs"] == {"done": 8, "skipped": 0, "failed": []}
+    remote, here = Store(s3_store), Store(f.parent / "store")
+    traj_id = got["trajectory"]
+    runs = sorted(here.root.glob("estimates/*/seed=*/filter=*/estimates.parquet"))
+    assert len(runs) == 8
+    for p in runs:  # every run bit for bit the serial run's
+        a = read_columns(remote.root / p.relative_to(here.root).as_posix())
+        b = read_columns(p)
+        assert _same(a, b), p
+    # evaluated here: the serial run's summary exactly; on a worker (polars on one thread
+    # there) the same to the last bits of a sum
+    exp = load_experiment(f)
+    summary, _ = evaluate(exp, remote, traj_id, figures=False)
+    assert _metrics(json.loads(dumps(summary))) == {k: v for k, v in _metrics(want).items()
+                                                    if k != "figures"}
+    _close(_metrics(got), _metrics(want))
+    # a generation on the cluster (the surviving worker) is bit-identical to a local one
+    sensors = str(EXAMPLES / "sensors.toml")
+    main(["--store", s3_store, "generate", got["trajectory"], "--seeds", "5-6", "--sensors",
+          sensors, "--scheduler", addr, "--json"])
+    main(["--store", str(f.parent / "store"), "generate", got["trajectory"], "--seeds", "5-6",
+          "--sensors", sensors, "--json"])
+    assert remote.seeds(got["trajectory"]) == [1, 2, 3, 4, 5, 6]
+    for seed in (5, 6):
+        names = here.sensors(got["trajectory"], seed)
+        assert remote.sensors(got["trajectory"], seed) == names and len(names) >= 3
+        for name in names:
+            a = read_columns(remote.measurement_path(got["trajectory"], seed, name))
+            b = read_columns(here.measurement_path(got["trajectory"], seed, name))
+            assert _same(a, b)
