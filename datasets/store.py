@@ -207,10 +207,20 @@ def _remote_tail(path):
     return pa.BufferReader(tail)
 
 
+def cat(path):
+    """A remote file's bytes in one GET (a ranged one: a plain read asks its size first)."""
+    try:
+        return path.fs.cat_file(path.path, start=0)
+    except FileNotFoundError:
+        raise
+    except OSError:  # an empty object has no range to give
+        return path.fs.cat_file(path.path)
+
+
 def read_table(path, columns=None):
     """A stored Parquet file as a pyarrow Table (local, or remote in one GET)."""
     if is_remote(path):
-        return pq.read_table(pa.BufferReader(path.fs.cat_file(path.path)), columns=columns)
+        return pq.read_table(pa.BufferReader(cat(path)), columns=columns)
     return pq.read_table(path, columns=columns)
 
 
@@ -371,6 +381,11 @@ class Store:
         ``(None, reason)`` when it cannot be read."""
         p = self.spec_path(traj_id)
         try:
+            if self.remote:  # one GET, where a test then a read are three requests
+                try:
+                    return tomllib.loads(cat(p).decode()), None
+                except FileNotFoundError:
+                    return {}, None
             return (tomllib.loads(p.read_text()) if p.is_file() else {}), None
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             return None, reason_of(exc)
@@ -399,8 +414,9 @@ class Store:
         ``_published.json`` names (a seed not published has none)."""
         d = self.seed_dir(traj_id, seed)
         if self.remote:
+            p = d / PUBLISHED
             try:
-                return sorted(json.loads((d / PUBLISHED).read_text())["sensors"])
+                return sorted(json.loads(cat(p))["sensors"])
             except FileNotFoundError:
                 return []
             except (ValueError, KeyError, TypeError):  # damaged: what the files say

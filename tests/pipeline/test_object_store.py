@@ -153,7 +153,11 @@ def test_kill_9_of_the_client_mid_run_then_resume_on_s3(local, s3_store, s3_env,
     done = sum(o.endswith("estimates.parquet") for o in _objects(s3_store))
     assert 1 <= done < 8
     got = _run_json(capsys, ["--store", s3_store, "run", str(f), "--workers", "1", "--json"])
-    assert got["jobs"]["skipped"] == done and got["jobs"]["done"] == 8 - done
+    jobs = got["jobs"]
+    # stored runs are skipped; but the one run with a recording is stored before its
+    # recording is, and is run again when the kill fell between the two
+    assert jobs["skipped"] + jobs["done"] == 8 and done - 1 <= jobs["skipped"] <= done, (
+        done, jobs)
     assert _metrics(got) == _metrics(want)
 
 
