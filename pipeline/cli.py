@@ -243,11 +243,27 @@ def cmd_fuse(args):
 
 
 def cmd_view(args):
+    import tempfile
+
+    from uavfusion.datasets.store import is_remote
+    from uavfusion.pipeline import view
+
+    path = view.find_recording(_store(args), args.target, args.seed, args.filter)
+    with tempfile.TemporaryDirectory(prefix="uavfusion-view-") as d:
+        if is_remote(path):  # the viewer reads a local file: a copy, removed afterwards
+            from pathlib import Path
+
+            local = Path(d) / path.name
+            path.fs.get_file(path.path, str(local))
+            path = local
+        _view(args, path)
+
+
+def _view(args, path):
     import time
 
     from uavfusion.pipeline import view
 
-    path = view.find_recording(_store(args), args.target, args.seed, args.filter)
     if args.web:
         web = view.WebViewer(path, web_port=args.port)
         if not web.wait_ready():

@@ -259,7 +259,8 @@ def import_log(path, store, *, name=None, allow_partial=False, instance=0, core=
     try:
         for p, table in tables:
             write_table(p, table)
-            written.append(Path(p))
+            written.append(p)
+        store.publish_seed(traj_id, 0)  # an object store lists a published seed only
         write_text(store.spec_path(traj_id), spec)
     except BaseException:  # nothing half-written: take back what this import wrote
         for p in written:

@@ -250,3 +250,23 @@ def test_a_dask_cluster_on_s3_survives_a_killed_worker(local, s3_store, s3_env, 
             a = read_columns(remote.measurement_path(got["trajectory"], seed, name))
             b = read_columns(here.measurement_path(got["trajectory"], seed, name))
             assert _same(a, b)
+
+
+def test_an_imported_log_on_s3_equals_the_local_import(s3_store, tmp_path, capsys):
+    from conftest import ROOT
+
+    log = str(ROOT / "tests" / "data" / "real_quad_bench_multi_ekf.ulg")
+    main(["--store", s3_store, "import", log, "--allow-partial", "--json"])
+    main(["--store", str(tmp_path / "local"), "import", log, "--allow-partial", "--json"])
+    remote, here = Store(s3_store), Store(tmp_path / "local")
+    (traj_id,) = here.trajectories()
+    assert remote.trajectories() == [traj_id] and remote.seeds(traj_id) == [0]
+    names = here.sensors(traj_id, 0)
+    assert remote.sensors(traj_id, 0) == names and names
+    for p in [here.measurement_path(traj_id, 0, n) for n in names] + [
+            q for q in (here.reference_path(traj_id), here.truth_path(traj_id)) if q.is_file()]:
+        other = remote.root / p.relative_to(here.root).as_posix()
+        assert _same(read_columns(other), read_columns(p)), p
+    capsys.readouterr()
+    main(["--store", s3_store, "datasets", "verify"])
+    assert "0 problems" in capsys.readouterr().out
