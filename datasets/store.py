@@ -452,18 +452,20 @@ class Store:
             self._rmtree(self.seed_dir(traj_id, seed))
 
     def check(self):
-        """Raise one line when a remote store's bucket cannot be reached."""
-        if not self.remote:
+        """Raise one line when an S3 store's bucket does not exist or cannot be listed
+        (one ListObjectsV2 of the store's prefix: what a prefix-only policy allows)."""
+        if not self.remote or self.root.protocol not in ("s3", "s3a"):
             return
-        bucket = self.root.path.split("/", 1)[0]
+        bucket, _, prefix = self.root.path.partition("/")
         try:
-            ok = self.root.fs.exists(bucket)
-        except Exception as exc:  # any failure to reach it is the answer
-            raise UavfusionError(f"store `{self.root}`: cannot reach it "
-                                 f"({reason_of(exc)})") from None
-        if not ok:
+            self.root.fs.call_s3("list_objects_v2", Bucket=bucket, MaxKeys=1,
+                                 Prefix=prefix.rstrip("/") + "/" if prefix else "")
+        except FileNotFoundError:
             raise UavfusionError(f"store `{self.root}`: no bucket `{bucket}` (create it "
-                                 "first, or check AWS_ENDPOINT_URL)")
+                                 "first, or check AWS_ENDPOINT_URL)") from None
+        except Exception as exc:  # any failure to reach it is the answer
+            raise UavfusionError(f"store `{self.root}`: cannot list it "
+                                 f"({reason_of(exc)})") from None
 
     def _rmtree(self, d):
         if self.remote:

@@ -270,3 +270,11 @@ def test_an_imported_log_on_s3_equals_the_local_import(s3_store, tmp_path, capsy
     capsys.readouterr()
     main(["--store", s3_store, "datasets", "verify"])
     assert "0 problems" in capsys.readouterr().out
+
+
+def test_a_missing_bucket_is_named_in_one_line(s3_env, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--store", "s3://no-such-bucket-here/x", "datasets", "list"])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and "\n" not in err
+    assert "no bucket `no-such-bucket-here`" in err
