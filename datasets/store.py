@@ -277,10 +277,47 @@ def metadata_or_reason(path):
         return None, "no such file"
     except Exception as exc:  # any failure to read is the answer, not an error
         return None, reason_of(exc)
+    return _meta_of_schema(schema)
+
+
+def _meta_of_schema(schema):
     try:
         return _decode_metadata(schema.metadata), None
-    except Exception as exc:  # as above
+    except Exception as exc:  # any failure to read is the answer, not an error
         return None, f"bad uavfusion metadata: {reason_of(exc)}"
+
+
+def stored_metadata(store, sub, traj_id, paths):
+    """``{path: (metadata, reason)}`` of those of ``paths`` (under ``<sub>/trajectory=<id>``)
+    that exist, as :func:`metadata_or_reason` gives them.
+
+    Local: a test and a footer read each.  An object store: one listing of the prefix (a
+    request a thousand keys) and the footers read concurrently, where a test and a read
+    each were two sequential requests a file (20,000 for a 10,000-run resume)."""
+    if not is_remote(store.root):
+        return {p: metadata_or_reason(p) for p in paths if p.is_file()}
+    d = store.root / sub / f"trajectory={traj_id}"
+    try:
+        have = set(d.fs.find(d.path))
+    except FileNotFoundError:
+        have = set()
+    found = [p for p in paths if p.path in have]
+    tails = d.fs.cat_ranges([p.path for p in found], [-_TAIL] * len(found),
+                            [None] * len(found), on_error="return") if found else []
+    out = {}
+    for p, tail in zip(found, tails, strict=True):
+        complete = isinstance(tail, bytes) and (len(tail) < _TAIL or tail[-4:] != b"PAR1" or (
+            int.from_bytes(tail[-8:-4], "little") + 8 <= len(tail)))
+        if not complete:  # an error (an empty object has no range), or a longer footer
+            out[p] = metadata_or_reason(p)
+            continue
+        try:
+            schema = pq.read_schema(pa.BufferReader(tail))
+        except Exception as exc:  # as in metadata_or_reason
+            out[p] = None, reason_of(exc)
+            continue
+        out[p] = _meta_of_schema(schema)
+    return out
 
 
 def unreadable(path, full=False):

@@ -15,7 +15,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
-from uavfusion.datasets.store import Store, metadata_or_reason, write_text
+from uavfusion.datasets.store import Store, stored_metadata, write_text
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 
@@ -95,19 +95,20 @@ def plan(exp, store, traj_id, notes=None):
         fid = run_id(cfg, exp.selection)
         name = cfg.name or cfg.type
         for seed in exp.seeds:
-            job = Job(seed, name, table, fid, exp.record.wants(seed, first, name))
-            jobs.append(job)
-            path = store.estimates_path(traj_id, seed, fid)
-            meta, bad = metadata_or_reason(path) if path.is_file() else (None, None)
-            if bad is not None and notes is not None:
-                notes.append(f"re-running {path}: unreadable ({bad})")
-            if meta is not None:
-                if seed not in gens:
-                    gens[seed] = generation_key(store, traj_id, seed)
-                if meta.get("generation") == gens[seed] and meta.get("code") == code_key() and (
-                        not job.record or _recording(store, traj_id, job).is_file()):
-                    continue
-            todo.append(job)
+            jobs.append(Job(seed, name, table, fid, exp.record.wants(seed, first, name)))
+    paths = [store.estimates_path(traj_id, j.seed, j.filter_id) for j in jobs]
+    stored = stored_metadata(store, "estimates", traj_id, paths)
+    for job, path in zip(jobs, paths, strict=True):
+        meta, bad = stored.get(path, (None, None))
+        if bad is not None and notes is not None:
+            notes.append(f"re-running {path}: unreadable ({bad})")
+        if meta is not None:
+            if job.seed not in gens:
+                gens[job.seed] = generation_key(store, traj_id, job.seed)
+            if meta.get("generation") == gens[job.seed] and meta.get("code") == code_key() and (
+                    not job.record or _recording(store, traj_id, job).is_file()):
+                continue
+        todo.append(job)
     return jobs, _submission_order(todo)
 
 
