@@ -12,7 +12,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from uavfusion.datasets.store import Store, metadata_or_reason, table_from_columns, write_table
+from uavfusion.datasets.store import (
+    Store,
+    metadata_or_reason,
+    stored_metadata,
+    table_from_columns,
+    write_table,
+)
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.truth.simulate import load_truth
@@ -47,16 +53,21 @@ def generate_seed(truth, traj_id, seed, config, sensors=None):
     return out
 
 
-def _todo(store, traj_id, seed, config, force, healed):
+def _todo(store, traj_id, seed, config, force, healed, stored=None):
     """Sensors of this seed to (re)generate; raises if one is there from another config.
 
     A file that cannot be read (truncated, empty, a bad footer) is generated again from its
-    seed, bit-identical to what it held (``healed`` gets a line naming it)."""
+    seed, bit-identical to what it held (``healed`` gets a line naming it).  ``stored``:
+    the files' ``(metadata, reason)`` read beforehand (``store.stored_metadata``)."""
     todo = []
     for spec in config.sensors:
         path = store.measurement_path(traj_id, seed, spec.name)
-        if path.is_file() and not force:
-            meta, bad = metadata_or_reason(path)
+        if stored is not None:
+            found = None if force else stored.get(path)
+        else:
+            found = metadata_or_reason(path) if path.is_file() and not force else None
+        if found is not None:
+            meta, bad = found
             if bad is not None:
                 healed.append(f"regenerating {path}: unreadable ({bad})")
                 todo.append(spec.name)
@@ -132,7 +143,12 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
             raise UavfusionError(f"`rate_hz` {r} of [{spec.name}] is above the truth rate "
                                  f"{dense:g} Hz of {traj_id}")
     lines = []
-    plan = {s: _todo(store, traj_id, s, config, force, lines) for s in seeds}
+    stored = None
+    if store.remote:  # one listing and concurrent footer reads, not two requests a file
+        stored = stored_metadata(store, "measurements", traj_id, [
+            store.measurement_path(traj_id, s, spec.name) for s in seeds
+            for spec in config.sensors])
+    plan = {s: _todo(store, traj_id, s, config, force, lines, stored) for s in seeds}
     jobs = [s for s in seeds if plan[s]]
     skipped = [s for s in seeds if not plan[s]]
     published = set(store.seeds(traj_id))
