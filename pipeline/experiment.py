@@ -231,6 +231,18 @@ def experiment_from_dict(data, source, base_dir):
 
 
 def load_experiment(path):
+    from uavfusion.datasets.store import is_remote
+
+    if is_remote(path):  # an experiment stored on an object store (find_experiment)
+        import tomllib
+
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise UavfusionError(f"{path}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise UavfusionError(f"{path}: not valid TOML ({exc})") from None
+        return experiment_from_dict(data, str(path), path.parent)
     path = Path(path)
     return experiment_from_dict(load_toml(path), str(path), path.parent)
 

@@ -110,6 +110,10 @@ def test_an_experiment_on_s3_gives_the_metrics_of_a_local_store(local, on_s3, ca
     main(["--store", s3_store, "datasets", "verify"])  # exits 1 on any problem
     again = _run_json(capsys, ["--store", s3_store, "run", str(f), "--json"])
     assert again["jobs"]["skipped"] == 8 and _metrics(again) == _metrics(want)
+    by_name = _run_json(capsys, ["--store", s3_store, "evaluate", "tiny", "--json"])
+    # the experiment file read from the bucket (stored with its seeds listed: no root)
+    assert by_name.pop("seed_root") is None
+    assert _metrics(by_name) == {k: v for k, v in _metrics(want).items() if k != "seed_root"}
 
 
 def test_a_generation_is_listed_only_once_published(local, on_s3, capsys):
