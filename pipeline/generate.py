@@ -12,7 +12,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from uavfusion.datasets.store import Store, metadata_or_reason, table_from_columns, write_table
+from uavfusion.datasets.store import (
+    Store,
+    metadata_or_reason,
+    stored_metadata,
+    table_from_columns,
+    write_table,
+)
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.truth.simulate import load_truth
@@ -59,16 +65,21 @@ def generate_seed(truth, traj_id, seed, config, sensors=None, realized=None):
     return out
 
 
-def _todo(store, traj_id, seed, config, force, healed):
+def _todo(store, traj_id, seed, config, force, healed, stored=None):
     """Sensors of this seed to (re)generate; raises if one is there from another config.
 
     A file that cannot be read (truncated, empty, a bad footer) is generated again from its
-    seed, bit-identical to what it held (``healed`` gets a line naming it)."""
+    seed, bit-identical to what it held (``healed`` gets a line naming it).  ``stored``:
+    the files' ``(metadata, reason)`` read beforehand (``store.stored_metadata``)."""
     todo = []
     for spec in config.sensors:
         path = store.measurement_path(traj_id, seed, spec.name)
-        if path.is_file() and not force:
-            meta, bad = metadata_or_reason(path)
+        if stored is not None:
+            found = None if force else stored.get(path)
+        else:
+            found = metadata_or_reason(path) if path.is_file() and not force else None
+        if found is not None:
+            meta, bad = found
             if bad is not None:
                 healed.append(f"regenerating {path}: unreadable ({bad})")
                 todo.append(spec.name)
@@ -99,6 +110,7 @@ def write_seed(store, traj_id, seed, config, truth, sensors):
         write_table(store.measurement_path(traj_id, seed, name),
                     table_from_columns(cols, meta, float32=FLOAT32.get(name, set())
                                        | set(FAULT_COLUMNS[name]) & set(cols)))
+    store.publish_seed(traj_id, seed)
 
 
 _W = {}
@@ -115,9 +127,21 @@ def _work(traj_id, seed, config, sensors):
     return seed
 
 
+def _work_on(root, traj_id, seed, config, sensors):
+    """One seed on an executor's worker (a Dask worker: no initializer), the truth read
+    once per worker process and trajectory."""
+    if _W.get("key") != (str(root), traj_id):
+        _init_worker(root, traj_id)
+        _W["key"] = (str(root), traj_id)
+    return _work(traj_id, seed, config, sensors)
+
+
 def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, progress=False,
-                   healed=None):
+                   healed=None, executor=None):
     """Generate and store the given seeds; returns ``{"generated": [...], "skipped": [...]}``.
+
+    ``executor``, a ``concurrent.futures`` executor (``montecarlo.executor``: a Dask
+    cluster's), runs the seeds instead of ``workers`` local processes.
 
     Everything is validated before the first file is written (rates against the truth
     rate, conflicting earlier generations).  Unreadable files of the seeds are generated
@@ -137,22 +161,36 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
             raise UavfusionError(f"`rate_hz` {r} of [{spec.name}] is above the truth rate "
                                  f"{dense:g} Hz of {traj_id}")
     lines = []
-    plan = {s: _todo(store, traj_id, s, config, force, lines) for s in seeds}
+    stored = None
+    if store.remote:  # one listing and concurrent footer reads, not two requests a file
+        stored = stored_metadata(store, "measurements", traj_id, [
+            store.measurement_path(traj_id, s, spec.name) for s in seeds
+            for spec in config.sensors])
+    plan = {s: _todo(store, traj_id, s, config, force, lines, stored) for s in seeds}
     jobs = [s for s in seeds if plan[s]]
     skipped = [s for s in seeds if not plan[s]]
+    published = set(store.seeds(traj_id))
+    for s in skipped:  # complete, but killed before it was published (an object store)
+        if s not in published:
+            store.publish_seed(traj_id, s)
     bar = Bar(progress, len(jobs), f"generating {traj_id}", unit="seeds")
     if healed is None:
         for line in lines:
             bar.log(line)
     else:
         healed += lines
-    if workers <= 1 or len(jobs) <= 1:
+    if executor is not None:
+        futs = [executor.submit(_work_on, store.root, traj_id, s, config, plan[s]) for s in jobs]
+        for f in as_completed(futs):
+            f.result()
+            bar.advance()
+    elif workers <= 1 or len(jobs) <= 1:
         for s in jobs:
             write_seed(store, traj_id, s, config, truth, plan[s])
             bar.advance()
     else:
         with ProcessPoolExecutor(workers, initializer=_init_worker,
-                                 initargs=(str(store.root), traj_id)) as ex:
+                                 initargs=(store.root, traj_id)) as ex:
             futs = [ex.submit(_work, traj_id, s, config, plan[s]) for s in jobs]
             for f in as_completed(futs):
                 f.result()
