@@ -647,13 +647,15 @@ INTEGRITY_COUNTS = ("mi_h", "hmi_h", "mi_v", "hmi_v", "over_hpl", "over_vpl", "m
                     "hmi_h_fd", "mi_v_fd", "hmi_v_fd", "over_hpl_fd", "over_vpl_fd")
 
 
-def _gate_probs(exp, filter_ids):
+def _gate_probs(exp, filter_ids, have=None):
+    """Each run id's gate probability (``have``: an imported log's sensors, as
+    :func:`evaluate` builds its filters)."""
     from uavfusion.filters.smoother import SUFFIX
     from uavfusion.pipeline.fusion import make_filter, run_id
 
     out = {}
     for table in exp.filters:
-        cfg, _ = make_filter(table, exp.source)
+        cfg, _ = make_filter(table, exp.source, have=have)
         fid = run_id(cfg, exp.selection)
         out[fid] = out[fid + SUFFIX] = cfg.gate_prob  # a smoothed run: its filter's gate
     return {fid: out[fid] for _, fid in filter_ids if fid in out}
@@ -687,10 +689,11 @@ def detection_summary(exp, store, traj_id, filter_ids, exp_dir=None):
     kind the detections and times to detect; the events of every run are written to
     ``events.parquet`` in ``exp_dir`` (``filter``, ``seed``, ``t``, ``sensor``, ``event``,
     ``nis``, ``threshold``, ``text``; injected faults as ``fault start`` / ``fault end``)."""
-    from uavfusion.datasets.store import read_columns
+    from uavfusion.datasets.store import parquet_metadata, read_columns
     from uavfusion.pipeline import detection as D
+    from uavfusion.pipeline.fusion import log_sensors
 
-    gates = _gate_probs(exp, filter_ids)
+    gates = _gate_probs(exp, filter_ids, log_sensors(store, traj_id))
     out, rows = [], []
     for name, fid in filter_ids:
         fa, ttd = {}, {}
@@ -698,7 +701,7 @@ def detection_summary(exp, store, traj_id, filter_ids, exp_dir=None):
             path = store.estimates_path(traj_id, seed, fid)
             if not path.is_file():
                 continue
-            have = set(pl.read_parquet_schema(path))
+            have = set(parquet_metadata(path).schema.names)  # local or remote
             want = ["t"] + [c for c in have if c.endswith(("_nis", "_rejected"))
                             or c == "gps_reset"]
             cols = read_columns(path, want)

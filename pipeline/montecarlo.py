@@ -100,13 +100,13 @@ def plan(exp, store, traj_id, notes=None):
         for seed in exp.seeds:
             jobs.append(Job(seed, name, table, fid, exp.record.wants(seed, first, name),
                             exp.smoothed(table)))
-    fids = {j: (j.filter_id, j.filter_id + SUFFIX) if j.smooth else (j.filter_id,)
-            for j in jobs}
-    paths = [store.estimates_path(traj_id, j.seed, f) for j in jobs for f in fids[j]]
+    fids = [(j.filter_id, j.filter_id + SUFFIX) if j.smooth else (j.filter_id,) for j in jobs]
+    paths = [store.estimates_path(traj_id, j.seed, f)
+             for j, fs in zip(jobs, fids, strict=True) for f in fs]
     stored = stored_metadata(store, "estimates", traj_id, paths)
-    for job in jobs:
+    for job, fs in zip(jobs, fids, strict=True):
         current = True
-        for f in fids[job]:
+        for f in fs:
             path = store.estimates_path(traj_id, job.seed, f)
             meta, bad = stored.get(path, (None, None))
             if bad is not None and notes is not None:
