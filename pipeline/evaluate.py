@@ -547,14 +547,11 @@ def _filter_summary(name, fid, r):
 
 def evaluate(exp, store, traj_id, *, figures=True):
     """Evaluate an experiment; writes metrics.parquet, summary.json, figures, index.html."""
-    from uavfusion.pipeline.fusion import log_sensors, make_filter, run_id
+    from uavfusion.pipeline.fusion import log_sensors, table_run_id
     from uavfusion.pipeline.jsonout import dumps
 
-    filter_ids = []
     have = log_sensors(store, traj_id)
-    for table in exp.filters:
-        cfg, _ = make_filter(table, exp.source, have=have)
-        filter_ids.append((cfg.name or cfg.type, run_id(cfg, exp.selection)))
+    filter_ids = [table_run_id(table, exp.source, exp.selection, have) for table in exp.filters]
     ev = exp.evaluation
     parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
     parts, grid = score_grid(parts, ev.score_rate_hz, is_log=store.is_log(traj_id))

@@ -14,6 +14,7 @@ import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
 from uavfusion.filters import base
@@ -77,13 +78,89 @@ def filter_registry():
 def make_filter(table, source="<filter>", where="[filter]", have=None):
     """Validate a ``[filter]`` table into ``(config, class)``.  ``have``: the sensors an
     imported log has; a table that names no ``sensors`` then fuses all of them the filter
-    can (a log's magnetometer included)."""
+    can (a log's magnetometer included).  The pipeline's own key ``output_rate_hz`` is
+    validated (:func:`output_rate`) and left out of the filter's config."""
     _import_filters()
+    if isinstance(table, dict) and OUTPUT_RATE_KEY in table:
+        output_rate(table, source, where)
+        table = {k: v for k, v in table.items() if k != OUTPUT_RATE_KEY}
     kind = table.get("type") if isinstance(table, dict) else None
     if have is not None and "sensors" not in table and kind in base.REGISTRY:
         fusable = base.REGISTRY[kind][0].fusable
         table = {**table, "sensors": [s for s in fusable if s in have]}
     return base.filter_from_table(table, source, where)
+
+
+#: the ``[[filter]]`` key of the rate (Hz) at which its estimates are stored
+OUTPUT_RATE_KEY = "output_rate_hz"
+
+
+def output_rate(table, source="<filter>", where="[filter]"):
+    """The ``output_rate_hz`` of a ``[[filter]]`` table (Hz), or None (every step stored).
+
+    The filter runs at its own rate (every IMU sample for the EKF); the estimates table
+    keeps the step nearest each time ``k / output_rate_hz``, every step with a measurement
+    update, reset or rejection, and each segment's first and the last step
+    (:func:`output_rows`).  At the evaluation's score rate (``score_rate_hz``, 10 Hz by
+    default) or a multiple of it, the evaluation scores the same rows as with every step
+    stored (docs/DESIGN.md, Throughput and store size)."""
+    if not isinstance(table, dict) or table.get(OUTPUT_RATE_KEY) is None:
+        return None
+    v = table[OUTPUT_RATE_KEY]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v) or v <= 0:
+        raise UavfusionError(f"`{OUTPUT_RATE_KEY}` in {where} of {source} must be a positive "
+                             f"number (Hz), got {v!r}")
+    return float(v)
+
+
+def output_rows(out, rate_hz):
+    """Indices of the steps of ``out`` (an :class:`~uavfusion.filters.base.Output`) stored at
+    ``rate_hz`` (:func:`output_rate`): the nearest step to each time ``k / rate_hz`` (ties
+    kept), every step with an update, rejection or reset, each segment's first step and the
+    first and last steps."""
+    t = np.asarray(out.t, float)
+    n = len(t)
+    if n == 0:
+        return np.arange(0)
+    keep = np.zeros(n, bool)
+    keep[0] = keep[-1] = True
+    k = np.round(t * rate_hz)
+    dist = np.abs(t - k / rate_hz)
+    # the nearest step to each grid time: a run of equal k is contiguous in a sorted t
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    best = np.minimum.reduceat(dist, start)
+    keep |= dist == np.repeat(best, np.diff(np.r_[start, n]))
+    for v in out.nis.values():
+        keep |= np.isfinite(v)
+    for v in out.rejected.values():
+        keep |= np.asarray(v, bool)
+    for name in ("gps_reset",):
+        if name in out.extras:
+            keep |= np.asarray(out.extras[name], bool)
+    if "segment" in out.extras and n:
+        seg = np.asarray(out.extras["segment"])
+        keep[1:] |= seg[1:] != seg[:-1]
+    return np.flatnonzero(keep)
+
+
+def take_rows(out, idx):
+    """``out`` with only the steps ``idx`` (every per-step array and list sliced)."""
+    n = len(out.t)
+
+    def cut(v):
+        if isinstance(v, np.ndarray) and v.ndim and v.shape[0] == n:
+            return v[idx]
+        if isinstance(v, list) and len(v) == n:
+            return [v[i] for i in idx]
+        return v
+
+    return dataclasses.replace(
+        out, t=out.t[idx], pos_n=out.pos_n[idx], vel_n=out.vel_n[idx], q_nb=out.q_nb[idx],
+        P=out.P[idx], biases={k: (cut(v), cut(s)) for k, (v, s) in out.biases.items()},
+        nis={k: cut(v) for k, v in out.nis.items()},
+        rejected={k: cut(v) for k, v in out.rejected.items()},
+        innovations={k: cut(v) for k, v in out.innovations.items()},
+        extras={k: cut(v) for k, v in out.extras.items()})
 
 
 def log_sensors(store, traj_id):
@@ -105,9 +182,19 @@ class Trajectory:
     is_log: bool = False  # an imported log (its truth, if any, a simulator's, sampled sparsely)
 
 
-def load_trajectory(store, traj_id):
+#: the truth columns a fusion run reads (its errors, metrics and recording)
+FUSION_TRUTH = ("t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z",
+                "q_w", "roll", "pitch", "yaw")
+
+#: the estimates table's format: 2 adds ``output_rate_hz`` (rows at a stored rate) and
+#: leaves out the columns derivable from others (:func:`estimates_table`)
+ESTIMATES_FORMAT = 2
+
+
+def load_trajectory(store, traj_id, columns=None):
     """The trajectory's truth (or an imported log's reference; None for a log with
-    neither), origin and Earth model."""
+    neither), origin and Earth model; ``columns``: only those of the truth (the ones it
+    has)."""
     path = store.scoring_path(traj_id)
     is_log = store.is_log(traj_id)
     if path is None:
@@ -117,7 +204,8 @@ def load_trajectory(store, traj_id):
         lat, lon, h = spec["origin"]
         return Trajectory(traj_id, None, (np.radians(lat), np.radians(lon), float(h)), False,
                           False, {}, True)
-    truth = read_columns(path)
+    have = pq.read_schema(path).names if columns is not None else None
+    truth = read_columns(path, None if columns is None else [c for c in columns if c in have])
     is_ref = path == store.reference_path(traj_id)
     meta = read_metadata(path)
     if "origin" in meta:
@@ -134,6 +222,14 @@ def _sensor_params(meta, name):
     """The true params dataclass a generation was made with (from its metadata)."""
     cfg = tomllib.loads(meta["config"])
     return build(MODELS[name][0], cfg["params"], where=f"[{name}]", source="metadata")
+
+
+#: the columns of each generation a fusion run reads (None: all; the IMU's true biases go
+#: to the estimates table's ``true_*`` columns)
+STREAM_COLUMNS = {"imu": None,
+                  "gps": ["t", "lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e",
+                          "vel_d"],
+                  "baro": ["t", "alt"], "mag": ["t", "mag_x", "mag_y", "mag_z"]}
 
 
 def load_streams(store, traj, seed, sensors, selection=None):
@@ -154,7 +250,11 @@ def load_streams(store, traj, seed, sensors, selection=None):
             tables[name], params[name] = None, None
             continue
         path = store.measurement_path(traj.traj_id, seed, name)
-        cols = read_columns(path)
+        want = STREAM_COLUMNS.get(name)
+        if want is not None:
+            stored = set(pq.read_schema(path).names)
+            want = [c for c in want if c in stored]
+        cols = read_columns(path, want)
         meta = read_metadata(path)
         params[name] = _sensor_params(meta, name) if "config" in meta else None
         if len(cols["t"]) > 1 and name == "imu":
@@ -218,7 +318,11 @@ def load_streams(store, traj, seed, sensors, selection=None):
 
 def estimates_table(out, traj, imu_table=None):
     """Columns of the estimates table for an :class:`Output` (with the errors against the
-    truth and their NEES) and the NEES's degrees of freedom."""
+    truth and their NEES) and the NEES's degrees of freedom.
+
+    Row by row: the table of some steps is those rows of the table of every step.  The
+    geodetic position is not a column: it is ``frames.earth.ned_to_geodetic`` of ``pos_*``
+    about the ``origin`` in the file's metadata (:func:`geodetic_of`)."""
     cols = {"t": out.t}
     for i, a in enumerate(("pos_n", "pos_e", "pos_d")):
         cols[a] = out.pos_n[:, i]
@@ -231,8 +335,6 @@ def estimates_table(out, traj, imu_table=None):
         (len(out.t), 3), np.nan)
     for i, a in enumerate(("roll", "pitch", "yaw")):
         cols[a] = rpy[:, i]
-    lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
-    cols["lat"], cols["lon"], cols["alt"] = np.degrees(lat), np.degrees(lon), h
     sd = np.sqrt(np.abs(np.diagonal(out.P, axis1=1, axis2=2)))
     cols["pos_ne_cov"] = out.P[:, 0, 1]  # for horizontal protection levels
     for i, a in enumerate(("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")):
@@ -339,20 +441,32 @@ def selection_toml(selection):
     return dump_toml({k: to_dict(v) for k, v in sorted(sel.items())})
 
 
-def run_id(cfg, selection):
-    """The filter id of a run: the filter's name and a hash of its config and of what it
-    sees, so the same filter fed other rates or outages is stored apart."""
+def run_id(cfg, selection, output_rate_hz=None):
+    """The filter id of a run: the filter's name and a hash of its config, of what it sees
+    and of its ``output_rate_hz`` (when set), so the same filter fed other rates or
+    outages, or stored at another rate, is stored apart."""
     from uavfusion.frames.config import content_hash
 
-    return f"{cfg.name or cfg.type}-{content_hash(cfg.to_toml() + selection_toml(selection))}"
+    text = cfg.to_toml() + selection_toml(selection)
+    if output_rate_hz is not None:
+        text += f"{OUTPUT_RATE_KEY} = {float(output_rate_hz)!r}\n"
+    return f"{cfg.name or cfg.type}-{content_hash(text)}"
+
+
+def table_run_id(table, source, selection, have=None):
+    """``(name, filter id)`` of a ``[[filter]]`` table (what an experiment's jobs and its
+    evaluation look the run up by)."""
+    cfg, _ = make_filter(table, source, have=have)
+    return cfg.name or cfg.type, run_id(cfg, selection, output_rate(table, source))
 
 
 def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None, write=True,
                recorder=None):
     """Run one filter on one seed and (by default) store its estimates table."""
-    traj = load_trajectory(store, traj_id)
+    traj = load_trajectory(store, traj_id, columns=FUSION_TRUTH)
     cfg, cls = make_filter(table, source, have=log_sensors(store, traj_id))
-    filter_id = run_id(cfg, selection)
+    rate = output_rate(table, source)
+    filter_id = run_id(cfg, selection, rate)
     streams, assumed, tables = load_streams(store, traj, seed, cfg.sensors, selection)
     from threadpoolctl import threadpool_limits
 
@@ -372,10 +486,16 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
         t0 = time.perf_counter()
         out = flt.run(streams, **kwargs)
         seconds = time.perf_counter() - t0
-    cols, dof = estimates_table(out, traj, tables["imu"])
+    rows = None if rate is None else output_rows(out, rate)
+    if rows is None or recorder is not None:  # a recording holds every step
+        cols, dof = estimates_table(out, traj, tables["imu"])
+        stored = cols if rows is None else {k: v[rows] for k, v in cols.items()}
+    else:  # the table is made of the stored steps only (it is row by row)
+        stored, dof = estimates_table(take_rows(out, rows), traj, tables["imu"])
+        cols = stored
     res = FusionResult(traj_id, seed, filter_id, cols, dof, seconds, len(out.t),
                        out.diverged, tables["gps"], output=out, notes=out.notes)
-    res.metrics = run_metrics(cols, tables["gps"], traj.truth, dof, sparse_truth=traj.is_log)
+    res.metrics = run_metrics(stored, tables["gps"], traj.truth, dof, sparse_truth=traj.is_log)
     if write:
         meta = {"kind": "estimates", "trajectory": traj_id, "seed": seed,
                 "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
@@ -384,10 +504,13 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                 "scored": traj.truth is not None,
                 "reference": traj.is_reference,
                 "generation": generation_key(store, traj_id, seed), "code": code_key(),
+                "format": ESTIMATES_FORMAT, "output_rate_hz": rate,
+                "origin": [float(np.degrees(traj.origin[0])), float(np.degrees(traj.origin[1])),
+                           float(traj.origin[2])],
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
                                                         **(selection or {})}.items()}}
         path = store.estimates_path(traj_id, seed, filter_id)
-        write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
+        write_table(path, table_from_columns(stored, meta, float32=_float32(stored)),
                     plain=EVALUATED_COLUMNS)
         res.path = path
     if recorder is not None:
@@ -395,8 +518,20 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     return res
 
 
+def geodetic_of(cols, meta):
+    """``(lat, lon)`` (deg) and height (m) of an estimates table's ``pos_*`` columns, from
+    the ``origin`` (lat, lon deg, h m) of its metadata (format 2 on)."""
+    lat0, lon0, h0 = meta["origin"]
+    lat, lon, h = E.ned_to_geodetic(np.column_stack([cols["pos_n"], cols["pos_e"],
+                                                     cols["pos_d"]]),
+                                    np.radians(lat0), np.radians(lon0), float(h0))
+    return np.degrees(lat), np.degrees(lon), h
+
+
 def _float32(cols):
-    keep64 = {"t", "lat", "lon", "pos_n", "pos_e", "pos_d", "q_x", "q_y", "q_z", "q_w"}
+    """The columns stored as float32: all floats but the time and the position (float64:
+    metres on a tangent plane kilometres wide); the quaternion's 2^-24 is 1e-5 deg."""
+    keep64 = {"t", "pos_n", "pos_e", "pos_d"}
     return {c for c, v in cols.items() if c not in keep64 and np.asarray(v).dtype == np.float64}
 
 

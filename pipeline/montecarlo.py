@@ -83,6 +83,7 @@ def plan(exp, store, traj_id, notes=None):
         generation_key,
         log_sensors,
         make_filter,
+        output_rate,
         run_id,
     )
 
@@ -92,7 +93,7 @@ def plan(exp, store, traj_id, notes=None):
     have = log_sensors(store, traj_id)
     for table in exp.filters:
         cfg, _ = make_filter(table, exp.source, have=have)
-        fid = run_id(cfg, exp.selection)
+        fid = run_id(cfg, exp.selection, output_rate(table, exp.source))
         name = cfg.name or cfg.type
         for seed in exp.seeds:
             job = Job(seed, name, table, fid, exp.record.wants(seed, first, name))

@@ -1,0 +1,114 @@
+"""Runs at scale: estimates stored at an output rate, the compact generation encoding, the
+streaming evaluation, each against the per-run path it replaces."""
+
+import numpy as np
+import polars as pl
+import pytest
+from conftest import EXAMPLES
+
+from uavfusion.datasets.store import Store, file_size, read_columns, read_metadata
+from uavfusion.frames import UavfusionError
+from uavfusion.pipeline.evaluate import evaluate
+from uavfusion.pipeline.experiment import load_experiment
+from uavfusion.pipeline.fusion import make_filter, output_rate, run_fusion
+from uavfusion.pipeline.montecarlo import run_experiment
+
+EXPERIMENT = f"""
+name = "rates"
+trajectory = "{EXAMPLES / 'turn.toml'}"
+seeds = {{ count = 3, root = 3 }}
+[sensors]
+imu = {{ preset = "consumer", rate_hz = 100 }}
+gps = {{ rate_hz = 5 }}
+baro = {{ rate_hz = 10 }}
+[[filter]]
+name = "every_step"
+type = "ekf"
+[[filter]]
+name = "at_10hz"
+type = "ekf"
+output_rate_hz = 10
+[[filter]]
+name = "kf_10hz"
+type = "kf"
+output_rate_hz = 10
+[evaluation]
+skip_s = 5
+"""
+
+
+@pytest.fixture(scope="module")
+def rates(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rates")
+    f = d / "rates.toml"
+    f.write_text(EXPERIMENT)
+    exp = load_experiment(f)
+    store = Store(d / "store")
+    report = run_experiment(exp, store, workers=1, progress=False)
+    assert len(report.done) == 9 and not report.failed
+    summary, runs = evaluate(exp, store, report.traj_id, figures=False)
+    return exp, store, report.traj_id, summary, runs
+
+
+def _files(store, traj_id, name):
+    return sorted((store.root / "estimates" / f"trajectory={traj_id}").glob(
+        f"seed=*/filter={name}-*/estimates.parquet"))
+
+
+def test_stored_rows_are_those_of_every_step(rates):
+    """The 10 Hz table is the every-step table's rows at the grid times and at the updates,
+    bit for bit, a fraction of its size."""
+    exp, store, traj_id, _, _ = rates
+    full, ten = _files(store, traj_id, "every_step"), _files(store, traj_id, "at_10hz")
+    assert len(full) == len(ten) == 3
+    for a, b in zip(full, ten, strict=True):
+        ca, cb = read_columns(a), read_columns(b)
+        assert read_metadata(b)["output_rate_hz"] == 10.0
+        assert read_metadata(a)["output_rate_hz"] is None
+        j = np.searchsorted(ca["t"], cb["t"])
+        np.testing.assert_array_equal(ca["t"][j], cb["t"])
+        assert set(ca) == set(cb)
+        for c in ca:
+            np.testing.assert_array_equal(ca[c][j], cb[c], err_msg=c)
+        # every update of the full table is kept, and every 10 Hz grid time
+        upd = np.isfinite(ca["gps_nis"]) | np.isfinite(ca["baro_nis"])
+        assert np.isin(ca["t"][upd], cb["t"]).all()
+        grid = np.arange(np.ceil(ca["t"][0] * 10), np.floor(ca["t"][-1] * 10) + 1) / 10
+        assert np.abs(cb["t"][np.searchsorted(cb["t"], grid).clip(0, len(cb["t"]) - 1)]
+                      - grid).max() < 1e-3
+        assert 4 * file_size(b) < file_size(a)
+
+
+def test_the_evaluation_of_10hz_estimates_equals_that_of_every_step(rates):
+    """At the score rate the evaluation scores the same rows: every per-run metric equal."""
+    _, _, _, summary, runs = rates
+    a = runs.filter(pl.col("filter_name") == "every_step").sort("seed")
+    b = runs.filter(pl.col("filter_name") == "at_10hz").sort("seed")
+    assert a.height == b.height == 3
+    for c in a.columns:
+        if c in ("filter_name", "filter_id"):
+            continue
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=0, err_msg=c)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=c)
+    cons = {c["filter"]: c for c in summary["consistency"]}
+    for k, v in cons["every_step"].items():
+        if k != "filter" and not isinstance(v, str | bool | list) and v is not None:
+            assert cons["at_10hz"][k] == pytest.approx(v, rel=1e-12, nan_ok=True), k
+        else:
+            assert cons["at_10hz"][k] == v or k == "filter", k
+
+
+def test_output_rate_is_validated_and_part_of_the_run_id(rates, tmp_path):
+    exp, store, traj_id, _, _ = rates
+    for bad in (-1, 0, "fast", True):
+        with pytest.raises(UavfusionError, match="`output_rate_hz` in .* must be a positive"):
+            make_filter({"type": "ekf", "output_rate_hz": bad}, "x.toml")
+    assert output_rate({"type": "ekf"}) is None
+    a = run_fusion(store, traj_id, 3, {"type": "ekf", "output_rate_hz": 10}, write=False)
+    b = run_fusion(store, traj_id, 3, {"type": "ekf", "output_rate_hz": 20}, write=False)
+    c = run_fusion(store, traj_id, 3, {"type": "ekf"}, write=False)
+    assert len({a.filter_id, b.filter_id, c.filter_id}) == 3
+    assert len(a.columns["t"]) < len(b.columns["t"]) < len(c.columns["t"])
