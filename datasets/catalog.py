@@ -121,7 +121,7 @@ def _check_file(table, meta, traj_id):
     kind = meta.get("kind")
     if kind is None:
         out.append("no `uavfusion.kind` metadata")
-    expected = expected_columns(kind, meta.get("sensor"))
+    expected = expected_columns(kind, meta.get("sensor"), meta.get("store_format", 1))
     missing = [c for c in expected if c not in table.column_names]
     if missing:
         out.append(f"missing columns {missing}")

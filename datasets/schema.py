@@ -1,4 +1,7 @@
-"""Fixed column names of the store's tables (DESIGN.md), so any Parquet tool can read them."""
+"""Fixed column names of the store's tables (DESIGN.md), so any Parquet tool can read them, and
+the fixed-point storage of the generations' noisy columns."""
+
+import numpy as np
 
 TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z", "q_w",
          "roll", "pitch", "yaw", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z",
@@ -15,11 +18,88 @@ SENSORS = {
 }
 
 
-def expected_columns(kind, sensor=None):
+def expected_columns(kind, sensor=None, fmt=1):
+    """The columns a table of ``kind`` (and ``sensor``) must have; a format-2 generation
+    (``fmt``, its ``uavfusion.store_format``) has those of :data:`DERIVED` left out."""
     if kind in ("truth", "reference"):
         return ["t"] if kind == "reference" else TRUTH
     if kind == "forces":
         return FORCES
     if kind == "measurements":
-        return SENSORS.get(sensor, ["t"])
+        cols = SENSORS.get(sensor, ["t"])
+        return cols if fmt < 2 else [c for c in cols if c not in DERIVED.get(sensor, ())]
     return ["t"]
+
+
+#: the generations' storage format: 2 stores the noisy columns of a simulated generation as
+#: integer multiples of a step (``uavfusion.fixed_point`` metadata: ``{column: step}``,
+#: value = count x step, read back by ``datasets.store.read_columns``) and leaves out the
+#: columns of :data:`DERIVED`
+MEASUREMENTS_FORMAT = 2
+
+#: the step of each fixed-point column (SI units): a number; ``("exact", param, fallback)``,
+#: the sensor parameter whose quantization step the model's output is an exact multiple of
+#: (lossless), or where it is 0 (no quantization) the ``fallback`` step (None: the column
+#: stays float); ``("of", param, factor, fallback)``, ``factor`` times a parameter (the
+#: fallback where it is 0).  GPS and baro steps are 1e-4 of the default models' noise or
+#: finer (2.5 m and 0.1 m/s, 0.2 m); the true biases' a thousandth of the IMU's bias
+#: stability (DESIGN.md, Throughput and store size).
+FIXED_POINT = {
+    "imu": {**{f"acc_{a}": ("exact", "accel_resolution", None) for a in "xyz"},
+            **{f"gyr_{a}": ("exact", "gyro_resolution", None) for a in "xyz"},
+            **{f"acc_bias_{a}": ("of", "accel_bias_instability", 1e-3, 1e-6) for a in "xyz"},
+            **{f"gyr_bias_{a}": ("of", "gyro_bias_instability", 1e-3, 1e-8) for a in "xyz"}},
+    "gps": {"pos_n": 1e-4, "pos_e": 1e-4, "pos_d": 1e-4,  # m
+            # m/s: float32's resolution at 8-16 m/s (the filters' velocity updates are
+            # sensitive: 1e-4 moved the racetrack EKF's RMSE by 1.5e-4, this by 6e-6)
+            "vel_n": 1e-6, "vel_e": 1e-6, "vel_d": 1e-6},
+    "baro": {"alt": ("exact", "quantization_m", 1e-4), "bias": 1e-4, "pressure": 1e-3},
+}
+#: columns a format-2 generation leaves out (derivable from the others and the truth: the
+#: GPS's ``lat, lon, alt`` by ``sensors.gps.geodetic``, ``err_*`` as ``pos_*`` less the
+#: truth ``latency_s`` earlier)
+DERIVED = {"gps": ("err_n", "err_e", "err_d", "lat", "lon", "alt")}
+
+
+def _step(rule, params):
+    """``(step or None, exact)`` of a :data:`FIXED_POINT` rule for the sensor's params."""
+    if rule is None or isinstance(rule, float):
+        return rule, False
+    value = float(getattr(params, rule[1], 0.0) or 0.0)
+    if rule[0] == "exact":
+        return (value, True) if value else (rule[2], False)
+    return (rule[2] * value if value else rule[3]), False
+
+
+def fixed_point(sensor, cols, params):
+    """``(columns, steps)``: ``cols`` with the :data:`FIXED_POINT` columns of ``sensor`` as
+    int32 / int64 counts and the step of each, and without its :data:`DERIVED` columns.
+
+    An exact rule's column is encoded only where every value is a multiple of the step
+    (saturated samples need not be: the column then stays float); ``round(x / step) *
+    step`` of the others differs from ``x`` by at most half a step.
+    """
+    out, steps = {}, {}
+    spec = FIXED_POINT.get(sensor, {})
+    for name, x in cols.items():
+        if name in DERIVED.get(sensor, ()):
+            continue
+        step, exact = _step(spec.get(name), params)
+        x = np.asarray(x)
+        if not step or x.dtype.kind != "f" or not np.all(np.isfinite(x)):
+            out[name] = x
+            continue
+        k = np.round(x / step)
+        if exact and not np.array_equal(k * step, x):
+            out[name] = x
+            continue
+        big = np.abs(k).max(initial=0.0) >= 2**31 - 1
+        out[name] = k.astype(np.int64 if big else np.int32)
+        steps[name] = step
+    return out, steps
+
+
+def from_fixed_point(name, values, steps):
+    """The float64 values of a column read back (count x step), or ``values`` itself."""
+    step = steps.get(name)
+    return values if step is None else values.astype(np.float64) * step

@@ -111,9 +111,12 @@ def write_table(path, table, plain=()):
     """
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)
               and f.name not in plain]
+    # integer columns (fixed-point counts: datasets.schema.fixed_point) as deltas
+    ints = {f.name: "DELTA_BINARY_PACKED" for f in table.schema
+            if f.type in (pa.int32(), pa.int64()) and f.name not in plain}
     write_atomic(path, lambda tmp: pq.write_table(
         table, tmp, compression="zstd", use_dictionary=False,
-        use_byte_stream_split=floats or False))
+        use_byte_stream_split=floats or False, column_encoding=ints or None))
 
 
 def write_text(path, text):
@@ -181,17 +184,22 @@ def unreadable(path, full=False):
 
 
 def read_columns(path, columns=None):
-    """Read a Parquet file into ``{name: numpy array}`` (float32 widened to float64)."""
+    """Read a Parquet file into ``{name: numpy array}`` (float32 widened to float64, the
+    fixed-point columns of ``uavfusion.fixed_point`` metadata as count x step)."""
     try:
         table = pq.read_table(path, columns=columns)
     except FileNotFoundError:
         raise UavfusionError(f"{path}: no such file in the store") from None
     except (pa.ArrowInvalid, OSError) as exc:
         raise UavfusionError(f"{path}: cannot read Parquet ({exc})") from None
+    meta = table.schema.metadata or {}
+    steps = json.loads(meta.get(b"uavfusion.fixed_point", b"{}"))
     out = {}
     for name in table.column_names:
         a = table.column(name).to_numpy()
         out[name] = a.astype(np.float64) if a.dtype == np.float32 else a
+        if name in steps:  # counts of a step (datasets.schema.fixed_point)
+            out[name] = a.astype(np.float64) * steps[name]
     return out
 
 

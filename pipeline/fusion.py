@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow.parquet as pq
 
+from uavfusion.datasets.schema import MEASUREMENTS_FORMAT
 from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
 from uavfusion.filters import base
 from uavfusion.filters.model import assumed_from_params, maneuver_psd
@@ -34,6 +35,7 @@ from uavfusion.pipeline.estimation_errors import (
 )
 from uavfusion.pipeline.generate import rng_for
 from uavfusion.sensors.config import MODELS, Selection
+from uavfusion.sensors.gps import geodetic as gps_geodetic
 
 #: what a filter sees by default (issue: consumer IMU at 100 Hz, GPS 5 Hz, baro 10 Hz)
 DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5.0),
@@ -184,7 +186,7 @@ class Trajectory:
 
 #: the truth columns a fusion run reads (its errors, metrics and recording)
 FUSION_TRUTH = ("t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z",
-                "q_w", "roll", "pitch", "yaw")
+                "q_w", "roll", "pitch", "yaw", "lat", "lon", "alt")
 
 #: the estimates table's format: 2 adds ``output_rate_hz`` (rows at a stored rate) and
 #: leaves out the columns derivable from others (:func:`estimates_table`)
@@ -204,8 +206,7 @@ def load_trajectory(store, traj_id, columns=None):
         lat, lon, h = spec["origin"]
         return Trajectory(traj_id, None, (np.radians(lat), np.radians(lon), float(h)), False,
                           False, {}, True)
-    have = pq.read_schema(path).names if columns is not None else None
-    truth = read_columns(path, None if columns is None else [c for c in columns if c in have])
+    truth = read_columns(path) if columns is None else _truth_columns(path, tuple(columns))
     is_ref = path == store.reference_path(traj_id)
     meta = read_metadata(path)
     if "origin" in meta:
@@ -216,6 +217,25 @@ def load_trajectory(store, traj_id, columns=None):
     flat = meta.get("earth", "wgs84") == "flat"
     return Trajectory(traj_id, truth, (np.radians(lat), np.radians(lon), float(h)), flat,
                       is_ref, meta, is_log)
+
+
+_TRUTH_CACHE = {}
+
+
+def _truth_columns(path, columns):
+    """The ``columns`` (those the file has) of a truth table, read-only, kept for the next
+    job of the same worker while the file is unchanged (the truth of a 10-minute flight is
+    a sixth of a job's reading)."""
+    st = path.stat()
+    key = (str(path), st.st_mtime_ns, st.st_size, columns)
+    if key not in _TRUTH_CACHE:
+        have = pq.read_schema(path).names
+        truth = read_columns(path, [c for c in columns if c in have])
+        for v in truth.values():
+            v.setflags(write=False)
+        _TRUTH_CACHE.clear()
+        _TRUTH_CACHE[key] = truth
+    return dict(_TRUTH_CACHE[key])
 
 
 def _sensor_params(meta, name):
@@ -256,6 +276,9 @@ def load_streams(store, traj, seed, sensors, selection=None):
             want = [c for c in want if c in stored]
         cols = read_columns(path, want)
         meta = read_metadata(path)
+        if int(meta.get("store_format", 1)) > MEASUREMENTS_FORMAT:
+            raise UavfusionError(f"{path}: generation format {meta['store_format']} is newer than "
+                                 f"this uavfusion reads ({MEASUREMENTS_FORMAT}): upgrade it")
         params[name] = _sensor_params(meta, name) if "config" in meta else None
         if len(cols["t"]) > 1 and name == "imu":
             dense_dt = float(np.median(np.diff(cols["t"])))
@@ -267,6 +290,10 @@ def load_streams(store, traj, seed, sensors, selection=None):
             # a fast logged IMU is integrated down to the rate EKF2 predicts at
             sel = dataclasses.replace(sel, rate_hz=LOG_IMU_RATE_HZ)
         tables[name] = select(cols, sel, rng_for(traj.traj_id, seed, name, "loss"), name=name)
+        if name == "gps" and "lat" not in tables[name]:  # derivable (schema.DERIVED)
+            g = tables[name]
+            g.update(gps_geodetic(g["t"], traj.truth, params[name].latency_s,
+                                  np.column_stack([g["pos_n"], g["pos_e"], g["pos_d"]])))
     missing = [s for s in sensors if s not in have]
     if missing:
         raise UavfusionError(f"seed {seed} of {traj.traj_id} has no {', '.join(missing)} "
@@ -504,7 +531,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                 "scored": traj.truth is not None,
                 "reference": traj.is_reference,
                 "generation": generation_key(store, traj_id, seed), "code": code_key(),
-                "format": ESTIMATES_FORMAT, "output_rate_hz": rate,
+                "store_format": ESTIMATES_FORMAT, "output_rate_hz": rate,
                 "origin": [float(np.degrees(traj.origin[0])), float(np.degrees(traj.origin[1])),
                            float(traj.origin[2])],
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,

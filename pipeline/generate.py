@@ -12,13 +12,15 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
+from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, fixed_point
 from uavfusion.datasets.store import Store, metadata_or_reason, table_from_columns, write_table
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.truth.simulate import load_truth
 
-#: columns stored as float32 (their noise is far above float32's resolution); the rest,
-#: time and geodetic coordinates, stay float64
+#: columns stored as float32 (their noise is far above float32's resolution) unless stored
+#: in fixed point (datasets.schema.FIXED_POINT); the rest, time and geodetic coordinates,
+#: stay float64
 FLOAT32 = {
     "imu": {f"{q}_{a}" for q in ("acc", "gyr", "acc_bias", "gyr_bias") for a in "xyz"},
     "gps": {"pos_n", "pos_e", "pos_d", "alt", "vel_n", "vel_e", "vel_d", "eph", "epv",
@@ -72,15 +74,23 @@ def _todo(store, traj_id, seed, config, force, healed):
     return todo
 
 
-def write_seed(store, traj_id, seed, config, truth, sensors):
+def write_seed(store, traj_id, seed, config, truth, sensors, *, fixed=True):
+    """Generate and store the ``sensors`` of one seed: the noisy columns in fixed point
+    (:func:`uavfusion.datasets.schema.fixed_point`, format 2), or with ``fixed=False`` as
+    format 1 did (float32, the GPS's ``err_*`` kept)."""
     tables = generate_seed(truth, traj_id, seed, config, sensors)
     for name, cols in tables.items():
         spec = config[name]
         meta = {"kind": "measurements", "trajectory": traj_id, "seed": seed, "sensor": name,
                 "config_hash": spec.config_hash, "config": spec.model_toml(),
                 "preset": spec.preset or ""}
+        steps = {}
+        if fixed:
+            cols, steps = fixed_point(name, cols, spec.params)
+            meta.update(store_format=MEASUREMENTS_FORMAT, fixed_point=steps)
+        float32 = set(FLOAT32.get(name, ())) - set(steps)
         write_table(store.measurement_path(traj_id, seed, name),
-                    table_from_columns(cols, meta, float32=FLOAT32.get(name, ())))
+                    table_from_columns(cols, meta, float32=float32))
 
 
 _W = {}

@@ -46,16 +46,32 @@ def simulate(truth, params, rng):
     tr = noise.delayed(t, np.column_stack([truth[c] for c in cols]), params.latency_s)
     pos = tr[:, 0:3] + err
     vel = tr[:, 3:6] + noise.white_sigma(r_vel, n, 3, params.vel_sigma_mps)
-    lat = np.radians(tr[:, 6])
-    r_n, r_e = E.radii(lat)
-    h = tr[:, 8]
-    out = {"t": t,
-           "lat": np.degrees(lat + err[:, 0] / (r_n + h)),
-           "lon": tr[:, 7] + np.degrees(err[:, 1] / ((r_e + h) * np.cos(lat))),
-           "alt": h - err[:, 2]}
+    out = {"t": t, **_geodetic(tr[:, 6:9], err)}
     out.update({c: pos[:, i] for i, c in enumerate(cols[:3])})
     out.update({c: vel[:, i] for i, c in enumerate(cols[3:6])})
     out["eph"] = np.full(n, float(np.hypot(params.pos_sigma_h_m, params.pos_white_h_m)))
     out["epv"] = np.full(n, float(np.hypot(params.pos_sigma_v_m, params.pos_white_v_m)))
     out.update({f"err_{a}": err[:, i] for i, a in enumerate("ned")})
     return out
+
+
+def _geodetic(llh, err):
+    """lat, lon (deg) and alt (m) of the truth ``llh`` (deg, deg, m; n x 3) moved by the
+    NED position error ``err`` (n x 3, m)."""
+    lat = np.radians(llh[:, 0])
+    r_n, r_e = E.radii(lat)
+    h = llh[:, 2]
+    return {"lat": np.degrees(lat + err[:, 0] / (r_n + h)),
+            "lon": llh[:, 1] + np.degrees(err[:, 1] / ((r_e + h) * np.cos(lat))),
+            "alt": h - err[:, 2]}
+
+
+def geodetic(t, truth, latency_s, pos):
+    """The ``lat, lon`` (deg) and ``alt`` (m) :func:`simulate` gives fixes at times ``t``
+    (s, truth sample times) whose NED position is ``pos`` (n x 3, m): the truth
+    ``latency_s`` earlier moved by the fix's error ``pos`` less that truth (a generation
+    stores ``pos_*`` only: datasets.schema.DERIVED)."""
+    cols = ["pos_n", "pos_e", "pos_d", "lat", "lon", "alt"]
+    tr = np.column_stack([np.interp(np.asarray(t, float) - latency_s, truth["t"], truth[c])
+                          for c in cols])
+    return _geodetic(tr[:, 3:6], np.asarray(pos, float) - tr[:, 0:3])

@@ -11,6 +11,7 @@ from uavfusion.pipeline.cli import main
 from uavfusion.pipeline.generate import generate_seed, generate_seeds
 from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.sensors.config import default_config, load_sensor_file, sensors_from_dict
+from uavfusion.sensors.gps import geodetic as gps_geodetic
 
 
 @pytest.fixture
@@ -76,11 +77,20 @@ def test_store_round_trip_metadata_and_skip(turn):
     assert generate_seeds(store, traj_id, [5], cfg) == {"generated": [5], "skipped": []}
     mem = generate_seed(truth, traj_id, 5, cfg)
     back = read_columns(store.measurement_path(traj_id, 5, "imu"))
-    # float32 on disk: equal to float32 precision
-    np.testing.assert_allclose(back["gyr_x"], mem["imu"]["gyr_x"], rtol=1e-6, atol=1e-9)
+    # the consumer IMU's output is a multiple of its LSB: its counts on disk, lossless
+    np.testing.assert_array_equal(back["gyr_x"], mem["imu"]["gyr_x"])
     np.testing.assert_array_equal(back["t"], mem["imu"]["t"])
+    # fixed point elsewhere: within half a step (1e-4 m, 1e-6 m/s); the GPS's geodetic
+    # fix is derived from its position and the truth (0.1 mm is 1e-9 deg)
     gps = read_columns(store.measurement_path(traj_id, 5, "gps"))
-    np.testing.assert_array_equal(gps["lat"], mem["gps"]["lat"])  # float64 kept
+    assert "lat" not in gps and "err_n" not in gps
+    np.testing.assert_allclose(gps["pos_n"], mem["gps"]["pos_n"], rtol=0, atol=0.5e-4)
+    np.testing.assert_allclose(gps["vel_d"], mem["gps"]["vel_d"], rtol=0, atol=0.5e-6)
+    llh = gps_geodetic(gps["t"], truth, cfg["gps"].params.latency_s,
+                       np.column_stack([gps["pos_n"], gps["pos_e"], gps["pos_d"]]))
+    for c, atol in (("lat", 1e-9), ("lon", 1e-9), ("alt", 0.5e-4)):
+        np.testing.assert_allclose(llh[c], mem["gps"][c], rtol=0, atol=atol, err_msg=c)
+        assert np.max(np.abs(llh[c] - mem["gps"][c])) > 0  # derived, not stored
     meta = read_metadata(store.measurement_path(traj_id, 5, "imu"))
     assert meta["seed"] == 5 and meta["sensor"] == "imu" and meta["preset"] == "consumer"
     assert meta["config_hash"] == cfg["imu"].config_hash and "gyro_noise_density" in meta[

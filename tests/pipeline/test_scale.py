@@ -112,3 +112,64 @@ def test_output_rate_is_validated_and_part_of_the_run_id(rates, tmp_path):
     c = run_fusion(store, traj_id, 3, {"type": "ekf"}, write=False)
     assert len({a.filter_id, b.filter_id, c.filter_id}) == 3
     assert len(a.columns["t"]) < len(b.columns["t"]) < len(c.columns["t"])
+
+
+def _generation_store(root, src, traj_id, seeds, config, how):
+    """A copy of ``src``'s trajectory with ``seeds`` generated ``how``: "fixed" (format 2),
+    "float32" (format 1) or "float64" (the model's output as it is)."""
+    import shutil
+
+    from uavfusion.datasets.store import table_from_columns, write_table
+    from uavfusion.pipeline.generate import generate_seed, write_seed
+    from uavfusion.pipeline.truth.simulate import load_truth
+
+    store = Store(root)
+    for sub in ("trajectories", "truth", "forces"):
+        shutil.copytree(src.root / sub, store.root / sub)
+    truth = load_truth(store, traj_id)
+    for seed in seeds:
+        if how == "float64":
+            for name, cols in generate_seed(truth, traj_id, seed, config).items():
+                meta = {"kind": "measurements", "trajectory": traj_id, "seed": seed,
+                        "sensor": name, "config_hash": config[name].config_hash,
+                        "config": config[name].model_toml()}
+                write_table(store.measurement_path(traj_id, seed, name),
+                            table_from_columns(cols, meta))
+        else:
+            write_seed(store, traj_id, seed, config, truth, None, fixed=how == "fixed")
+    return store
+
+
+def test_fixed_point_generation_gives_the_metrics_of_the_float64_one(rates, tmp_path):
+    """A run on the fixed-point generation against one on the model's float64 output: every
+    metric within 2e-5 (relative), as close as the float32 generation of format 1 is
+    (measured on the racetrack: 6e-6 and 7e-6); the format-1 store still reads."""
+    exp, store, traj_id, _, _ = rates
+    seeds = [3, 4]
+    runs = {how: _generation_store(tmp_path / how, store, traj_id, seeds, exp.sensors, how)
+            for how in ("fixed", "float32", "float64")}
+    size = {how: file_size(s.seed_dir(traj_id, 3)) for how, s in runs.items()}
+    assert size["fixed"] < 0.45 * size["float32"]
+    worst = {"fixed": 0.0, "float32": 0.0}
+    for seed in seeds:
+        m = {how: run_fusion(s, traj_id, seed, {"type": "ekf"}, selection=exp.selection,
+                             write=False).metrics for how, s in runs.items()}
+        for k, v in m["float64"].items():
+            if isinstance(v, float) and np.isfinite(v):
+                for how in worst:
+                    worst[how] = max(worst[how], abs(m[how][k] - v) / abs(v))
+    assert 0 < worst["fixed"] < 2e-5 and worst["float32"] < 2e-5, worst
+
+
+def test_a_newer_store_format_fails_in_one_line(rates, tmp_path):
+    import pyarrow.parquet as pq
+
+    exp, store, traj_id, _, _ = rates
+    s = _generation_store(tmp_path / "s", store, traj_id, [3], exp.sensors, "fixed")
+    p = s.measurement_path(traj_id, 3, "imu")
+    t = pq.read_table(p)
+    pq.write_table(t.replace_schema_metadata({**t.schema.metadata,
+                                              b"uavfusion.store_format": b"3"}), p)
+    with pytest.raises(UavfusionError, match=r"imu.parquet: generation format 3 is newer "
+                                             r"than this uavfusion reads \(2\): upgrade it"):
+        run_fusion(s, traj_id, 3, {"type": "ekf"}, selection=exp.selection, write=False)
