@@ -205,16 +205,29 @@ def score_grid(parts, rate_hz, *, is_log=False):
         have a row) and ``note`` when a filter is off the grid or covers part of it; ``note``
         at the top when an imported log is not scored on the grid.
     """
-    tol = GRID_TOLERANCE_S
+    info = pl.collect_all([lf.select(pl.col("filter_name").first(), *_grid_info(rate_hz))
+                           for lf in parts])
+    use, grid = _grid_decision([i.row(0, named=True) for i in info], rate_hz, is_log)
+    out = []
+    for lf, i in zip(parts, info, strict=True):
+        out.append(lf.with_columns(*_scored(use.get(i["filter_name"][0], False), rate_hz)))
+    return out, grid
+
+
+def _grid_info(rate_hz):
+    """What :func:`_grid_decision` needs of a run: aggregations over its rows."""
     k = (pl.col("t") * rate_hz).round().cast(pl.Int64)
-    dist = (pl.col("t") - k / rate_hz).abs()
-    on = dist <= tol
-    info = pl.collect_all([lf.select(
-        pl.col("filter_name").first(), on.sum().alias("on"),
-        k.filter(on).n_unique().alias("epochs"), pl.col("t").min().alias("t0"),
-        pl.col("t").max().alias("t1")) for lf in parts])
+    on = (pl.col("t") - k / rate_hz).abs() <= GRID_TOLERANCE_S
+    return [on.sum().alias("on"), k.filter(on).n_unique().alias("epochs"),
+            pl.col("t").min().alias("t0"), pl.col("t").max().alias("t1")]
+
+
+def _grid_decision(info, rate_hz, is_log):
+    """``(use, grid)`` of :func:`score_grid` from each run's :func:`_grid_info` row (with
+    ``filter_name``): whether each filter is scored on the grid, and the ``grid`` dict."""
+    tol = GRID_TOLERANCE_S
     per_filter = {}
-    for row in (i.row(0, named=True) for i in info):
+    for row in info:
         name = row["filter_name"]
         if name is None:  # a run without rows after skip_s: evaluate() reports it
             continue
@@ -240,18 +253,20 @@ def score_grid(parts, rate_hz, *, is_log=False):
         grid["note"] = (f"an imported log whose filters do not all have rows at "
                         f"{LOG_GRID_COVERAGE:.0%} of the {rate_hz:g} Hz grid times: every "
                         "filter scored at its own steps")
-    out = []
-    for lf, i in zip(parts, info, strict=True):
-        name = i["filter_name"][0]
-        if use.get(name, False):
-            lf = lf.with_columns(
-                (on & (dist == dist.min().over(k))).alias("scored"),
-                (k * (1e3 / rate_hz)).round().cast(pl.Int64).alias("tk_ms"))
-        else:
-            lf = lf.with_columns(pl.lit(True).alias("scored"),
-                                 (pl.col("t") * 1e3).round().cast(pl.Int64).alias("tk_ms"))
-        out.append(lf)
-    return out, grid
+    return use, grid
+
+
+def _scored(on_grid, rate_hz, run=()):
+    """The ``scored`` and ``tk_ms`` columns of a run (rows of several runs: ``run``, the
+    columns naming the run)."""
+    if not on_grid:
+        return [pl.lit(True).alias("scored"),
+                (pl.col("t") * 1e3).round().cast(pl.Int64).alias("tk_ms")]
+    k = (pl.col("t") * rate_hz).round().cast(pl.Int64)
+    dist = (pl.col("t") - k / rate_hz).abs()
+    on = dist <= GRID_TOLERANCE_S
+    return [(on & (dist == dist.min().over(*run, k))).alias("scored"),
+            (k * (1e3 / rate_hz)).round().cast(pl.Int64).alias("tk_ms")]
 
 
 def _rms(expr):
@@ -281,12 +296,138 @@ def per_run(parts, ev):
     return runs.sort(["filter_name", "seed"])
 
 
-def _aggs(ev, names):
+#: the columns of a run the streaming evaluation reads (those its files have)
+_READ = ("t", *_STORED, "pos_n_std", "pos_e_std", "pos_d_std", "pos_ne_cov", "nees",
+         "gps_nis", "baro_nis", "mag_nis", "gps_reset")
+
+
+def stream_runs(files, ev, *, is_log=False, batch_runs=64):
+    """:func:`score_grid`, :func:`per_run` and the per-epoch means of :func:`epoch_band` of
+    the run files, ``batch_runs`` files at a time, each file read twice (its ``t``, then the
+    columns the metrics need): memory holds one batch's rows, the per-run rows and each
+    filter's per-epoch sums, whatever the number of runs.
+
+    Parameters
+    ----------
+    files : list of (filter name, filter id, seed, path)
+        Estimates files with stored errors (format 1 on).
+    ev : EvaluationConfig
+    is_log : bool
+        An imported log: rows without an error (far from its reference) are left out.
+
+    Returns
+    -------
+    None where a file has no stored errors (:func:`scan_runs` joins them to the truth), else
+    runs : polars.DataFrame
+        As :func:`per_run` (sorted by filter and seed), a row of
+        nulls for a run without rows after ``skip_s``.
+    epochs : dict
+        ``(filter name, column)`` -> DataFrame of ``tk_ms`` (NEES, scored rows) or ``tk_nis``
+        (a NIS, every update) with ``avg`` and ``n`` (:func:`band_of_epochs`).
+    grid : dict
+        As :func:`score_grid`.
+    """
+    ids = pl.DataFrame({"run": np.arange(len(files), dtype=np.int64),
+                        "path": [str(f[3]) for f in files],
+                        "filter_name": [f[0] for f in files],
+                        "filter_id": [f[1] for f in files],
+                        "seed": np.array([f[2] for f in files], dtype=np.int64)})
+    batches = []  # consecutive files of one schema (one multi-file scan), batch_runs at most
+    for i, f in enumerate(files):
+        schema = pl.read_parquet_schema(f[3])
+        if "err_pos_n" not in schema:  # estimates without stored errors
+            return None
+        if batches and batches[-1][0] == schema and len(batches[-1][1]) < batch_runs:
+            batches[-1][1].append(i)
+        else:
+            batches.append((schema, [i]))
+
+    def scan(rows, names):
+        paths = ids["path"].gather(rows).to_list()
+        lf = (pl.scan_parquet(paths, include_file_paths="path", hive_partitioning=False)
+              .select("path", *names).filter(pl.col("t") >= ev.skip_s))
+        if is_log:
+            lf = lf.filter(pl.col("err_pos_n").is_not_nan())
+        return lf.join(ids.lazy().select("path", "run", "filter_name"), on="path").drop("path")
+
+    info = pl.concat(pl.collect_all(
+        [scan(rows, ["t"] + (["err_pos_n"] if is_log else []))
+         .group_by("run").agg(pl.col("filter_name").first(), *_grid_info(ev.score_rate_hz))
+         for _, rows in batches]))
+    use, grid = _grid_decision(info.sort("run").rows(named=True), ev.score_rate_hz, is_log)
+    on_grid = pl.DataFrame({"filter_name": list(use), "on_grid": list(use.values())},
+                           schema={"filter_name": pl.String, "on_grid": pl.Boolean})
+    grid_cols = _scored(True, ev.score_rate_hz, run=("run",))
+    own_cols = _scored(False, ev.score_rate_hz)
+    rows_out, sums = [], {}
+    for schema, rows in batches:
+        names = [c for c in _READ if c in schema]
+        lf = (scan(rows, names).with_columns(pl.col(pl.Float32).cast(pl.Float64))
+              .rename(_STORED)
+              .with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h"))
+              .join(on_grid.lazy(), on="filter_name", how="left")
+              .with_columns(*[pl.when(pl.col("on_grid")).then(g).otherwise(o).alias(g.meta
+                              .output_name()) for g, o in zip(grid_cols, own_cols, strict=True)]))
+        df = protection_levels(lf, ev).collect()
+        cols = df.columns
+        scored = df.lazy().filter(pl.col("scored"))
+        queries = [df.lazy().group_by("run").agg(pl.len().alias("_rows"),
+                                                 *_aggs(ev, cols, "every")),
+                   scored.group_by("run").agg(*_aggs(ev, cols, "scored"))]
+        keys = [("nees", "tk_ms", scored)] if "nees" in cols else []
+        keys += [(f"{s}_nis", "tk_nis", df.lazy()) for s in DOFS if f"{s}_nis" in cols]
+        for column, key, rows_of in keys:
+            k = pl.col("tk_ms") if key == "tk_ms" else (pl.col("t") * 1e3).round().cast(
+                pl.Int64)
+            queries.append(rows_of.select("run", "filter_name", k.alias(key),
+                                          pl.col(column).fill_nan(None))
+                           .drop_nulls(column)
+                           .group_by(["filter_name", key, "run"]).agg(pl.col(column).mean())
+                           .group_by(["filter_name", key])
+                           .agg(pl.col(column).sum().alias("sum"), pl.len().alias("n")))
+        out = pl.collect_all(queries)
+        per = out[0].join(out[1], on="run", how="left").with_columns(
+            pl.col(c).fill_null(0) for c in _COUNTS)
+        rows_out.append(per.select("run", *[a.meta.output_name()  # per_run's order
+                                            for a in _aggs(ev, cols)]))
+        for (column, key, _), g in zip(keys, out[2:], strict=True):
+            sums.setdefault((column, key), []).append(g)
+        del df, out
+    per = pl.concat(rows_out, how="diagonal_relaxed")
+    runs = ids.select("run").join(per, on="run", how="left").join(
+        ids.select("run", "filter_name", "filter_id", "seed"), on="run")
+    # a run without rows after skip_s: a row of nulls, as per_run gives
+    runs = runs.with_columns(pl.when(pl.col("samples").is_null()).then(None)
+                             .otherwise(pl.col(c)).alias(c)
+                             for c in ("filter_name", "filter_id", "seed"))
+    runs = runs.select("filter_name", "filter_id", "seed",
+                       *[c for c in per.columns if c != "run"])
+    n = runs["samples"].cast(pl.Float64)
+    runs = runs.with_columns(*[(pl.col(m) / n).alias(f"{m}_rate")
+                               for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")])
+    epochs = {}
+    for (column, key), gs in sums.items():
+        g = (pl.concat(gs).group_by(["filter_name", key]).agg(pl.col("sum").sum(),
+                                                               pl.col("n").sum())
+             .with_columns((pl.col("sum") / pl.col("n")).alias("avg")))
+        for (fname,), part in g.partition_by("filter_name", as_dict=True).items():
+            epochs[(fname, column)] = part.select(key, "avg", "n")
+    return runs.sort(["filter_name", "seed"]), epochs, grid
+
+
+#: the per-run counts that are 0, not null, for a run without a scored row
+_COUNTS = ("mi_h", "hmi_h", "mi_v", "hmi_v", "samples")
+
+
+def _aggs(ev, names, part="all"):
+    """The per-run aggregations of :func:`per_run`: ``part`` "all" over every row of a run
+    (the error metrics of its ``scored`` rows), "scored" the error metrics over rows that
+    are all scored, "every" the rest (NIS, resets: every row)."""
     ah, av = ev.alert_limit_h_m, ev.alert_limit_v_m
-    s = pl.col("scored")
+    s = pl.col("scored") if part == "all" else pl.lit(True)
 
     def c(name):
-        return pl.col(name).filter(s)
+        return pl.col(name).filter(s) if part == "all" else pl.col(name)
 
     e_h, hpl, vpl = c("e_h"), c("hpl"), c("vpl")
     ed = c("e_d").abs()
@@ -307,8 +448,12 @@ def _aggs(ev, names):
         ((ed > vpl) & (vpl <= av) & (ed <= av)).sum().alias("mi_v"),
         ((ed > av) & (vpl <= av)).sum().alias("hmi_v"),
         hpl.mean().alias("mean_hpl"), vpl.mean().alias("mean_vpl"),
-        s.sum().alias("samples"),
+        (s.sum() if part == "all" else pl.len().cast(pl.UInt32)).alias("samples"),
     ]
+    if part == "every":
+        aggs = []
+    elif part == "scored":
+        return aggs
     for sensor in DOFS:  # every update, on the grid or not
         if f"{sensor}_nis" in names:
             aggs.append(_mean(pl.col(f"{sensor}_nis")).alias(f"mean_nis_{sensor}"))
@@ -413,8 +558,14 @@ def epoch_band(lf, column, dof, n_runs, key="tk_ms"):
          .drop_nulls(column)
          .group_by([key, "seed"]).agg(pl.col(column).mean())
          .group_by(key).agg(pl.col(column).mean().alias("avg"), pl.len().alias("n"))
-         .filter(pl.col("n") >= max(1, int(np.ceil(n_runs / 2))))
          .collect())
+    return band_of_epochs(g, dof, n_runs, key)
+
+
+def band_of_epochs(g, dof, n_runs, key="tk_ms"):
+    """:func:`epoch_band` from its epochs: ``g`` has ``key``, ``avg`` (the mean over the
+    runs with a value at the epoch of each run's mean there) and ``n`` (those runs)."""
+    g = g.filter(pl.col("n") >= max(1, int(np.ceil(n_runs / 2))))
     if g.height == 0:
         return {"epochs": 0, "inside": None, "above": None, "below": None,
                 "effective_epochs": 0.0, "threshold": None}
@@ -483,10 +634,25 @@ def _consistency_keys(prefix, band, ci, dof):
             f"{prefix}_verdict": v, f"{prefix}_consistent": v == "consistent"}
 
 
-def consistency(runs, store, traj_id, filter_ids, seeds, lf=None):
+def consistency(runs, store, traj_id, filter_ids, seeds, lf=None, epochs=None):
     """NEES and NIS consistency per filter (module doc): the per-epoch band fraction (when
-    ``lf``, the rows of every run after :func:`score_grid`, is given), the t-interval on
-    the per-run means, the verdict, and the mean over runs with ``chi2(N dof) / N``."""
+    ``lf``, the rows of every run after :func:`score_grid`, is given, or ``epochs``, their
+    per-epoch means from :func:`stream_runs`), the t-interval on the per-run means, the
+    verdict, and the mean over runs with ``chi2(N dof) / N``."""
+    none = {"epochs": 0, "inside": None, "above": None, "below": None}
+
+    def band(name, column, dof, n, key):
+        if epochs is not None:
+            g = epochs.get((name, column))
+            return none if g is None else band_of_epochs(g, dof, n, key)
+        if lf is None:
+            return none
+        mine = lf.filter(pl.col("filter_name") == name)
+        if column == "nees":
+            return epoch_band(mine.filter(pl.col("scored")), column, dof, n)
+        return epoch_band(mine.with_columns((pl.col("t") * 1e3).round().cast(pl.Int64)
+                                            .alias("tk_nis")), column, dof, n, key="tk_nis")
+
     out = []
     for name, fid in filter_ids:
         r = runs.filter(pl.col("filter_name") == name)
@@ -495,14 +661,12 @@ def consistency(runs, store, traj_id, filter_ids, seeds, lf=None):
             continue
         meta = read_metadata(store.estimates_path(traj_id, r["seed"][0], fid))
         dof = int(meta.get("nees_dof", 9))
-        mine = None if lf is None else lf.filter(pl.col("filter_name") == name)
         lo, hi = stats.chi2.ppf([0.025, 0.975], n * dof) / n
         x = r["mean_nees"].fill_nan(None)
         row = {"filter": name, "runs": n, "nees_dof": dof, "anees": _f(x.mean()),
                "nees_low": float(lo), "nees_high": float(hi)}
-        band = (epoch_band(mine.filter(pl.col("scored")), "nees", dof, n) if mine is not None
-                else {"epochs": 0, "inside": None, "above": None, "below": None})
-        row.update(_consistency_keys("nees", band, t_interval(x.to_numpy()), dof))
+        row.update(_consistency_keys("nees", band(name, "nees", dof, n, "tk_ms"),
+                                     t_interval(x.to_numpy()), dof))
         for s, d in DOFS.items():
             col = f"mean_nis_{s}"
             # a filter that does not fuse the sensor has no NIS of it (null or NaN)
@@ -514,11 +678,8 @@ def consistency(runs, store, traj_id, filter_ids, seeds, lf=None):
             lo, hi = stats.chi2.ppf([0.025, 0.975], n * d) / n
             row[f"anis_{s}"] = float(x.mean())
             row[f"nis_{s}_bounds"] = [float(lo), float(hi)]
-            band = (epoch_band(mine.with_columns((pl.col("t") * 1e3).round().cast(pl.Int64)
-                                                 .alias("tk_nis")), f"{s}_nis", d, n,
-                               key="tk_nis") if mine is not None
-                    else {"epochs": 0, "inside": None, "above": None, "below": None})
-            row.update(_consistency_keys(f"nis_{s}", band, t_interval(x.to_numpy()), d))
+            row.update(_consistency_keys(f"nis_{s}", band(name, f"{s}_nis", d, n, "tk_nis"),
+                                         t_interval(x.to_numpy()), d))
         out.append(row)
     return out
 
@@ -545,23 +706,42 @@ def _filter_summary(name, fid, r):
     return row
 
 
-def evaluate(exp, store, traj_id, *, figures=True):
-    """Evaluate an experiment; writes metrics.parquet, summary.json, figures, index.html."""
+def evaluate(exp, store, traj_id, *, figures=True, batch_runs=64):
+    """Evaluate an experiment; writes metrics.parquet, summary.json, figures, index.html.
+
+    The runs are read ``batch_runs`` at a time (:func:`stream_runs`: memory bounded by a
+    batch, not by the experiment); None reads them all at once (:func:`per_run` and
+    :func:`consistency` over every row: the same numbers).  The figures read the scored
+    rows of every run."""
     from uavfusion.pipeline.fusion import log_sensors, table_run_id
     from uavfusion.pipeline.jsonout import dumps
 
     have = log_sensors(store, traj_id)
     filter_ids = [table_run_id(table, exp.source, exp.selection, have) for table in exp.filters]
     ev = exp.evaluation
-    parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
-    parts, grid = score_grid(parts, ev.score_rate_hz, is_log=store.is_log(traj_id))
-    runs = per_run(parts, ev)
+    is_log = store.is_log(traj_id)
+    files = [(name, fid, s, p) for name, fid in filter_ids for s in exp.seeds
+             if (p := store.estimates_path(traj_id, s, fid)).is_file()]
+    if not files:
+        raise UavfusionError(f"no estimates for {traj_id} yet: run the experiment first")
+    epochs = parts = None
+    res = None if batch_runs is None else stream_runs(files, ev, is_log=is_log,
+                                                      batch_runs=batch_runs)
+    if res is not None:
+        runs, epochs, grid = res
+    else:  # every run at once; estimates without stored errors are joined to the truth
+        parts = scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s)
+        parts, grid = score_grid(parts, ev.score_rate_hz, is_log=is_log)
+        runs = per_run(parts, ev)
     empty = runs["filter_name"].null_count()
     if empty:  # a run with no step after skip_s aggregates to a row of nulls
         raise UavfusionError(f"{empty} of {runs.height} runs of {exp.exp_id} have no estimate "
                              f"after `skip_s` = {ev.skip_s:g} s ([evaluation] of "
                              f"{exp.source}): the flight is shorter; lower it")
-    lf = combined(parts)
+    if figures and parts is None:  # the figures read every run's rows
+        parts, _ = score_grid(scan_runs(store, traj_id, filter_ids, exp.seeds, ev.skip_s),
+                              ev.score_rate_hz, is_log=is_log)
+    lf = None if parts is None else combined(parts)
     exp_dir = store.root / "experiments" / exp.exp_id
     exp_dir.mkdir(parents=True, exist_ok=True)
     meta_ref = read_metadata(store.scoring_path(traj_id))
@@ -576,7 +756,8 @@ def evaluate(exp, store, traj_id, *, figures=True):
         "seeds": list(exp.seeds), "seed_root": exp.seed_root,
         "filters": [_filter_summary(name, fid, r) for name, fid in filter_ids
                     for r in [runs.filter(pl.col("filter_name") == name)] if r.height],
-        "consistency": consistency(runs, store, traj_id, filter_ids, exp.seeds, lf),
+        "consistency": consistency(runs, store, traj_id, filter_ids, exp.seeds,
+                                   lf if epochs is None else None, epochs),
         "ttests": ttests(runs),
         "evaluation": {"alert_limit_h_m": ev.alert_limit_h_m,
                        "alert_limit_v_m": ev.alert_limit_v_m,

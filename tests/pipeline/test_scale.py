@@ -173,3 +173,37 @@ def test_a_newer_store_format_fails_in_one_line(rates, tmp_path):
     with pytest.raises(UavfusionError, match=r"imu.parquet: generation format 3 is newer "
                                              r"than this uavfusion reads \(2\): upgrade it"):
         run_fusion(s, traj_id, 3, {"type": "ekf"}, selection=exp.selection, write=False)
+
+
+def _same(a, b, path=""):
+    """Summaries equal: numbers to 1e-12 (the streaming sums run in another order), the
+    rest exactly."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            _same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-12, abs=1e-300, nan_ok=True), path
+    else:
+        assert a == b, path
+
+
+def test_the_streaming_evaluation_equals_the_evaluation_of_every_run_at_once(rates):
+    """Two runs a batch (three filters: EKF every step and at 10 Hz, KF: other columns)
+    against every run at once: the same metrics table and summary."""
+    exp, store, traj_id, _, _ = rates
+    whole, runs_whole = evaluate(exp, store, traj_id, figures=False, batch_runs=None)
+    streamed, runs_streamed = evaluate(exp, store, traj_id, figures=False, batch_runs=2)
+    assert runs_whole.columns == runs_streamed.columns and runs_whole.height == 9
+    for c in runs_whole.columns:
+        x, y = runs_whole[c].to_numpy(), runs_streamed[c].to_numpy()
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(y, x, rtol=1e-12, atol=0, err_msg=c)
+        else:
+            np.testing.assert_array_equal(y, x, err_msg=c)
+    assert {c["filter"] for c in whole["consistency"]} == {"every_step", "at_10hz", "kf_10hz"}
+    _same(whole, streamed)
