@@ -1,9 +1,19 @@
-"""Benchmark: N seeds x EKF on the 10-minute racetrack_landing with 1 and with 2 workers
-(speedup) and the evaluation time over the N runs, in one run.  Prints JSON.
+"""Benchmarks of an N-seed EKF experiment on the 10-minute racetrack_landing.  Prints JSON.
 
-    python bench/experiment.py [--seeds 100] [--repeats 1]
+    python bench/experiment.py [--part scale|workers] [--seeds 100] [--repeats 1]
 
-Each timing is a whole N-seed experiment (``run_experiment``, as ``uavfusion run`` does:
+``--part scale`` (default): a job's seconds and where they go (load the truth, load and
+select the streams, the filter, the estimates table with its errors and NEES, the run's
+metrics, the Parquet write), every step stored and at ``output_rate_hz`` 10; MB a run and a
+generation a seed; the evaluation of 100 and of 1,000 runs (4 seeds fused, their files
+hard-linked under the other seeds' keys: generating 1,000 seeds would take longer than the
+bench may), each in its own process with its peak RSS.  The same job, sizes and the 100-run
+evaluation run on the code of ``--base`` (default: the merge-base with main) unpacked by
+``git archive`` into a temporary directory and imported from there (PYTHONPATH), in the
+same bench run: the ratios.  Its numba kernels compile there the first time (a minute).
+
+``--part workers``: each timing is a whole N-seed experiment (``run_experiment``, as
+``uavfusion run`` does:
 the pool started, every job run, the pool shut down), its estimates deleted before it.
 These virtual machines lose CPU to the host ("steal", up to half of it in one run here),
 so every run reports the seconds stolen during it, and ``--repeats R`` runs the pair R
@@ -47,20 +57,19 @@ baro = {{ rate_hz = 10 }}
 [[filter]]
 name = "ekf"
 type = "ekf"
-"""
+{extra}"""
 
 
-def experiment(d, first, last):
-    f = Path(d) / f"bench-{first}-{last}.toml"
-    f.write_text(EXPERIMENT.format(spec=SPEC, first=first, last=last))
+def experiment(d, first, last, output_rate_hz=None):
+    """The bench experiment over seeds ``first..last`` (its file in ``d``)."""
+    extra = "" if output_rate_hz is None else f"output_rate_hz = {output_rate_hz}\n"
+    tag = "" if output_rate_hz is None else f"-{output_rate_hz:g}hz"
+    f = Path(d) / f"bench-{first}-{last}{tag}.toml"
+    f.write_text(EXPERIMENT.format(spec=SPEC, first=first, last=last, extra=extra))
     return load_experiment(f)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=1)
-    args = ap.parse_args()
+def workers_main(args):
     with tempfile.TemporaryDirectory() as d:
         full = experiment(d, 0, args.seeds - 1)
         store = Store(Path(d) / "store")
@@ -113,6 +122,217 @@ def main():
                     "evaluation": st.seconds},
         "runs": runs,
         "targets": {"speedup": 1.7, "evaluation_s": 2.0}}, indent=2))
+
+
+#: what a job's seconds are split into: the functions run_fusion calls, timed by their names
+#: in pipeline.fusion (the same in the base code); estimates_table includes the errors and
+#: the NEES, reported apart
+PHASES = ("load_trajectory", "load_streams", "estimates_table", "errors_vs_truth", "nees",
+          "run_metrics", "generation_key", "table_from_columns", "write_table")
+
+
+def phases(store, traj_id, seeds, exp, reps=1):
+    """Each job of ``seeds`` x ``reps`` (``run_fusion`` as a worker runs it: one thread):
+    its phases' seconds, total, filter (``Filter.run``) and MB written."""
+    import pyarrow as pa
+    from threadpoolctl import threadpool_limits
+
+    import uavfusion.pipeline.fusion as F
+
+    pa.set_cpu_count(1)
+    pa.set_io_thread_count(1)
+    acc = {}
+
+    def timed(name, f):
+        def g(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                acc[name] += time.perf_counter() - t0
+        return g
+
+    for name in PHASES:
+        if hasattr(F, name):
+            setattr(F, name, timed(name, getattr(F, name)))
+    jobs = []
+    with threadpool_limits(1):
+        for _ in range(reps):
+            for seed in seeds:
+                acc.update({n: 0.0 for n in PHASES})
+                t0 = time.perf_counter()
+                res = F.run_fusion(store, traj_id, seed, exp.filters[0], source=exp.source,
+                                   selection=exp.selection)
+                row = {"total": time.perf_counter() - t0, "filter": res.seconds, **acc,
+                       "MB": res.path.stat().st_size / 1e6, "rows": len(res.columns["t"]),
+                       "path": str(res.path), "rmse_pos_h": res.metrics["rmse_pos_h"]}
+                row["estimates_table"] -= row["errors_vs_truth"] + row["nees"]
+                row["rest"] = row["total"] - row["filter"] - sum(row[p] for p in PHASES)
+                jobs.append(row)
+    return jobs
+
+
+def _median_job(jobs):
+    """The median of each phase over the jobs after the first (the first in a process
+    loads the kernels and fills the truth cache, as a worker's first job does)."""
+    import numpy as np
+
+    use = jobs[1:] or jobs
+    keys = ["total", "filter", *PHASES, "rest", "MB"]
+    return {k: round(float(np.median([j[k] for j in use])), 4) for k in keys} | {
+        "rows": use[0]["rows"], "jobs": len(use)}
+
+
+def _peak_rss_mb():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _link_runs(store, traj_id, paths, n):
+    """Hard-link the estimates ``paths`` of seeds 0..k-1 under seeds k..n-1 (round robin)."""
+    import os
+
+    for s in range(len(paths), n):
+        src = Path(paths[s % len(paths)])
+        p = store.estimates_path(traj_id, s, src.parent.name[7:])
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if not p.exists():
+            os.link(src, p)
+
+
+def _sub(args, pythonpath=None):
+    """This file run with ``args`` in a new process (the base code on ``pythonpath``):
+    its JSON."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "POLARS_MAX_THREADS": os.environ.get("POLARS_MAX_THREADS", "2")}
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    out = subprocess.run([sys.executable, __file__, *map(str, args)], env=env, check=True,
+                         capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _base_code(rev):
+    """The package at git ``rev`` unpacked under /tmp (kept: its numba cache lives there);
+    returns the PYTHONPATH that imports it as ``uavfusion``."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    sha = subprocess.run(["git", "-C", str(root), "rev-parse", rev], check=True,
+                         capture_output=True, text=True).stdout.strip()
+    d = Path(tempfile.gettempdir()) / f"uavfusion-bench-base-{sha[:12]}"
+    if not (d / "py" / "uavfusion").exists():
+        (d / "src").mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(root), "archive", sha], check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(d / "src")], input=archive, check=True)
+        (d / "py").mkdir(exist_ok=True)
+        (d / "py" / "uavfusion").symlink_to(d / "src")
+    return sha[:12], str(d / "py")
+
+
+def scale_main(args):
+    import subprocess
+
+    from uavfusion.datasets.store import file_size
+    from uavfusion.pipeline.generate import write_seed
+    from uavfusion.pipeline.truth.simulate import load_truth
+
+    root = Path(__file__).resolve().parents[1]
+    rev = args.base or subprocess.run(["git", "-C", str(root), "merge-base", "HEAD", "main"],
+                                      check=True, capture_output=True, text=True).stdout.strip()
+    sha, base_path = _base_code(rev)
+    k = 4  # seeds fused; the evaluations link their files under more seeds
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        new, old = Store(d / "new"), Store(d / "old")
+        traj_id, _ = simulate_to_store(load_spec(SPEC), new)
+        for sub in ("trajectories", "truth", "forces"):
+            shutil.copytree(new.root / sub, old.root / sub)
+        exp = experiment(d, 0, k - 1)
+        truth = load_truth(new, traj_id)
+        for s in range(k):  # this code's generation, and the base's format
+            write_seed(new, traj_id, s, exp.sensors, truth, None)
+            write_seed(old, traj_id, s, exp.sensors, truth, None, fixed=False)
+        gen_mb = {"new": file_size(new.seed_dir(traj_id, 0)) / 1e6,
+                  "base": file_size(old.seed_dir(traj_id, 0)) / 1e6}
+        seeds = ",".join(map(str, range(k)))
+        jobs = {}
+        for r in range(args.repeats):  # base and new alternate (drift cancels)
+            order = ("base", "every_step", "10hz") if r % 2 == 0 else (
+                "10hz", "every_step", "base")
+            for which in order:
+                if which == "base":
+                    j = _sub(["--part", "phases", "--store", old.root, "--exp",
+                              exp.source, "--seed-list", seeds], base_path)
+                else:
+                    e = exp if which == "every_step" else experiment(d, 0, k - 1, 10)
+                    j = _sub(["--part", "phases", "--store", new.root, "--exp", e.source,
+                              "--seed-list", seeds])
+                jobs.setdefault(which, []).extend(j)
+        job = {w: _median_job(j) for w, j in jobs.items()}
+        evals = {}
+        for which, store, n, py in (("10hz", new, 100, None), ("10hz", new, 1000, None),
+                                    ("every_step", new, 100, None),
+                                    ("base", old, 100, base_path)):
+            _link_runs(store, traj_id, [j["path"] for j in jobs[which][:k]], n)
+            e = experiment(d, 0, n - 1, 10 if which == "10hz" else None)
+            evals[f"{which}_{n}_runs"] = _sub(["--part", "evaluate", "--store", store.root,
+                                               "--exp", e.source], py)
+    rmse = {w: round(j[0]["rmse_pos_h"], 6) for w, j in jobs.items()}
+    print(json.dumps({
+        "benchmark": "experiment-scale", "spec": SPEC.name, "filter": "ekf", "base": sha,
+        "job_s": {w: j["total"] for w, j in job.items()},
+        "job_speedup_vs_base": {w: round(job["base"]["total"] / j["total"], 2)
+                                for w, j in job.items() if w != "base"},
+        "job_phases_s": job,
+        "estimates_MB_a_run": {w: j["MB"] for w, j in job.items()},
+        "generation_MB_a_seed": {w: round(v, 3) for w, v in gen_mb.items()},
+        "evaluation": evals,
+        "evaluation_speedup_vs_base_100_runs": {
+            w: round(evals["base_100_runs"]["evaluation_s"] / evals[f"{w}_100_runs"]
+                     ["evaluation_s"], 2) for w in ("10hz", "every_step")},
+        "seed0_rmse_pos_h": rmse,
+        "notes": "runs beyond the 4 fused are hard links of their files under other seeds; "
+                 "the base evaluates its own estimates (every step, format 1)",
+        "targets": {"job_s": 0.2, "estimates_MB_a_run": 3, "generation_MB_a_seed": 4,
+                    "evaluation_s_1000_runs": 10}}, indent=2))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--part", choices=("scale", "workers", "phases", "evaluate"),
+                    default="scale")
+    ap.add_argument("--seeds", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--base", help="git revision of the code to compare with (default: "
+                                   "the merge-base with main)")
+    # the parts run in a new process (this code or the base's)
+    ap.add_argument("--store")
+    ap.add_argument("--exp")
+    ap.add_argument("--seed-list")
+    args = ap.parse_args()
+    if args.part == "workers":
+        return workers_main(args)
+    if args.part == "scale":
+        return scale_main(args)
+    store, exp = Store(args.store), load_experiment(Path(args.exp))
+    traj_id = store.trajectories()[0]
+    if args.part == "phases":
+        seeds = [int(s) for s in args.seed_list.split(",")]
+        print(json.dumps(phases(store, traj_id, seeds, exp)))
+    else:
+        rss0 = _peak_rss_mb()
+        t0 = time.perf_counter()
+        evaluate(exp, store, traj_id, figures=False)
+        print(json.dumps({"runs": len(exp.seeds),
+                          "evaluation_s": round(time.perf_counter() - t0, 2),
+                          "peak_rss_MB": round(_peak_rss_mb()),
+                          "rss_after_imports_MB": round(rss0)}))
 
 
 if __name__ == "__main__":

@@ -301,9 +301,10 @@ _READ = ("t", *_STORED, "pos_n_std", "pos_e_std", "pos_d_std", "pos_ne_cov", "ne
          "gps_nis", "baro_nis", "mag_nis", "gps_reset")
 
 
-def stream_runs(files, ev, *, is_log=False, batch_runs=64):
+def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000):
     """:func:`score_grid`, :func:`per_run` and the per-epoch means of :func:`epoch_band` of
-    the run files, ``batch_runs`` files at a time, each file read twice (its ``t``, then the
+    the run files, ``batch_runs`` files (at most ``batch_rows`` rows) at a time, each file
+    read twice (its ``t``, then the
     columns the metrics need): memory holds one batch's rows, the per-run rows and each
     filter's per-epoch sums, whatever the number of runs.
 
@@ -332,67 +333,81 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64):
                         "filter_name": [f[0] for f in files],
                         "filter_id": [f[1] for f in files],
                         "seed": np.array([f[2] for f in files], dtype=np.int64)})
+    import pyarrow.parquet as pq
+
     batches = []  # consecutive files of one schema (one multi-file scan), batch_runs at most
     for i, f in enumerate(files):
-        schema = pl.read_parquet_schema(f[3])
-        if "err_pos_n" not in schema:  # estimates without stored errors
+        meta = pq.read_metadata(f[3])
+        schema = meta.schema.to_arrow_schema().remove_metadata()
+        if "err_pos_n" not in schema.names:  # estimates without stored errors
             return None
-        if batches and batches[-1][0] == schema and len(batches[-1][1]) < batch_runs:
+        if (batches and batches[-1][0].equals(schema) and len(batches[-1][1]) < batch_runs
+                and batches[-1][2] + meta.num_rows <= batch_rows):
             batches[-1][1].append(i)
+            batches[-1][2] += meta.num_rows
         else:
-            batches.append((schema, [i]))
+            batches.append([schema, [i], meta.num_rows])
 
     def scan(rows, names):
         paths = ids["path"].gather(rows).to_list()
         lf = (pl.scan_parquet(paths, include_file_paths="path", hive_partitioning=False)
-              .select("path", *names).filter(pl.col("t") >= ev.skip_s))
-        if is_log:
-            lf = lf.filter(pl.col("err_pos_n").is_not_nan())
-        return lf.join(ids.lazy().select("path", "run", "filter_name"), on="path").drop("path")
+              .select(pl.col("path").replace_strict(paths, rows, return_dtype=pl.Int64)
+                      .alias("run"), *names)
+              .filter(pl.col("t") >= ev.skip_s))
+        return lf.filter(pl.col("err_pos_n").is_not_nan()) if is_log else lf
 
     info = pl.concat(pl.collect_all(
         [scan(rows, ["t"] + (["err_pos_n"] if is_log else []))
-         .group_by("run").agg(pl.col("filter_name").first(), *_grid_info(ev.score_rate_hz))
-         for _, rows in batches]))
-    use, grid = _grid_decision(info.sort("run").rows(named=True), ev.score_rate_hz, is_log)
-    on_grid = pl.DataFrame({"filter_name": list(use), "on_grid": list(use.values())},
-                           schema={"filter_name": pl.String, "on_grid": pl.Boolean})
+         .group_by("run").agg(*_grid_info(ev.score_rate_hz)) for _, rows, _ in batches]))
+    info = info.join(ids.select("run", "filter_name"), on="run").sort("run")
+    use, grid = _grid_decision(info.rows(named=True), ev.score_rate_hz, is_log)
+    names_of = ids["filter_name"].to_list()
+    codes = {name: c for c, name in enumerate(dict.fromkeys(names_of))}
+    fcode = [codes[n] for n in names_of]
     grid_cols = _scored(True, ev.score_rate_hz, run=("run",))
     own_cols = _scored(False, ev.score_rate_hz)
     rows_out, sums = [], {}
-    for schema, rows in batches:
-        names = [c for c in _READ if c in schema]
+    for schema, rows, _ in batches:
+        names = [c for c in _READ if c in schema.names]
         lf = (scan(rows, names).with_columns(pl.col(pl.Float32).cast(pl.Float64))
               .rename(_STORED)
-              .with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h"))
-              .join(on_grid.lazy(), on="filter_name", how="left")
-              .with_columns(*[pl.when(pl.col("on_grid")).then(g).otherwise(o).alias(g.meta
-                              .output_name()) for g, o in zip(grid_cols, own_cols, strict=True)]))
+              .with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h")))
+        on = [i for i in rows if use.get(names_of[i], False)]
+        if len(on) == len(rows):  # the batch's filters are all scored on the grid, or none
+            lf = lf.with_columns(*grid_cols)
+        elif not on:
+            lf = lf.with_columns(*own_cols)
+        else:
+            on_grid = pl.col("run").is_in(on)
+            lf = lf.with_columns(*[pl.when(on_grid).then(g).otherwise(o).alias(
+                g.meta.output_name()) for g, o in zip(grid_cols, own_cols, strict=True)])
         df = protection_levels(lf, ev).collect()
         cols = df.columns
-        scored = df.lazy().filter(pl.col("scored"))
-        queries = [df.lazy().group_by("run").agg(pl.len().alias("_rows"),
-                                                 *_aggs(ev, cols, "every")),
-                   scored.group_by("run").agg(*_aggs(ev, cols, "scored"))]
-        keys = [("nees", "tk_ms", scored)] if "nees" in cols else []
-        keys += [(f"{s}_nis", "tk_nis", df.lazy()) for s in DOFS if f"{s}_nis" in cols]
-        for column, key, rows_of in keys:
-            k = pl.col("tk_ms") if key == "tk_ms" else (pl.col("t") * 1e3).round().cast(
-                pl.Int64)
-            queries.append(rows_of.select("run", "filter_name", k.alias(key),
-                                          pl.col(column).fill_nan(None))
-                           .drop_nulls(column)
-                           .group_by(["filter_name", key, "run"]).agg(pl.col(column).mean())
-                           .group_by(["filter_name", key])
-                           .agg(pl.col(column).sum().alias("sum"), pl.len().alias("n")))
-        out = pl.collect_all(queries)
-        per = out[0].join(out[1], on="run", how="left").with_columns(
+        scored = df.filter(pl.col("scored"))
+        every, sc = pl.collect_all([
+            df.lazy().group_by("run").agg(pl.len().alias("_rows"), *_aggs(ev, cols, "every")),
+            scored.lazy().group_by("run").agg(*_aggs(ev, cols, "scored"))])
+        per = every.join(sc, on="run", how="left").with_columns(
             pl.col(c).fill_null(0) for c in _COUNTS)
         rows_out.append(per.select("run", *[a.meta.output_name()  # per_run's order
                                             for a in _aggs(ev, cols)]))
-        for (column, key, _), g in zip(keys, out[2:], strict=True):
+        keys = [("nees", "tk_ms", scored)] if "nees" in cols else []
+        keys += [(f"{s}_nis", "tk_nis", df) for s in DOFS if f"{s}_nis" in cols]
+        for column, key, of in keys:
+            k = pl.col("tk_ms") if key == "tk_ms" else (pl.col("t") * 1e3).round().cast(
+                pl.Int64)
+            g = (of.select("run", k.alias(key), pl.col(column).fill_nan(None))
+                 .drop_nulls(column))
+            # a run's rows are in time order: two with one epoch key are neighbours
+            if ((g["run"].diff() == 0) & (g[key].diff() == 0)).any():
+                g = g.group_by(["run", key]).agg(pl.col(column).mean())
+            g = (g.with_columns(pl.col("run").replace_strict(rows, [fcode[i] for i in rows],
+                                                             return_dtype=pl.Int64)
+                                .alias("fcode"))
+                 .group_by(["fcode", key])
+                 .agg(pl.col(column).sum().alias("sum"), pl.len().alias("n")))
             sums.setdefault((column, key), []).append(g)
-        del df, out
+        del df, scored
     per = pl.concat(rows_out, how="diagonal_relaxed")
     runs = ids.select("run").join(per, on="run", how="left").join(
         ids.select("run", "filter_name", "filter_id", "seed"), on="run")
@@ -406,12 +421,12 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64):
     runs = runs.with_columns(*[(pl.col(m) / n).alias(f"{m}_rate")
                                for m in ("mi_h", "hmi_h", "mi_v", "hmi_v")])
     epochs = {}
+    name_of_code = {c: name for name, c in codes.items()}
     for (column, key), gs in sums.items():
-        g = (pl.concat(gs).group_by(["filter_name", key]).agg(pl.col("sum").sum(),
-                                                               pl.col("n").sum())
+        g = (pl.concat(gs).group_by(["fcode", key]).agg(pl.col("sum").sum(), pl.col("n").sum())
              .with_columns((pl.col("sum") / pl.col("n")).alias("avg")))
-        for (fname,), part in g.partition_by("filter_name", as_dict=True).items():
-            epochs[(fname, column)] = part.select(key, "avg", "n")
+        for (c,), part in g.partition_by("fcode", as_dict=True).items():
+            epochs[(name_of_code[c], column)] = part.select(key, "avg", "n")
     return runs.sort(["filter_name", "seed"]), epochs, grid
 
 

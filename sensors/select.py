@@ -32,7 +32,7 @@ def _rate_indices(t, selection, name):
         0, (t[-1] - t[0] - selection.phase_s) * selection.rate_hz + 1e-9) / selection.rate_hz
     j = np.clip(np.searchsorted(t, targets), 1, len(t) - 1)
     j -= (targets - t[j - 1]) < (t[j] - targets)
-    return np.unique(j)
+    return j[np.r_[True, j[1:] != j[:-1]]]  # j is sorted: its distinct values, as np.unique
 
 
 def _loss(t, idx, selection, rng):
