@@ -289,6 +289,15 @@ def scale_main(args):
         "job_s": {w: j["total"] for w, j in job.items()},
         "job_speedup_vs_base": {w: round(job["base"]["total"] / j["total"], 2)
                                 for w, j in job.items() if w != "base"},
+        # the filter's kernel is the same code in both: what changed is the rest of a job,
+        # and the filter's own time says how loaded the machine was meanwhile
+        "job_outside_filter_s": {w: round(j["total"] - j["filter"], 4)
+                                 for w, j in job.items()},
+        "job_outside_filter_speedup_vs_base": {
+            w: round((job["base"]["total"] - job["base"]["filter"])
+                     / (j["total"] - j["filter"]), 2) for w, j in job.items() if w != "base"},
+        "filter_us_a_step": {w: round(1e6 * j["filter"] / job["every_step"]["rows"], 2)
+                             for w, j in job.items()},
         "job_phases_s": job,
         "estimates_MB_a_run": {w: j["MB"] for w, j in job.items()},
         "generation_MB_a_seed": {w: round(v, 3) for w, v in gen_mb.items()},
