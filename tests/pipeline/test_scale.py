@@ -207,3 +207,59 @@ def test_the_streaming_evaluation_equals_the_evaluation_of_every_run_at_once(rat
             np.testing.assert_array_equal(y, x, err_msg=c)
     assert {c["filter"] for c in whole["consistency"]} == {"every_step", "at_10hz", "kf_10hz"}
     _same(whole, streamed)
+
+
+def test_streaming_with_one_filter_on_the_grid_and_one_off_in_one_batch(tmp_path):
+    """Files of one schema, a filter stepping off the 10 Hz grid beside one on it, with NaN
+    NIS between updates and a repeated epoch key: stream_runs against per_run and
+    consistency over every row."""
+    from uavfusion.datasets.store import table_from_columns, write_table
+    from uavfusion.pipeline.evaluate import (
+        consistency,
+        per_run,
+        scan_runs,
+        score_grid,
+        stream_runs,
+    )
+    from uavfusion.pipeline.experiment import Evaluation
+
+    rng = np.random.default_rng(5)
+    store = Store(tmp_path / "s")
+    traj = "synthetic-000000"
+    files = []
+    for fid, t0, dt in (("on-1", 0.0, 0.01), ("off-1", 0.05, 0.1)):
+        for seed in (0, 1, 2):
+            t = t0 + np.arange(int(30 / dt)) * dt
+            if fid == "on-1":
+                t = np.insert(t, 500, t[500])  # a repeated step: one epoch key twice
+            n = len(t)
+            cols = {"t": t, **{c: rng.normal(0, 1, n) for c in (
+                "err_pos_n", "err_pos_e", "err_pos_d", "err_vel_n", "err_vel_e", "err_vel_d",
+                "err_roll", "err_pitch", "err_yaw")},
+                "pos_n_std": np.full(n, 1.0), "pos_e_std": np.full(n, 1.5),
+                "pos_d_std": np.full(n, 2.0), "pos_ne_cov": np.full(n, 0.1),
+                "nees": rng.chisquare(9, n), "gps_nis": np.where(np.arange(n) % 7 == 0,
+                                                                 rng.chisquare(6, n), np.nan),
+                "gps_reset": np.zeros(n, bool)}
+            p = store.estimates_path(traj, seed, fid)
+            write_table(p, table_from_columns(cols, {"kind": "estimates", "nees_dof": 9},
+                                              float32={c for c in cols if c != "t"}))
+            files.append((fid.split("-")[0], fid, seed, p))
+    ev = Evaluation(skip_s=1.0)
+    ids = [("on", "on-1"), ("off", "off-1")]
+    parts, grid = score_grid(scan_runs(store, traj, ids, [0, 1, 2], ev.skip_s),
+                             ev.score_rate_hz)
+    whole = per_run(parts, ev)
+    runs, epochs, grid2 = stream_runs(files, ev, batch_runs=4)
+    assert grid2 == grid and grid["filters"]["off"]["scored_at"] == "own steps"
+    assert grid["filters"]["on"]["scored_at"] == "grid"
+    for c in whole.columns:
+        x, y = whole[c].to_numpy(), runs[c].to_numpy()
+        if x.dtype.kind == "f":
+            np.testing.assert_allclose(y, x, rtol=1e-12, err_msg=c)
+        else:
+            np.testing.assert_array_equal(y, x, err_msg=c)
+    a = consistency(whole, store, traj, ids, [0, 1, 2], lf=pl.concat(parts, how="diagonal"))
+    b = consistency(runs, store, traj, ids, [0, 1, 2], epochs=epochs)
+    _same(a, b)
+    assert a[0]["nees_epochs"] > 250 and a[1]["nis_gps_epochs"] > 30
