@@ -189,8 +189,11 @@ FUSION_TRUTH = ("t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x"
                 "q_w", "roll", "pitch", "yaw", "lat", "lon", "alt")
 
 #: the estimates table's format: 2 adds ``output_rate_hz`` (rows at a stored rate) and
-#: leaves out the columns derivable from others (:func:`estimates_table`)
+#: leaves out :data:`NOT_STORED`
 ESTIMATES_FORMAT = 2
+#: columns of :func:`estimates_table` a stored table leaves out: ``frames.earth.
+#: ned_to_geodetic`` of ``pos_*`` about the metadata's ``origin`` (:func:`geodetic_of`)
+NOT_STORED = ("lat", "lon", "alt")
 
 
 def load_trajectory(store, traj_id, columns=None):
@@ -348,8 +351,7 @@ def estimates_table(out, traj, imu_table=None):
     truth and their NEES) and the NEES's degrees of freedom.
 
     Row by row: the table of some steps is those rows of the table of every step.  The
-    geodetic position is not a column: it is ``frames.earth.ned_to_geodetic`` of ``pos_*``
-    about the ``origin`` in the file's metadata (:func:`geodetic_of`)."""
+    geodetic position ``lat, lon, alt`` is not stored (:data:`NOT_STORED`)."""
     cols = {"t": out.t}
     for i, a in enumerate(("pos_n", "pos_e", "pos_d")):
         cols[a] = out.pos_n[:, i]
@@ -362,6 +364,8 @@ def estimates_table(out, traj, imu_table=None):
         (len(out.t), 3), np.nan)
     for i, a in enumerate(("roll", "pitch", "yaw")):
         cols[a] = rpy[:, i]
+    lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
+    cols["lat"], cols["lon"], cols["alt"] = np.degrees(lat), np.degrees(lon), h
     sd = np.sqrt(np.abs(np.diagonal(out.P, axis1=1, axis2=2)))
     cols["pos_ne_cov"] = out.P[:, 0, 1]  # for horizontal protection levels
     for i, a in enumerate(("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d")):
@@ -537,6 +541,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
                 "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
                                                         **(selection or {})}.items()}}
         path = store.estimates_path(traj_id, seed, filter_id)
+        stored = {k: v for k, v in stored.items() if k not in NOT_STORED}
         write_table(path, table_from_columns(stored, meta, float32=_float32(stored)),
                     plain=EVALUATED_COLUMNS)
         res.path = path
