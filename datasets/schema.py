@@ -42,18 +42,19 @@ MEASUREMENTS_FORMAT = 2
 #: (lossless), or where it is 0 (no quantization) the ``fallback`` step (None: the column
 #: stays float); ``("of", param, factor, fallback)``, ``factor`` times a parameter (the
 #: fallback where it is 0).  GPS and baro steps are 1e-4 of the default models' noise or
-#: finer (2.5 m and 0.1 m/s, 0.2 m); the true biases' a thousandth of the IMU's bias
-#: stability (DESIGN.md, Throughput and store size).
+#: finer (2.5 m and 0.1 m/s, 0.2 m, 0.3 uT); the true biases' a hundredth of the IMU's
+#: bias stability (DESIGN.md, Throughput and store size).
 FIXED_POINT = {
     "imu": {**{f"acc_{a}": ("exact", "accel_resolution", None) for a in "xyz"},
             **{f"gyr_{a}": ("exact", "gyro_resolution", None) for a in "xyz"},
-            **{f"acc_bias_{a}": ("of", "accel_bias_instability", 1e-3, 1e-6) for a in "xyz"},
-            **{f"gyr_bias_{a}": ("of", "gyro_bias_instability", 1e-3, 1e-8) for a in "xyz"}},
+            **{f"acc_bias_{a}": ("of", "accel_bias_instability", 1e-2, 1e-5) for a in "xyz"},
+            **{f"gyr_bias_{a}": ("of", "gyro_bias_instability", 1e-2, 1e-7) for a in "xyz"}},
     "gps": {"pos_n": 1e-4, "pos_e": 1e-4, "pos_d": 1e-4,  # m
             # m/s: float32's resolution at 8-16 m/s (the filters' velocity updates are
             # sensitive: 1e-4 moved the racetrack EKF's RMSE by 1.5e-4, this by 6e-6)
             "vel_n": 1e-6, "vel_e": 1e-6, "vel_d": 1e-6},
     "baro": {"alt": ("exact", "quantization_m", 1e-4), "bias": 1e-4, "pressure": 1e-3},
+    "mag": {f"mag_{a}": 1e-10 for a in "xyz"},  # T: 1e-4 uT, the noise is 0.3 uT
 }
 #: columns a format-2 generation leaves out (derivable from the others and the truth: the
 #: GPS's ``lat, lon, alt`` by ``sensors.gps.geodetic``, ``err_*`` as ``pos_*`` less the
