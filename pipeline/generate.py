@@ -12,6 +12,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
+from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, fixed_point
 from uavfusion.datasets.store import (
     Store,
     metadata_or_reason,
@@ -23,8 +24,9 @@ from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.truth.simulate import load_truth
 
-#: columns stored as float32 (their noise is far above float32's resolution); the rest,
-#: time and geodetic coordinates, stay float64
+#: columns stored as float32 (their noise is far above float32's resolution) unless stored
+#: in fixed point (datasets.schema.FIXED_POINT); the rest, time and geodetic coordinates,
+#: stay float64
 FLOAT32 = {
     "imu": {f"{q}_{a}" for q in ("acc", "gyr", "acc_bias", "gyr_bias") for a in "xyz"},
     "gps": {"pos_n", "pos_e", "pos_d", "alt", "vel_n", "vel_e", "vel_d", "eph", "epv",
@@ -95,7 +97,11 @@ def _todo(store, traj_id, seed, config, force, healed, stored=None):
     return todo
 
 
-def write_seed(store, traj_id, seed, config, truth, sensors):
+def write_seed(store, traj_id, seed, config, truth, sensors, *, fixed=True):
+    """Generate and store the ``sensors`` of one seed: the noisy columns in fixed point
+    (:func:`uavfusion.datasets.schema.fixed_point`, format 2), or with ``fixed=False`` as
+    format 1 did (float32, the GPS's ``err_*`` kept); the faults' truth errors float32, their
+    drawn windows in the metadata.  The seed is published last."""
     from uavfusion.sensors.faults import FAULT_COLUMNS
 
     realized = {}
@@ -107,9 +113,14 @@ def write_seed(store, traj_id, seed, config, truth, sensors):
                 "preset": spec.preset or ""}
         if name in realized:  # the faults' drawn windows: the truth of when each acted
             meta["faults"] = realized[name]
+        steps = {}
+        if fixed:
+            cols, steps = fixed_point(name, cols, spec.params)
+            meta.update(store_format=MEASUREMENTS_FORMAT, fixed_point=steps)
+        faulty = set(FAULT_COLUMNS.get(name, ())) & set(cols)
+        float32 = (set(FLOAT32.get(name, ())) | faulty) - set(steps)
         write_table(store.measurement_path(traj_id, seed, name),
-                    table_from_columns(cols, meta, float32=FLOAT32.get(name, set())
-                                       | set(FAULT_COLUMNS[name]) & set(cols)))
+                    table_from_columns(cols, meta, float32=float32))
     store.publish_seed(traj_id, seed)
 
 
