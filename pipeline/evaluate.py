@@ -406,7 +406,8 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
             df.lazy().group_by("run").agg(pl.len().alias("_rows"), *_aggs(ev, cols, "every")),
             scored.lazy().group_by("run").agg(*_aggs(ev, cols, "scored"))])
         per = every.join(sc, on="run", how="left").with_columns(
-            pl.col(c).fill_null(0) for c in (*_COUNTS, *INTEGRITY_COUNTS) if c in sc.columns)
+            pl.col(c).fill_null(0) for c in dict.fromkeys((*_COUNTS, *INTEGRITY_COUNTS))
+            if c in sc.columns)
         rows_out.append(per.select("run", *[a.meta.output_name()  # per_run's order
                                             for a in _aggs(ev, cols)]))
         keys = [("nees", "tk_ms", scored)] if "nees" in cols else []

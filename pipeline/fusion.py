@@ -14,10 +14,16 @@ import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from uavfusion.datasets.schema import MEASUREMENTS_FORMAT
-from uavfusion.datasets.store import read_columns, read_metadata, table_from_columns, write_table
+from uavfusion.datasets.store import (
+    is_remote,
+    parquet_metadata,
+    read_columns,
+    read_metadata,
+    table_from_columns,
+    write_table,
+)
 from uavfusion.filters import base
 from uavfusion.filters.model import assumed_from_params, maneuver_psd
 from uavfusion.frames import UavfusionError
@@ -229,10 +235,13 @@ def _truth_columns(path, columns):
     """The ``columns`` (those the file has) of a truth table, read-only, kept for the next
     job of the same worker while the file is unchanged (the truth of a 10-minute flight is
     a sixth of a job's reading)."""
+    if is_remote(path):  # an object's listing has no cheap change stamp: read it
+        have = parquet_metadata(path).schema.names
+        return read_columns(path, [c for c in columns if c in have])
     st = path.stat()
     key = (str(path), st.st_mtime_ns, st.st_size, columns)
     if key not in _TRUTH_CACHE:
-        have = pq.read_schema(path).names
+        have = parquet_metadata(path).schema.names
         truth = read_columns(path, [c for c in columns if c in have])
         for v in truth.values():
             v.setflags(write=False)
@@ -275,7 +284,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
         path = store.measurement_path(traj.traj_id, seed, name)
         want = STREAM_COLUMNS.get(name)
         if want is not None:
-            stored = set(pq.read_schema(path).names)
+            stored = set(parquet_metadata(path).schema.names)
             want = [c for c in want if c in stored]
         cols = read_columns(path, want)
         meta = read_metadata(path)
