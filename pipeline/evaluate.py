@@ -87,6 +87,8 @@ from uavfusion.pipeline.scoring import (
     fault_protection_levels,
     grid_phrase,
     protection_levels,
+    rms,
+    rmse_metrics,
 )
 
 DOFS = {"gps": 6, "baro": 1, "mag": 1}
@@ -283,8 +285,7 @@ def _scored(on_grid, rate_hz, run=()):
             (k * (1e3 / rate_hz)).round().cast(pl.Int64).alias("tk_ms")]
 
 
-def _rms(expr):
-    return (expr**2).mean().sqrt()
+_rms = rms
 
 
 def _mean(expr):
@@ -466,14 +467,7 @@ def _aggs(ev, names, part="all"):
     e_h, hpl, vpl = c("e_h"), c("hpl"), c("vpl")
     ed = c("e_d").abs()
     aggs = [
-        _rms(c("e_n")).alias("rmse_pos_n"), _rms(c("e_e")).alias("rmse_pos_e"),
-        _rms(c("e_d")).alias("rmse_pos_d"), _rms(e_h).alias("rmse_pos_h"),
-        _rms(c("e_d")).alias("rmse_pos_v"),
-        (e_h**2 + c("e_d") ** 2).mean().sqrt().alias("rmse_pos_3d"),
-        (c("ev_n") ** 2 + c("ev_e") ** 2 + c("ev_d") ** 2).mean().sqrt().alias("rmse_vel_3d"),
-        (_rms(c("e_roll")) * 180 / np.pi).alias("rmse_roll_deg"),
-        (_rms(c("e_pitch")) * 180 / np.pi).alias("rmse_pitch_deg"),
-        (_rms(c("e_yaw")) * 180 / np.pi).alias("rmse_yaw_deg"),
+        *rmse_metrics(c, e_h),
         _mean(c("nees")).alias("mean_nees"),
         (hpl <= ah).mean().alias("availability_h"),
         (vpl <= av).mean().alias("availability_v"),

@@ -648,16 +648,28 @@ def _nanmean(x):
 
 
 def error_metrics(cols):
-    """RMSE of the ``err_*`` columns (NaN rows left out): position N, E, D, horizontal, 3D
-    (m), velocity 3D (m/s), roll, pitch, yaw (deg) where the attitude was estimated."""
-    dp = np.column_stack([cols["err_pos_n"], cols["err_pos_e"], cols["err_pos_d"]])
-    dv = np.column_stack([cols["err_vel_n"], cols["err_vel_e"], cols["err_vel_d"]])
-    m = {"rmse_pos_n": _rms(dp[:, 0]), "rmse_pos_e": _rms(dp[:, 1]),
-         "rmse_pos_d": _rms(dp[:, 2]), "rmse_pos_h": _rms(dp[:, :2]), "rmse_pos_3d": _rms(dp),
-         "rmse_vel_3d": _rms(dv)}
-    if np.any(np.isfinite(cols["err_roll"])):
+    """The RMSE metrics of one run (:func:`~uavfusion.pipeline.scoring.rmse_metrics`, the
+    evaluation's) over its ``err_*`` columns, every step with a position error (an imported
+    log's steps far from its reference have none); the attitude's where it was estimated."""
+    import polars as pl
+
+    from uavfusion.pipeline.scoring import rmse_metrics
+
+    short = {"e_n": "err_pos_n", "e_e": "err_pos_e", "e_d": "err_pos_d", "ev_n": "err_vel_n",
+             "ev_e": "err_vel_e", "ev_d": "err_vel_d", "e_roll": "err_roll",
+             "e_pitch": "err_pitch", "e_yaw": "err_yaw"}
+    df = pl.DataFrame({k: np.asarray(cols[v], float) for k, v in short.items()})
+    df = df.filter(pl.col("e_n").is_not_nan())
+    if not df.height:
+        return {m: float("nan") for m in ("rmse_pos_n", "rmse_pos_e", "rmse_pos_d",
+                                          "rmse_pos_h", "rmse_pos_v", "rmse_pos_3d",
+                                          "rmse_vel_3d")}
+    e_h = (pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt()
+    m = {k: float(v) for k, v in df.select(rmse_metrics(pl.col, e_h)).row(0,
+                                                                          named=True).items()}
+    if not np.any(np.isfinite(cols["err_roll"])):  # no attitude estimated
         for a in ("roll", "pitch", "yaw"):
-            m[f"rmse_{a}_deg"] = float(np.degrees(_rms(cols[f"err_{a}"])))
+            del m[f"rmse_{a}_deg"]
     return m
 
 

@@ -8,6 +8,29 @@ import polars as pl
 from scipy import stats
 
 
+def rms(expr):
+    """Root mean square of a polars expression."""
+    return (expr**2).mean().sqrt()
+
+
+def rmse_metrics(c, e_h):
+    """The RMSE metrics of a run, the one definition the evaluation (per run, over its
+    scored rows) and ``uavfusion fuse`` (one run, every step) share: ``c(name)`` gives the
+    error columns ``e_n, e_e, e_d`` (m), ``ev_n, ev_e, ev_d`` (m/s), ``e_roll, e_pitch,
+    e_yaw`` (rad) as polars expressions, ``e_h`` the horizontal error.  Position N, E, D,
+    horizontal, vertical, 3D (m), velocity 3D (m/s), roll, pitch, yaw (deg)."""
+    return [
+        rms(c("e_n")).alias("rmse_pos_n"), rms(c("e_e")).alias("rmse_pos_e"),
+        rms(c("e_d")).alias("rmse_pos_d"), rms(e_h).alias("rmse_pos_h"),
+        rms(c("e_d")).alias("rmse_pos_v"),
+        (e_h**2 + c("e_d") ** 2).mean().sqrt().alias("rmse_pos_3d"),
+        (c("ev_n") ** 2 + c("ev_e") ** 2 + c("ev_d") ** 2).mean().sqrt().alias("rmse_vel_3d"),
+        (rms(c("e_roll")) * 180 / np.pi).alias("rmse_roll_deg"),
+        (rms(c("e_pitch")) * 180 / np.pi).alias("rmse_pitch_deg"),
+        (rms(c("e_yaw")) * 180 / np.pi).alias("rmse_yaw_deg"),
+    ]
+
+
 def protection_levels(lf, ev):
     """``lf`` with ``hpl`` and ``vpl`` (m) for the integrity risk of ``ev``:
     ``HPL = sqrt(-2 ln IR) sigma_major`` with ``sigma_major`` the major semi-axis of the
