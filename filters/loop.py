@@ -19,7 +19,8 @@ Those two are all a new filter must write.  The hooks a filter may override, wit
 defaults: ``initialize(x, P)`` (sets ``x``, ``P``), ``nis(z, H, R)`` (against ``x``, ``P``),
 ``reset(z, R)`` (re-initialize from a fix: :func:`~uavfusion.filters.kinematic.reset_to_fix`),
 ``position()`` (``x[:3]``, for the baro's curvature correction), ``end_step(k)`` (after the
-step's measurements), ``estimate()`` (``x``, ``P`` buffered for step ``k``) and
+step's measurements), ``estimate()`` (``x``, ``P`` buffered for step ``k``, in the order
+``output_order`` maps to the model's) and
 ``finish(out)`` (extras on the :class:`~uavfusion.filters.base.Output`).
 """
 
@@ -49,6 +50,8 @@ class KinematicFilter:
     #: (:mod:`uavfusion.filters.smoother`: a linear filter's estimate and covariance)
     record_smoother = False
     smoothable = True  #: the estimate is a linear filter's: the KF's RTS smooths it
+    #: a permutation taking the order :meth:`estimate` returns to the model's (None: same)
+    output_order = None
 
     def __init__(self, config, assumed, rng=None):
         self.config, self.assumed = config, assumed
@@ -140,6 +143,9 @@ class KinematicFilter:
                 self.update(z, H, R)
             self.end_step(k)
             X[k], P[k] = self.estimate()
+        if self.output_order is not None:  # the filter's own state order, to the model's
+            o = self.output_order
+            X, P = X[:, o], P[:, o][:, :, o]
         out = kinematic_output(cfg, streams, np.array(times), X, P, nis, rej, resets)
         if Fs is not None:
             out.extras["smoother"] = {

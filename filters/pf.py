@@ -251,6 +251,7 @@ class PF(KinematicFilter):
         self.mean_z, self.C_z = _moments(self.Z, self.w)
         self.resampler = resample.METHODS[self.config.resample]
         self.ess, self.clouds = [], []
+        self._H = {}  # each model's H in the PF's order, once
         self._begin(self._identity)
 
     _identity = (np.eye(10), np.eye(10) * 1e-10)  #: the first step: nothing moves
@@ -267,12 +268,24 @@ class PF(KinematicFilter):
 
     def _begin(self, FQ):
         """Start a step: each particle's joint (x, l) prediction has its own mean F z and
-        one shared covariance Sig; the mixture's moments follow from the cloud's."""
-        self.F, Q = FQ
-        Fl = self.F[:, NS:]
-        self.Sig = Fl @ self.Pl @ Fl.T + Q
+        one shared covariance Sig (:meth:`_sig`); the mixture's moments follow from the
+        cloud's."""
+        self.F, self.Q = FQ
         self.moved = FQ is not self._identity
-        self.pred, self.Hs, self.zs, self.Rs, self.fix = None, [], [], [], None
+        self.Sig = self.pred = None
+        self.Hs, self.zs, self.Rs, self.fix = [], [], [], None
+
+    def _sig(self):
+        if self.Sig is None:
+            Fl = self.F[:, NS:]
+            self.Sig = Fl @ self.Pl @ Fl.T + self.Q
+        return self.Sig
+
+    def _order(self, H):
+        Hp = self._H.get(id(H))
+        if Hp is None or Hp[0] is not H:
+            Hp = self._H[id(H)] = (H, H[:, ORDER])
+        return Hp[1]
 
     def predict(self, F, Q):
         self._begin((F, Q))
@@ -280,7 +293,7 @@ class PF(KinematicFilter):
     def _predicted(self):
         if self.pred is None:
             mean = self.F @ self.mean_z
-            self.pred = mean, self.F @ self.C_z @ self.F.T + self.Sig
+            self.pred = mean, self.F @ self.C_z @ self.F.T + self._sig()
         return self.pred
 
     def position(self):
@@ -288,14 +301,14 @@ class PF(KinematicFilter):
 
     def nis(self, z, H, R):
         mean, Pp = self._predicted()
-        H = H[:, ORDER]
+        H = self._order(H)
         y = z - H @ mean
         return float(y @ np.linalg.solve(H @ Pp @ H.T + R, y))
 
     def update(self, z, H, R):
         if self.fix is not None:
             return  # the cloud is re-drawn at this step's fix: nothing is fused into it
-        self.Hs.append(H[:, ORDER]), self.zs.append(z), self.Rs.append(R)
+        self.Hs.append(self._order(H)), self.zs.append(z), self.Rs.append(R)
 
     def reset(self, z, R):
         # locked out by the gate: the cloud moves without this step's measurements and is
@@ -306,11 +319,12 @@ class PF(KinematicFilter):
 
     def end_step(self, k):
         cfg, rng, N = self.config, self.rng, self.config.particles
-        Z, Sig, F, Hs = self.Z, self.Sig, self.F, self.Hs
+        Z, F, Hs = self.Z, self.F, self.Hs
         if not self.moved and not Hs and self.fix is None:  # the first step, nothing to fuse
             self._keep()
             self._begin(self._identity)
             return
+        Sig = self._sig()
         eps = rng.standard_normal((NS, N))
         none1, none2 = np.zeros(0), np.zeros((0, 10))
         if not Hs:
@@ -376,10 +390,13 @@ class PF(KinematicFilter):
             self.clouds.append((self.Z[NS:NS + 3].T.astype(np.float32),
                                 self.w.astype(np.float32)))
 
+    #: the loop buffers the PF's order and maps it to the KF's after the run
+    output_order = BACK
+
     def estimate(self):
         C = self.C_z.copy()
         C[NS:, NS:] += self.Pl
-        return self.mean_z[BACK], C[np.ix_(BACK, BACK)]
+        return self.mean_z, C
 
     def finish(self, out):
         out.extras["ess"] = np.array(self.ess)
