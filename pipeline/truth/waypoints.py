@@ -31,9 +31,18 @@ def _items_to_points(items, home, path):
     supported = ", ".join(f"{k} {v}" for k, v in {**NAV, CHANGE_SPEED: "change_speed"}.items())
     for label, cmd, frame, p in items:
         if cmd == CHANGE_SPEED:
+            # param1: speed type (0 airspeed, 1 ground speed; 2, 3 climb / descent speed,
+            # which a route of horizontal legs does not use); param2: the speed, -1 "no
+            # change", -2 "back to the default"
+            if p[0] is not None and int(p[0]) in (2, 3):
+                continue
+            if p[1] is not None and float(p[1]) in (-1.0, -2.0):
+                speed = 0.0 if float(p[1]) == -2.0 else speed
+                continue
             if p[1] is None or not p[1] > 0:
                 raise UavfusionError(f"{path}: {label} (`params`): change_speed needs a speed "
-                                     f"> 0 in param2, got {p[1]!r}")
+                                     f"> 0 (or -1: no change, -2: default) in param2, got "
+                                     f"{p[1]!r}")
             speed = float(p[1])
             continue
         if cmd not in NAV:
@@ -59,6 +68,8 @@ def _items_to_points(items, home, path):
                                  f" {lat}, {lon}")
         if FRAMES[frame] == "relative":
             alt += home[2]
+        if cmd == 21:  # the autopilots land on the ground whatever the item's altitude
+            alt = home[2]
         if cmd == 22 and (lat, lon) != (here[0], here[1]):
             points.append([here[0], here[1], alt, speed])  # climb first, then fly
         if cmd == 21:

@@ -17,7 +17,7 @@
 * gusts: ``A (1 - cos(2 pi (t - t_s) / duration_s)) / 2`` during ``[t_s, t_s + duration]``.
 
 The turbulence realization is part of the trajectory (the truth is stored per trajectory):
-it is drawn from ``numpy.random.default_rng([wind.seed, DRYDEN_STREAM])``.
+it is drawn from ``numpy.random.default_rng([wind.seed, DRYDEN_STREAM, axis])``.
 """
 
 import numpy as np
@@ -57,7 +57,9 @@ def steady(wind, h_agl):
 
 def dryden_parameters(level, h_agl):
     """Sigma ``(3,)`` (m/s) and length scales ``(3,)`` (m) of u, v, w for the turbulence
-    ``level`` at the height ``h_agl`` (m), MIL-F-8785C low altitude."""
+    ``level`` at the height ``h_agl`` (m), MIL-F-8785C low altitude (below 1000 ft; above,
+    the 1000 ft values are kept: the medium/high-altitude exceedance model is not
+    implemented)."""
     h = float(np.clip(h_agl / FT, 10.0, 1000.0))
     s_w = 0.1 * W20_KT[level] * KNOT
     k = 0.177 + 0.000823 * h
@@ -69,9 +71,13 @@ def dryden_parameters(level, h_agl):
 def dryden(n, dt, sigma, length, speed, rng):
     """Dryden turbulence ``(n, 3)`` (m/s), axes u, v, w, at steps of ``dt`` (s), for the
     air-relative ``speed`` (m/s); the filters start in their stationary state (a warm-up of
-    ten correlation times is run and dropped)."""
+    ten correlation times is run and dropped).  ``rng``: a Generator, or one per axis (3,)
+    (then an axis's series does not depend on ``n`` beyond its own samples: a longer flight
+    extends the same turbulence)."""
+    rngs = rng if isinstance(rng, list | tuple) else [rng] * 3
     out = np.empty((n, 3))
     for j in range(3):
+        rng = rngs[j]
         tau = length[j] / speed
         if j == 0:
             num, den = [sigma[j] * np.sqrt(2 * tau)], [tau, 1.0]
@@ -97,8 +103,13 @@ def gusts(wind, t):
 
 
 def wind_field(spec, t, h, yaw, v_n):
-    """The wind ``(n, 3)`` NED (m/s) along the flight: steady at the height, turbulence
-    (turned from the heading axes) and gusts.  Zeros without a ``[wind]`` table."""
+    """The wind ``(n, 3)`` NED (m/s) along the flight: steady at the height, turbulence and
+    gusts.  Zeros without a ``[wind]`` table.
+
+    The turbulence's u axis is the direction of the mean air-relative horizontal velocity
+    (MIL-HDBK-1797: along the relative mean wind), so the field does not turn with the
+    vehicle (a copter yawing in place); with no mean relative motion, the steady wind's
+    direction; the yaw (rad, (n,)) only where both vanish."""
     n = len(t)
     if spec.wind is None:
         return np.zeros((n, 3))
@@ -108,9 +119,17 @@ def wind_field(spec, t, h, yaw, v_n):
     if w.turbulence != "none" and n > 1:
         speed = max(float(np.median(np.linalg.norm(v_n - out, axis=1))), 1.0)
         sigma, length = dryden_parameters(w.turbulence, float(np.median(h_agl)))
-        rng = np.random.default_rng([w.seed, DRYDEN_STREAM])
+        rng = [np.random.default_rng([w.seed, DRYDEN_STREAM, j]) for j in range(3)]
         uvw = dryden(n, float(t[1] - t[0]), sigma, length, speed, rng)
-        c, s = np.cos(yaw), np.sin(yaw)
+        rel = np.median(np.asarray(v_n, float)[:, :2] - out[:, :2], axis=0)
+        mean_w = np.median(out[:, :2], axis=0)
+        if np.hypot(*rel) > 0.1:
+            axis = np.arctan2(rel[1], rel[0])
+        elif np.hypot(*mean_w) > 0.1:
+            axis = np.arctan2(mean_w[1], mean_w[0])
+        else:
+            axis = float(np.median(yaw))
+        c, s = np.cos(axis), np.sin(axis)
         out[:, 0] += c * uvw[:, 0] - s * uvw[:, 1]
         out[:, 1] += s * uvw[:, 0] + c * uvw[:, 1]
         out[:, 2] += uvw[:, 2]

@@ -153,7 +153,7 @@ def _plan(tmp_path, edit):
      r"bad.plan: mission.items\[4\] \(`type`\): only SimpleItem"),
     (lambda p: p["mission"].pop("plannedHomePosition"),
      r"bad.plan: `mission.plannedHomePosition` must be"),
-    (lambda p: p["mission"]["items"][1]["params"].__setitem__(1, -1),
+    (lambda p: p["mission"]["items"][1]["params"].__setitem__(1, 0),
      r"bad.plan: mission.items\[1\] \(`params`\): change_speed needs a speed"),
 ])
 def test_bad_plan_files_give_one_line_naming_file_and_field(tmp_path, edit, expect):
@@ -189,3 +189,27 @@ def test_bad_waypoints_files_and_specs(tmp_path):
     with pytest.raises(UavfusionError, match=r"waypoint 0 lies inside the turn"):
         simulate(spec_from_toml(spec.replace("[[40.42, -3.6, 650.0]", "[[40.4, -3.598, 600.0]"),
                                 "p.toml"))
+
+
+def test_change_speed_keeps_its_mavlink_meanings_and_land_goes_to_the_ground(tmp_path):
+    # DO_CHANGE_SPEED (178): param2 -1 "no change", -2 "the default"; param1 2/3 are climb
+    # and descent speeds, not the legs'; a LAND item's altitude is ignored by the autopilots
+    # (they land on the ground): the route ends at the home altitude
+    lines = ["QGC WPL 110",
+             "0\t1\t0\t16\t0\t0\t0\t0\t47.3977\t8.5456\t488.0\t1",
+             "1\t0\t3\t22\t0\t0\t0\t0\t0\t0\t30\t1",
+             "2\t0\t3\t178\t1\t6\t-1\t0\t0\t0\t0\t1",
+             "3\t0\t3\t16\t0\t2\t0\t0\t47.3987799\t8.5456000\t30\t1",
+             "4\t0\t3\t178\t1\t-1\t-1\t0\t0\t0\t0\t1",
+             "5\t0\t3\t178\t2\t3\t-1\t0\t0\t0\t0\t1",
+             "6\t0\t3\t16\t0\t2\t0\t0\t47.3987799\t8.5475876\t40\t1",
+             "7\t0\t0\t21\t0\t0\t0\t0\t47.3987799\t8.5475876\t0\t1"]
+    f = tmp_path / "m.waypoints"
+    f.write_text("\n".join(lines) + "\n")
+    points, _ = read_wpl(f, 0.0)
+    speeds = [p[3] for p in points]
+    assert speeds[-3:] == [6.0, 6.0, 6.0]  # -1 kept 6 m/s, the climb speed did not apply
+    assert points[-1][2] == 488.0  # landed at home's altitude, not at 0 m MSL
+    lines[4] = "4\t0\t3\t178\t1\t-2\t-1\t0\t0\t0\t0\t1"
+    f.write_text("\n".join(lines) + "\n")
+    assert read_wpl(f, 0.0)[0][-1][3] == 0.0  # -2: back to the default (the segment's)

@@ -185,3 +185,44 @@ def test_bad_wind_keys_name_the_key():
     with pytest.raises(UavfusionError, match="unknown key `speed` in \\[wind\\]"):
         spec_from_toml(text.replace("speed_mps = 5.0", "speed = 5.0"), "x.toml")
     assert E.OMEGA_IE > 0
+
+
+COPTER = """
+name = "gusty_hover"
+rate_hz = 100
+earth = "flat"
+[start]
+lat_deg = 40.4
+lon_deg = -3.6
+alt_m = 600.0
+speed_mps = 0.0
+heading_deg = 0.0
+[vehicle]
+type = "multirotor"
+[wind]
+speed_mps = 8.0
+from_deg = 0.0
+ground_alt_m = 550.0
+turbulence = "moderate"
+[[segment]]
+type = "hover"
+duration_s = 10
+{yaw}[[segment]]
+type = "hover"
+duration_s = 30
+"""
+
+
+def test_turbulence_does_not_turn_with_a_copter_yawing_in_place():
+    # the field's axes are the relative mean wind's (MIL-HDBK-1797), not the vehicle's:
+    # a copter turning 180 deg where it hovers sees the same gusts in NED (they flipped
+    # sign when the axes followed the yaw)
+    still = simulate(spec_from_toml(COPTER.format(yaw=""), "c.toml"))[0]
+    yawed = simulate(spec_from_toml(COPTER.format(
+        yaw='[[segment]]\ntype = "yaw"\nheading_change_deg = 180\n'), "c.toml"))[0]
+    n = min(len(still["t"]), len(yawed["t"]))
+    assert np.abs(np.degrees(yawed["yaw"][-1])) > 170.0
+    k = slice(0, n)
+    for c in ("wind_n", "wind_e", "wind_d"):
+        np.testing.assert_allclose(yawed[c][k], still[c][k], atol=1e-12, err_msg=c)
+    assert still["wind_n"].std() > 0.3  # turbulent
