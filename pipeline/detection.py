@@ -163,7 +163,9 @@ def false_alarms(cols, faults, gate_prob):
 
 def time_to_detect(cols, faults):
     """Per injected fault: ``sensor``, ``kind``, ``start_s``, ``end_s``, ``detected``,
-    ``t_detect`` and ``ttd_s`` (NaN when missed), ``by`` (the sensor whose gate fired)."""
+    ``t_detect`` and ``ttd_s`` (NaN when missed), ``by`` (the sensor whose gate fired) and
+    ``updates``, the gated updates in the fault's window (what a blind gate would also
+    "detect" by chance with probability ``1 - gate_prob^updates``)."""
     t = np.asarray(cols["t"], float)
     out = []
     for f in faults:
@@ -171,19 +173,24 @@ def time_to_detect(cols, faults):
             out.append(_outage(t, cols, f))
             continue
         by = AIDING if f["sensor"] == "imu" else (f["sensor"],)
-        best, who = np.inf, ""
+        best, who, updates = np.inf, "", 0
+        window = (t >= f["start_s"]) & (t < f["end_s"] + DETECT_GRACE_S)
         for s in by:
             if f"{s}_rejected" not in cols:
                 continue
             rej = np.asarray(cols[f"{s}_rejected"], bool)
-            k = np.flatnonzero(rej & (t >= f["start_s"]) & (t < f["end_s"] + DETECT_GRACE_S))
+            if f"{s}_nis" in cols:
+                updates += int(np.sum(np.isfinite(np.asarray(cols[f"{s}_nis"], float))
+                                      & window))
+            k = np.flatnonzero(rej & window)
             if len(k) and t[k[0]] < best:
                 best, who = float(t[k[0]]), s
         det = bool(np.isfinite(best))
         out.append({"sensor": f["sensor"], "kind": f["kind"], "start_s": f["start_s"],
                     "end_s": f["end_s"], "detected": det,
                     "t_detect": best if det else float("nan"),
-                    "ttd_s": best - f["start_s"] if det else float("nan"), "by": who})
+                    "ttd_s": best - f["start_s"] if det else float("nan"), "by": who,
+                    "updates": updates})
     return out
 
 

@@ -466,8 +466,12 @@ def _aggs(ev, names, part="all"):
 
     e_h, hpl, vpl = c("e_h"), c("hpl"), c("vpl")
     ed = c("e_d").abs()
+    rmse = rmse_metrics(c, e_h)
+    # the integrity counts leave NaN errors out, as the Stanford diagram does (a NaN
+    # compares greater than any number in polars)
+    e_h, ed = e_h.fill_nan(None), ed.fill_nan(None)
     aggs = [
-        *rmse_metrics(c, e_h),
+        *rmse,
         _mean(c("nees")).alias("mean_nees"),
         (hpl <= ah).mean().alias("availability_h"),
         (vpl <= av).mean().alias("availability_v"),
@@ -932,12 +936,18 @@ def detection_summary(exp, store, traj_id, filter_ids, exp_dir=None):
             row["false_alarms"][s] = {"updates": n, "rejected": k,
                                       "rate": k / n if n else float("nan"),
                                       "ci95": list(D.clopper_pearson(k, n)),
+                                      "ci99": [lo, hi],
                                       "as_stated": bool(n) and lo <= p <= hi}
         for key, ds in ttd.items():
             t = np.array([d["ttd_s"] for d in ds if d["detected"]])
+            # a gate blind to the fault still rejects 1 - gate_prob of the window's
+            # updates: the fraction "detected" by chance alone, to read the count against
+            chance = [1.0 - gates[fid] ** d.get("updates", 0) for d in ds
+                      if d["kind"] != "outage"]
             row["faults"][key] = {
                 "injected": len(ds), "detected": len(t),
                 "detected_ci95": list(D.clopper_pearson(len(t), len(ds))),
+                "detected_by_chance": float(np.mean(chance)) if chance else 0.0,
                 "ttd_mean_s": float(t.mean()) if len(t) else None,
                 "ttd_median_s": float(np.median(t)) if len(t) else None,
                 "ttd_max_s": float(t.max()) if len(t) else None}
@@ -1041,10 +1051,12 @@ def format_faults(summary):
     det = summary.get("detection") or []
     if det:
         lines.append("detection (the gate as fault detector; false alarms outside fault "
-                     "windows, 95 % Clopper-Pearson):")
+                     "windows, 99 % Clopper-Pearson, the interval the stated rate is tested "
+                     "against; 'by chance': the fraction a gate blind to the fault would "
+                     "flag in the same windows):")
     for d in det:
         fa = "  ".join(f"{s} {v['rejected']}/{v['updates']} = {_num(v['rate']):.2g} "
-                       f"[{_num(v['ci95'][0]):.2g}, {_num(v['ci95'][1]):.2g}]"
+                       f"[{_num(v['ci99'][0]):.2g}, {_num(v['ci99'][1]):.2g}]"
                        + ("" if v.get("as_stated", True) else " (not as stated)")
                        for s, v in d["false_alarms"].items())
         lines.append(f"  {d['filter']:12} gate {d['gate_prob']:g} (stated "
@@ -1052,7 +1064,8 @@ def format_faults(summary):
         for k, v in d["faults"].items():
             ttd = (f", time to detect mean {v['ttd_mean_s']:.2f} s, median "
                    f"{v['ttd_median_s']:.2f}, max {v['ttd_max_s']:.2f}" if v["detected"] else "")
-            lines.append(f"  {'':12} {k}: detected {v['detected']}/{v['injected']}{ttd}")
+            lines.append(f"  {'':12} {k}: detected {v['detected']}/{v['injected']} (by "
+                         f"chance {v['detected_by_chance']:.2f}){ttd}")
     if any("over_hpl" in f for f in summary["filters"]):
         lines.append("integrity, horizontal (count, rate per scored epoch [95 % "
                      "Clopper-Pearson]); fault-aware: the levels plus the GPS bias the gate "

@@ -256,11 +256,12 @@ def _faults_section(summary):
     rows = []
     for d in det:
         fa = "; ".join(f"{s} {v['rejected']}/{v['updates']} = {_fmt(v['rate'], '.3g')} "
-                       f"[{_fmt(v['ci95'][0], '.3g')}, {_fmt(v['ci95'][1], '.3g')}]"
+                       f"[{_fmt(v['ci99'][0], '.3g')}, {_fmt(v['ci99'][1], '.3g')}] (99 %)"
                        + ("" if v.get("as_stated", True) else " <b>not as stated</b>")
                        for s, v in d["false_alarms"].items())
         fl = "<br>".join(
-            f"{html.escape(k)}: {v['detected']}/{v['injected']} detected"
+            f"{html.escape(k)}: {v['detected']}/{v['injected']} detected (by chance "
+            f"{v['detected_by_chance']:.2f})"
             + (f", time to detect mean {v['ttd_mean_s']:.2f} s (median "
                f"{v['ttd_median_s']:.2f}, max {v['ttd_max_s']:.2f})" if v["detected"] else "")
             for k, v in d["faults"].items())

@@ -21,11 +21,15 @@ sensor     kind      keys
 ========== ========= ==========================================================================
 gps        step      ``offset_m`` (number along ``azimuth_deg``, or [n, e, d])
 gps        ramp      ``rate_mps`` (number along ``azimuth_deg``, or [n, e, d]): error
-                     ``rate (t - start)``
+                     ``rate (t - start)`` in position only (the reported velocity stays
+                     true: a receiver dragged by a spoofer that also reports the drag is
+                     not modelled)
 gps        freeze    the fix (position, velocity) holds its last value before the start
 gps        degrade   extra white error ``sigma_h_m`` (N and E), ``sigma_v_m``; ``honest``:
                      ``eph``/``epv`` grow to match (jamming a receiver notices), else stay
-gps        multipath bursts at ``burst_rate_hz`` (Poisson), each lasting an exponential time of
+gps        multipath bursts: exponential gaps of mean ``1 / burst_rate_hz`` between the end of
+                     one burst and the start of the next (so fewer starts than a Poisson
+                     process of that rate), each lasting an exponential time of
                      mean ``burst_s``; inside a burst each fix errs by ``scale_m`` times a
                      Student-t of ``dof`` per axis (heavy-tailed)
 gps        outage    no fixes (the rows are dropped from the dense table)

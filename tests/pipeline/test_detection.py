@@ -178,6 +178,10 @@ def test_false_alarms_leave_out_the_rejections_a_fault_began():
     (m,) = time_to_detect(c, [{"sensor": "gps", "kind": "ramp", "start_s": 20.0,
                                "end_s": 30.0}])
     assert not m["detected"] and np.isnan(m["ttd_s"])
+    # the window's gated updates, against which a chance detection is read
+    # (1 - gate_prob^updates: what a gate blind to the fault flags)
+    assert m["updates"] == int((np.isfinite(c["gps_nis"]) & (c["t"] >= 20.0)
+                                & (c["t"] < 30.0)).sum()) > 0
     ev = detector_events(c, 0.99)
     assert [e["event"] for e in ev[:3]] == ["detection", "exclusion", "recovery"]
     assert ev[0]["threshold"] == pytest.approx(stats.chi2.ppf(0.99, 6))
