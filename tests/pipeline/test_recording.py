@@ -114,10 +114,12 @@ def _worker(root, traj_id, path):
 def test_recording_from_a_worker_process_is_complete(turn, tmp_path):
     store, traj_id = turn
     path = tmp_path / "worker.rrd"
-    p = mp.get_context("fork").Process(target=_worker, args=(str(store.root), traj_id,
-                                                             str(path)))
+    # spawned, as the pipeline's workers are (montecarlo.executor): a fork after other tests
+    # started threads (an S3 client's event loop, a Dask client) can deadlock on their locks
+    p = mp.get_context("spawn").Process(target=_worker, args=(str(store.root), traj_id,
+                                                              str(path)))
     p.start()
-    p.join(120)
+    p.join(300)
     assert p.exitcode == 0
     reader, rows, _ = read(path)
     assert reader.store() is not None
