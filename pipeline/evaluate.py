@@ -864,21 +864,36 @@ def fault_levels(exp, filter_ids):
     """A function adding the fault-aware protection levels ``hpl_fd``, ``vpl_fd``
     (:func:`~uavfusion.pipeline.scoring.fault_protection_levels`: each filter's gate
     misses the GPS bias it adds with probability ``P_MD``) to runs with ``hpl``, ``vpl`` and
-    ``filter_id``, for an experiment that generates its GPS (its accuracy is the model's);
-    None otherwise."""
+    ``filter_id``, for an experiment that generates its GPS (the fix accuracy each filter
+    assumes: the model's, its white part scaled by the filter's
+    ``measurement_noise_scale``); None otherwise."""
     try:
         gps = exp.sensors["gps"].params
     except KeyError:
         return None
     if not hasattr(gps, "pos_sigma_h_m"):
         return None
-    r_h = float(np.hypot(gps.pos_sigma_h_m, gps.pos_white_h_m))
-    r_v = float(np.hypot(gps.pos_sigma_v_m, gps.pos_white_v_m))
+    from uavfusion.filters.smoother import SUFFIX
+    from uavfusion.pipeline.fusion import make_filter, table_run_id
+
     lam = {fid: detectable_noncentrality(p, DOFS["gps"])
            for fid, p in _gate_probs(exp, filter_ids).items()}
-    expr = pl.col("filter_id").replace_strict(lam, default=float("nan"),
-                                              return_dtype=pl.Float64)
-    return lambda lf: fault_protection_levels(lf, expr, r_h, r_v)
+    # each filter's assumed fix accuracy: the model's Gauss-Markov part and its white part
+    # scaled as the filter's R is (measurement_noise_scale)
+    r_h, r_v = {}, {}
+    for table in exp.filters:
+        cfg, _ = make_filter(table, exp.source)
+        _, fid = table_run_id(table, exp.source, exp.selection)
+        k = float(np.sqrt(cfg.measurement_noise_scale))
+        for f in (fid, fid + SUFFIX):
+            r_h[f] = float(np.hypot(gps.pos_sigma_h_m, k * gps.pos_white_h_m))
+            r_v[f] = float(np.hypot(gps.pos_sigma_v_m, k * gps.pos_white_v_m))
+
+    def per_filter(d):
+        return pl.col("filter_id").replace_strict(d, default=float("nan"),
+                                                  return_dtype=pl.Float64)
+    return lambda lf: fault_protection_levels(lf, per_filter(lam), per_filter(r_h),
+                                              per_filter(r_v))
 
 
 def _with_levels(parts, ev, levels):

@@ -73,8 +73,9 @@ def fault_protection_levels(lf, lam, r_h, r_v):
     (``sigma_major^2``, ``pos_d_std^2``) plus the fix's own (``r_h^2``, ``r_v^2``, the
     GPS's accuracy per axis, m^2).  The position block of the 6-dof test is used alone,
     which is conservative: a position bias's NIS non-centrality with the full innovation
-    covariance is at least its value with the position block.  ``lam``: a float or a
-    polars expression per row (:func:`detectable_noncentrality` of the run's filter).
+    covariance is at least its value with the position block.  ``lam``, ``r_h``, ``r_v``:
+    floats or polars expressions per row (:func:`detectable_noncentrality` and the fix
+    accuracy of the run's filter).
     A slow ramp the filter follows keeps its innovations small: these levels do not bound
     it (the evaluation's MI/HMI against them show where)."""
     lam = lam if isinstance(lam, pl.Expr) else pl.lit(float(lam))

@@ -103,3 +103,29 @@ def test_under_a_gps_ramp_the_fault_free_level_fails_and_the_report_shows_it(run
     det = {d["filter"]: d for d in summary["detection"]}
     assert det["ekf_nogate"]["faults"]["gps ramp"]["detected"] == 0
     assert (store.root / "experiments" / exp.exp_id / "events.parquet").is_file()
+
+
+def test_fault_aware_level_uses_each_filters_assumed_fix_accuracy(tmp_path):
+    # a filter told its fixes are 4x noisier (R x 16) misses a bigger bias: its level is
+    # wider by the white part of the fix sigma it assumes
+    import polars as pl
+
+    from uavfusion.pipeline.evaluate import fault_levels
+    from uavfusion.pipeline.fusion import table_run_id
+
+    text = EXP.format(name="scaled", traj=EXAMPLES / "turn.toml", fault="").replace(
+        "gate_prob = 1.0", "measurement_noise_scale = 16.0")
+    f = tmp_path / "scaled.toml"
+    f.write_text(text)
+    exp = load_experiment(f)
+    ids = [table_run_id(t, exp.source, exp.selection) for t in exp.filters]
+    levels = fault_levels(exp, ids)
+    lf = pl.LazyFrame({"filter_id": [ids[0][1], ids[1][1]], "hpl": [1.0, 1.0],
+                       "vpl": [1.0, 1.0], "pos_n_std": [0.5, 0.5], "pos_e_std": [0.5, 0.5],
+                       "pos_d_std": [1.0, 1.0]})
+    out = levels(lf).collect()
+    gps = exp.sensors["gps"].params
+    lam = detectable_noncentrality(0.9999, 6)
+    for row, k in zip(out.iter_rows(named=True), (1.0, 4.0), strict=True):
+        r_h2 = gps.pos_sigma_h_m**2 + (k * gps.pos_white_h_m) ** 2
+        assert row["hpl_fd"] == pytest.approx(1.0 + np.sqrt(lam * (0.25 + r_h2)), rel=1e-12)
