@@ -513,7 +513,7 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
     streams, assumed, tables = load_streams(store, traj, seed, cfg.sensors, selection)
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(1):  # small matrices: BLAS threads only cost (NOTES.md)
+    with threadpool_limits(1):  # small matrices: more BLAS threads only cost time
         flt = cls(cfg, assumed, rng_for(traj_id, seed, "filter", filter_id))
         kwargs = {}
         if recorder is not None:

@@ -7,7 +7,7 @@ interrupted experiment resumes where it stopped (writes are atomic: a killed job
 partial file), and adding a filter runs only the new jobs.  Both executors are
 ``concurrent.futures`` executors (``Client.get_executor()`` for Dask), so the same code runs
 on this machine and on a cluster; workers pin BLAS to one thread (small matrices only get
-slower with more, NOTES.md).
+slower with more BLAS threads: measured on the filters).
 """
 
 import os
