@@ -26,6 +26,56 @@ def stack(d, *names):
     return np.stack([d[n] for n in names], axis=1)
 
 
+VEL, QUAT = ("vel_n", "vel_e", "vel_d"), ("q_x", "q_y", "q_z", "q_w")
+ACC, GYR = ("acc_x", "acc_y", "acc_z"), ("gyr_x", "gyr_y", "gyr_z")
+
+
+def truth_residuals(truth):
+    """How far a rotating-Earth truth table is from its own equations, every sample:
+
+    ``dv`` (n, 3) ``d(v_n)/dt - (C_nb f_b + g_n - (2 w_ie + w_en) x v_n)`` (m/s^2, central
+    differences), ``pos`` (n, 3) the numerical rates of (lat, lon, h) less those of
+    ``v_n``, ``step`` (n-1, 3) each step's rotation over its length (rad/s) and ``w_nb``
+    (n, 3) the body rate relative to the local level (rad/s), to compare with it."""
+    from scipy.spatial.transform import Rotation
+
+    from uavfusion.frames import earth as E
+
+    t = truth["t"]
+    lat, h = np.radians(truth["lat"]), truth["alt"]
+    v_n = stack(truth, *VEL)
+    C_nb = Rotation.from_quat(stack(truth, *QUAT))
+    w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n)
+    model = C_nb.apply(stack(truth, *ACC)) + E.gravity_n(lat, h) - np.cross(
+        2 * E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n), v_n)
+    r_n, r_e = E.radii(lat)
+    rates = np.stack([v_n[:, 0] / (r_n + h), v_n[:, 1] / ((r_e + h) * np.cos(lat)),
+                      -v_n[:, 2]], 1)
+    num = np.gradient(np.stack([lat, np.radians(truth["lon"]), h], 1), t, axis=0)
+    return {"dv": np.gradient(v_n, t, axis=0) - model, "pos": num - rates,
+            "step": (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None],
+            "w_nb": stack(truth, *GYR) - C_nb.inv().apply(w_in)}
+
+
+def strapdown_errors(truth):
+    """Position (m) and attitude (rad) errors (n,) of a strapdown of the truth's own IMU
+    (``acc_*``, ``gyr_*``) started at its first sample, on the rotating Earth."""
+    from uavfusion.filters.ins import strapdown
+    from uavfusion.frames import earth as E
+    from uavfusion.pipeline.estimation_errors import rotation_error
+
+    lat0, lon0, h0 = np.radians(truth["lat"][0]), np.radians(truth["lon"][0]), truth["alt"][0]
+    x0 = np.zeros(10)
+    x0[:3] = lat0, lon0, h0
+    x0[3:6], x0[6:10] = stack(truth, *VEL)[0], stack(truth, *QUAT)[0]
+    X = strapdown(x0, truth["t"], stack(truth, *ACC), stack(truth, *GYR), False, 0.0)
+    p = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat0, lon0, h0)
+    p0 = E.geodetic_to_ned(*(np.radians(truth[c]) if c != "alt" else truth[c]
+                             for c in ("lat", "lon", "alt")), lat0, lon0, h0)
+    return (np.linalg.norm(p - p0, axis=1),
+            np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1))
+
+
 @pytest.fixture
 def store(tmp_path):
     from uavfusion.datasets.store import Store

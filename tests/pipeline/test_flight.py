@@ -1,10 +1,9 @@
 """Physics of the truth flights: coordinated turns, self-consistency, closing the loop."""
 
 import numpy as np
-from conftest import simulated, stack
+from conftest import simulated, stack, strapdown_errors, truth_residuals
 from scipy.spatial.transform import Rotation
 
-from uavfusion.filters.ins import strapdown
 from uavfusion.frames import earth as E
 from uavfusion.pipeline.estimation_errors import rotation_error
 from uavfusion.pipeline.truth.trajectory import compile_phases
@@ -58,30 +57,16 @@ def test_straight_and_level_rotating_earth_sees_earth_and_transport_rate():
 
 
 def test_truth_is_self_consistent_on_rotating_earth():
-    spec, truth, _, _ = simulated("racetrack_landing")
-    t = truth["t"]
-    lat, h = np.radians(truth["lat"]), truth["alt"]
-    v_n = stack(truth, *VEL)
-    C_nb = Rotation.from_quat(stack(truth, *QUAT))
-    # d(v_n)/dt = C_nb f_b + g_n - (2 w_ie + w_en) x v_n
-    dv = np.gradient(v_n, t, axis=0)
-    model = C_nb.apply(stack(truth, *ACC)) + E.gravity_n(lat, h) - np.cross(
-        2 * E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n), v_n)
-    assert np.abs(dv - model)[1:-1].max() < 2e-3
-    # d(lat, lon, h)/dt from v_n
-    r_n, r_e = E.radii(lat)
-    rates = np.stack([v_n[:, 0] / (r_n + h), v_n[:, 1] / ((r_e + h) * np.cos(lat)),
-                      -v_n[:, 2]], 1)
-    num = np.gradient(np.stack([lat, np.radians(truth["lon"]), h], 1), t, axis=0)
-    assert np.abs(num - rates)[1:-1, :2].max() < 1e-10
-    assert np.abs(num - rates)[1:-1, 2].max() < 1e-3
+    _, truth, _, _ = simulated("racetrack_landing")
+    r = truth_residuals(truth)
+    assert np.abs(r["dv"])[1:-1].max() < 2e-3
+    assert np.abs(r["pos"])[1:-1, :2].max() < 1e-10
+    assert np.abs(r["pos"])[1:-1, 2].max() < 1e-3
     # integrating the body rate reproduces the attitude: step rotation = mean rate * dt
-    w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n)
-    w_nb = stack(truth, *GYR) - C_nb.inv().apply(w_in)
     # (per step, up to the trapezoid's dt^2/12 * d2(omega)/dt2, ~4e-6 rad/s in roll-in;
     # the cumulative check is the strapdown test below)
-    step = (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None]
-    assert np.abs(step - 0.5 * (w_nb[1:] + w_nb[:-1])).max() < 1e-5
+    w = r["w_nb"]
+    assert np.abs(r["step"] - 0.5 * (w[1:] + w[:-1])).max() < 1e-5
 
 
 def test_flat_position_derivative_is_velocity():
@@ -96,19 +81,10 @@ def test_flat_position_derivative_is_velocity():
 
 
 def test_strapdown_of_truth_imu_stays_within_1m_over_racetrack_landing():
-    spec, truth, _, prof = simulated("racetrack_landing")
-    x0 = np.zeros(10)
-    x0[:3] = np.radians(truth["lat"][0]), np.radians(truth["lon"][0]), truth["alt"][0]
-    x0[3:6] = stack(truth, *VEL)[0]
-    x0[6:10] = stack(truth, *QUAT)[0]
-    X = strapdown(x0, truth["t"], stack(truth, *ACC), stack(truth, *GYR), False, 0.0)
-    st = spec.start
-    p = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], np.radians(st.lat_deg),
-                          np.radians(st.lon_deg), st.alt_m)
-    err = np.linalg.norm(p - stack(truth, *POS), axis=1)
+    _, truth, _, _ = simulated("racetrack_landing")
+    err, att = strapdown_errors(truth)
     assert truth["t"][-1] > 600
     assert err.max() < 1.0, err.max()
-    att = np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
     assert att.max() < 1e-5, att.max()
 
 

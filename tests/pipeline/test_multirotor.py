@@ -4,10 +4,9 @@ from functools import cache
 
 import numpy as np
 import pytest
-from conftest import stack
+from conftest import stack, strapdown_errors, truth_residuals
 from scipy.spatial.transform import Rotation
 
-from uavfusion.filters.ins import strapdown
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.pipeline.estimation_errors import rotation_error
@@ -103,24 +102,12 @@ def test_tilt_is_atan_of_the_horizontal_acceleration_over_g():
 
 
 def test_multirotor_truth_is_self_consistent_on_rotating_earth():
-    spec, truth, _, _ = flown("wgs84")
-    t = truth["t"]
-    lat, h = np.radians(truth["lat"]), truth["alt"]
-    v_n = stack(truth, *VEL)
-    C_nb = Rotation.from_quat(stack(truth, *QUAT))
-    dv = np.gradient(v_n, t, axis=0)
-    model = C_nb.apply(stack(truth, *ACC)) + E.gravity_n(lat, h) - np.cross(
-        2 * E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n), v_n)
-    assert np.abs(dv - model)[1:-1].max() < 2e-3
-    r_n, r_e = E.radii(lat)
-    rates = np.stack([v_n[:, 0] / (r_n + h), v_n[:, 1] / ((r_e + h) * np.cos(lat)),
-                      -v_n[:, 2]], 1)
-    num = np.gradient(np.stack([lat, np.radians(truth["lon"]), h], 1), t, axis=0)
-    assert np.abs(num - rates)[1:-1, :2].max() < 1e-10
-    assert np.abs(num - rates)[1:-1, 2].max() < 1e-3
-    w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n)
-    w_nb = stack(truth, *GYR) - C_nb.inv().apply(w_in)
-    step = (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None]
+    _, truth, _, _ = flown("wgs84")
+    r = truth_residuals(truth)
+    assert np.abs(r["dv"])[1:-1].max() < 2e-3
+    assert np.abs(r["pos"])[1:-1, :2].max() < 1e-10
+    assert np.abs(r["pos"])[1:-1, 2].max() < 1e-3
+    w_nb, step = r["w_nb"], r["step"]
     # a copter's attitude changes faster than an aircraft's (1 s acceleration ramps): the
     # trapezoid's dt^2/12 omega'' reaches 4e-5 rad/s, so the mean rate of each step is taken
     # to 4th order, (-w[i-1] + 13 w[i] + 13 w[i+1] - w[i+2]) / 24
@@ -140,17 +127,9 @@ def test_6dof_integration_reproduces_the_multirotor_profile():
 
 
 def test_strapdown_of_the_multirotor_imu_stays_on_the_truth():
-    spec, truth, _, _ = flown("wgs84")
-    x0 = np.zeros(10)
-    x0[:3] = np.radians(truth["lat"][0]), np.radians(truth["lon"][0]), truth["alt"][0]
-    x0[3:6] = stack(truth, *VEL)[0]
-    x0[6:10] = stack(truth, *QUAT)[0]
-    X = strapdown(x0, truth["t"], stack(truth, *ACC), stack(truth, *GYR), False, 0.0)
-    st = spec.start
-    p = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], np.radians(st.lat_deg),
-                          np.radians(st.lon_deg), st.alt_m)
-    assert np.linalg.norm(p - stack(truth, *POS), axis=1).max() < 0.05
-    att = np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1)
+    _, truth, _, _ = flown("wgs84")
+    err, att = strapdown_errors(truth)
+    assert err.max() < 0.05
     assert att.max() < 1e-5
 
 
