@@ -6,8 +6,8 @@ The spec's maneuvers give the reference flight (:func:`~uavfusion.pipeline.truth
 profile`: position, velocity and bank over time); JSBSim's aircraft follows it as a real
 aircraft can, on JSBSim's rotating WGS84 Earth, with its own aerodynamics, engine and mass
 (fuel burns off), in the spec's ``[wind]`` (steady, turbulence and gusts, passed to JSBSim's
-atmosphere every step) or a steady ``wind_n_mps``.  A spec flies it with ``[vehicle]
-dynamics = "jsbsim"`` (``aircraft``: one of :data:`AIRCRAFT`).  Optional dependency:
+atmosphere every step).  A spec flies it with ``[vehicle] dynamics = "jsbsim"``
+(``aircraft``: one of :data:`uavfusion.pipeline.truth.spec.AIRCRAFT`).  Optional dependency:
 ``pip install uavfusion[jsbsim]``.
 
 The autopilot follows the reference's ground path at the reference's speed through the
@@ -42,7 +42,6 @@ at the new state, so each row pairs the state at ``t_k`` with the forces compute
 
 import math
 import tempfile
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -51,7 +50,6 @@ from uavfusion.datasets.schema import FORCES, TRUTH, WIND
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
-from uavfusion.frames.config import FieldError, require
 from uavfusion.pipeline.truth import wind as W
 from uavfusion.pipeline.truth.kinematics import geodetic_to_ned
 from uavfusion.pipeline.truth.trajectory import compile_phases, duration, profile
@@ -61,8 +59,6 @@ LBF = 4.4482216152605  #: N per pound-force
 SLUG = 14.593902937206  #: kg per slug
 LBF_FT = LBF * FT  #: N m per lbf ft
 
-#: the aircraft the autopilot's gains are tuned and tested on (JSBSim's own names)
-AIRCRAFT = ("c172x", "c172p", "c172r")
 K_ALT, K_CHI = 0.25, 0.3  #: height (1/s) and course (1/s) feedback gains
 LOOKAHEAD_S = 10.0  #: cross-track look-ahead, seconds of flight at the ground speed
 K_XI = 0.05  #: integral of the cross-track error (1/s): a steady side force leaves none
@@ -74,23 +70,7 @@ K_VS = (0.08, 0.02, 0.25)
 MAX_DURATION = 2.0  #: the path must be flown within this many times its planned time
 
 
-@dataclass(frozen=True, kw_only=True)
-class JsbsimParams:
-    """How JSBSim flies a spec: the aircraft and a steady wind (NED, m/s, the direction the
-    air moves to)."""
-
-    aircraft: str = "c172x"
-    wind_n_mps: tuple = (0.0, 0.0, 0.0)
-
-    def __post_init__(self):
-        require(self.aircraft in AIRCRAFT, "aircraft",
-                f"must be one of {', '.join(AIRCRAFT)} (the JSBSim aircraft the autopilot is "
-                f"tuned for), got {self.aircraft!r}")
-        require(len(self.wind_n_mps) == 3 and all(np.isfinite(self.wind_n_mps)),
-                "wind_n_mps", "must be three finite numbers (north, east, down m/s)")
-
-
-def _fdm(spec, params, terrain_m, outdir, w):
+def _fdm(spec, terrain_m, outdir, w):
     """A trimmed JSBSim at the spec's start in the wind ``w`` (3,) (NED m/s), the ground at
     ``terrain_m`` (m), its CSV outputs (if any) in ``outdir``."""
     try:
@@ -103,8 +83,8 @@ def _fdm(spec, params, terrain_m, outdir, w):
     fdm.set_debug_level(0)
     # the aircraft files name CSV outputs: into a folder that is removed, not the user's
     fdm.set_output_path(outdir)
-    if not fdm.load_model(params.aircraft):
-        raise UavfusionError(f"JSBSim could not load aircraft `{params.aircraft}`")
+    if not fdm.load_model(spec.vehicle.aircraft):
+        raise UavfusionError(f"JSBSim could not load aircraft `{spec.vehicle.aircraft}`")
     fdm.disable_output()
     fdm.set_dt(1.0 / spec.rate_hz)
     st = spec.start
@@ -136,7 +116,7 @@ def _fdm(spec, params, terrain_m, outdir, w):
     try:
         fdm["simulation/do_simple_trim"] = 1
     except Exception as exc:  # JSBSim raises its TrimFailureException as a plain error
-        raise UavfusionError(f"JSBSim aircraft `{params.aircraft}` cannot trim at "
+        raise UavfusionError(f"JSBSim aircraft `{spec.vehicle.aircraft}` cannot trim at "
                              f"{st.speed_mps} m/s and {st.alt_m} m: start.speed_mps should be "
                              f"within its flight envelope ({exc})") from None
     fdm["atmosphere/wind-down-fps"] = w[2] / FT  # (the trim keeps only the horizontal wind)
@@ -303,7 +283,7 @@ class TangentPlane:
         return tuple(r[0] * d[0] + r[1] * d[1] + r[2] * d[2] for r in self.C)
 
 
-def simulate_jsbsim(spec, params):
+def simulate_jsbsim(spec):
     """Fly ``spec`` (its start, maneuvers and rate) with JSBSim.
 
     A flight whose last segment is a landing touches down on a runway at the landing's
@@ -316,7 +296,6 @@ def simulate_jsbsim(spec, params):
     ----------
     spec : TrajectorySpec
         ``earth`` must be ``"wgs84"`` (JSBSim's Earth rotates and is round).
-    params : JsbsimParams
 
     Returns
     -------
@@ -338,34 +317,23 @@ def simulate_jsbsim(spec, params):
     phases, g_ref = compile_phases(spec)
     t_ref = np.arange(int(np.floor(duration(spec) * spec.rate_hz + 1e-9)) + 1) / spec.rate_hz
     ref = profile(spec, t_ref, phases, g_ref)
-    if spec.wind is not None and any(params.wind_n_mps):
-        raise UavfusionError("a JSBSim flight takes its wind from the spec's [wind] or from "
-                             "wind_n_mps, not both")
-    if spec.wind is not None:
-        # the spec's wind (steady with shear, turbulence, gusts) along the reference; its
-        # profile flies relative to the air, so the airspeed is the ground velocity less the
-        # steady wind
-        yaw = quat_to_euler_fast(ref["q_nb"])[:, 2]
-        wind = W.wind_field(spec, ref["t"], ref["h"], yaw, ref["v_n"])
-        w_s = W.steady(spec.wind, ref["h"] - W.ground_alt(spec))[0]
-        airspeed = np.linalg.norm(ref["v_n"] - w_s, axis=1)
-    else:  # a still-air profile: its speed is the airspeed, the wind a steady one
-        wind = np.tile(np.asarray(params.wind_n_mps, float), (len(ref["t"]), 1))
-        airspeed = np.linalg.norm(ref["v_n"], axis=1)
+    # the spec's wind (steady with shear, turbulence, gusts) along the reference; its
+    # profile flies relative to the air, so the airspeed is the ground velocity less the
+    # steady wind
+    yaw = quat_to_euler_fast(ref["q_nb"])[:, 2]
+    wind = W.wind_field(spec, ref["t"], ref["h"], yaw, ref["v_n"])
+    w_s = (W.steady(spec.wind, ref["h"] - W.ground_alt(spec))[0] if spec.wind is not None
+           else np.zeros_like(wind))
+    airspeed = np.linalg.norm(ref["v_n"] - w_s, axis=1)
     with tempfile.TemporaryDirectory(prefix="uavfusion-jsbsim-") as outdir:
-        return _fly(spec, params, ref, wind, airspeed, outdir)
+        return _fly(spec, ref, wind, airspeed, outdir)
 
 
 def simulate(spec, t_out, columns):
     """:func:`uavfusion.pipeline.truth.flight.simulate` for ``[vehicle] dynamics = "jsbsim"``:
-    the spec's ``aircraft`` and ``[wind]``.  Returns ``(truth, forces, ref)``, the truth
-    with ``columns``; ``t_out`` (the reference's times) is not the truth's: the flight lasts
-    as long as the path takes."""
-    try:
-        params = JsbsimParams(aircraft=spec.vehicle.aircraft)
-    except FieldError as exc:
-        raise UavfusionError(f"`aircraft` in [vehicle]: {exc.message}") from None
-    truth, forces, info = simulate_jsbsim(spec, params)
+    ``(truth, forces, ref)``, the truth with ``columns``; ``t_out`` (the reference's times)
+    is not the truth's: the flight lasts as long as the path takes."""
+    truth, forces, info = simulate_jsbsim(spec)
     missing = [c for c in columns if c not in truth]
     if missing:
         raise UavfusionError(f"JSBSim truth lacks columns {missing} (internal)")
@@ -373,13 +341,13 @@ def simulate(spec, t_out, columns):
     return {c: truth[c] for c in columns}, forces, ref
 
 
-def _fly(spec, params, ref, wind, airspeed, outdir):
+def _fly(spec, ref, wind, airspeed, outdir):
     lands = spec.segments[-1].type == "landing"
     landing = ref["segment"] == len(spec.segments) - 1 if lands else np.zeros(len(ref["t"]),
                                                                                 bool)
     runway = float(ref["h"][-1])
     below = float(ref["h"].min()) - 300.0  # the ground before any landing
-    fdm = _fdm(spec, params, below, outdir, wind[0])
+    fdm = _fdm(spec, below, outdir, wind[0])
     lift = gear_height(fdm) if lands else 0.0
     ref = {**ref, "pos_n": ref["pos_n"] - np.where(landing, lift, 0.0)[:, None] * [0, 0, 1]}
     st = spec.start
@@ -417,7 +385,7 @@ def _fly(spec, params, ref, wind, airspeed, outdir):
             fdm["position/terrain-elevation-asl-ft"] = runway / FT
         if fdm["gear/wow"]:
             if not in_landing[path.j]:
-                raise UavfusionError(f"the JSBSim {params.aircraft} touched the ground at "
+                raise UavfusionError(f"the JSBSim {spec.vehicle.aircraft} touched the ground at "
                                      f"t = {k / spec.rate_hz:.1f} s of {spec.name}, before "
                                      "its landing")
             touchdown = k - 1
@@ -425,7 +393,7 @@ def _fly(spec, params, ref, wind, airspeed, outdir):
         if path.done:
             break
         if k == n_max:
-            raise UavfusionError(f"the JSBSim {params.aircraft} did not reach the end of "
+            raise UavfusionError(f"the JSBSim {spec.vehicle.aircraft} did not reach the end of "
                                  f"{spec.name} in {MAX_DURATION:g} x its planned time (a wind "
                                  f"too strong for a {st.speed_mps} m/s flight?)")
     S, Fo = S[:k], Fo[:k]

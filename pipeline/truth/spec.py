@@ -59,6 +59,10 @@ _VEHICLE_DEFAULTS = {"fixed_wing": (25.0, (2.0, 3.0, 4.5)),
                      "multirotor": (1.5, (0.015, 0.015, 0.026))}
 
 
+#: the JSBSim aircraft the truth's autopilot is tuned and tested on (JSBSim's own names)
+AIRCRAFT = ("c172x", "c172p", "c172r")
+
+
 @dataclass(frozen=True, kw_only=True)
 class Vehicle:
     """Vehicle type and rigid-body properties: mass (kg) and principal inertia Ixx, Iyy, Izz
@@ -84,9 +88,9 @@ class Vehicle:
         non_negative(self.drag_coeff_per_s, "drag_coeff_per_s")
         require(self.drag_coeff_per_s == 0 or self.type == "multirotor", "drag_coeff_per_s",
                 "is a multirotor's rotor drag (a fixed wing's aerodynamics are JSBSim's)")
-        require(isinstance(self.aircraft, str) and self.aircraft.replace("_", "").replace(
-            "-", "").isalnum(), "aircraft", f"must be a JSBSim model name, got "
-            f"{self.aircraft!r}")
+        require(self.aircraft in AIRCRAFT, "aircraft",
+                f"must be one of {', '.join(AIRCRAFT)} (the JSBSim aircraft the autopilot is "
+                f"tuned for), got {self.aircraft!r}")
         mass, inertia = _VEHICLE_DEFAULTS[self.type]
         if self.mass_kg is None:
             object.__setattr__(self, "mass_kg", mass)

@@ -4,18 +4,15 @@ crosswind with its ground track held."""
 
 import numpy as np
 import pytest
-from conftest import stack
+from conftest import stack, strapdown_errors, truth_residuals
 from scipy.spatial.transform import Rotation
 
-from uavfusion.filters.ins import strapdown
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.config import build
-from uavfusion.pipeline.estimation_errors import rotation_error
 from uavfusion.pipeline.truth.spec import spec_from_toml
 
 pytest.importorskip("jsbsim")
-from uavfusion.pipeline.truth.jsbsim import JsbsimParams, simulate_jsbsim  # noqa: E402
+from uavfusion.pipeline.truth.jsbsim import simulate_jsbsim  # noqa: E402
 
 TURN = """
 name = "jsbsim_turn"
@@ -67,44 +64,27 @@ QUAT, ACC, GYR = ("q_x", "q_y", "q_z", "q_w"), ("acc_x", "acc_y", "acc_z"), ("gy
 @pytest.fixture(scope="module")
 def turn():
     spec = spec_from_toml(TURN)
-    return (spec, *simulate_jsbsim(spec, JsbsimParams()))
+    return (spec, *simulate_jsbsim(spec))
 
 
 def test_truth_is_self_consistent(turn):
     spec, truth, forces, info = turn
-    t = truth["t"]
-    lat, h = np.radians(truth["lat"]), truth["alt"]
-    v_n = stack(truth, *VEL)
-    C_nb = Rotation.from_quat(stack(truth, *QUAT))
+    r = truth_residuals(truth)
     # d(v_n)/dt = C_nb f_b + g_n - (2 w_ie + w_en) x v_n; JSBSim's J2 gravity differs from
     # the normal gravity of frames.earth by ~5e-5 m/s^2 (measured 2.1e-3 max, 1.4e-4 p99)
-    dv = np.gradient(v_n, t, axis=0)
-    model = C_nb.apply(stack(truth, *ACC)) + E.gravity_n(lat, h) - np.cross(
-        2 * E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n), v_n)
-    err = np.abs(dv - model)[2:-2]
+    err = np.abs(r["dv"])[2:-2]
     assert err.max() < 5e-3 and np.percentile(err, 99) < 5e-4, (err.max(), np.percentile(
         err, 99))
-    r_n, r_e = E.radii(lat)
-    rates = np.stack([v_n[:, 0] / (r_n + h), v_n[:, 1] / ((r_e + h) * np.cos(lat)),
-                      -v_n[:, 2]], 1)
-    num = np.gradient(np.stack([lat, np.radians(truth["lon"]), h], 1), t, axis=0)
-    assert np.abs(num - rates)[2:-2, :2].max() < 1e-10
-    assert np.abs(num - rates)[2:-2, 2].max() < 1e-3
+    assert np.abs(r["pos"])[2:-2, :2].max() < 1e-10
+    assert np.abs(r["pos"])[2:-2, 2].max() < 1e-3
     # the stored inertial rates integrate to the attitude (step rotation = mean rate;
     # measured 4.5e-7 rad/s)
-    w_in = E.omega_ie_n(lat) + E.omega_en_n(lat, h, v_n)
-    w_nb = stack(truth, *GYR) - C_nb.inv().apply(w_in)
-    step = (C_nb[:-1].inv() * C_nb[1:]).as_rotvec() / np.diff(t)[:, None]
-    assert np.abs(step - 0.5 * (w_nb[1:] + w_nb[:-1])).max() < 1e-5
+    w = r["w_nb"]
+    assert np.abs(r["step"] - 0.5 * (w[1:] + w[:-1])).max() < 1e-5
     # a strapdown of the truth IMU stays on the truth
-    x0 = np.zeros(10)
-    x0[:3] = lat[0], np.radians(truth["lon"][0]), h[0]
-    x0[3:6], x0[6:10] = v_n[0], stack(truth, *QUAT)[0]
-    X = strapdown(x0, t, stack(truth, *ACC), stack(truth, *GYR), False, 0.0)
-    p = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat[0], np.radians(truth["lon"][0]),
-                          h[0])
-    assert np.linalg.norm(p - stack(truth, *POS), axis=1).max() < 0.5
-    assert np.linalg.norm(rotation_error(X[:, 6:10], stack(truth, *QUAT)), axis=1).max() < 1e-4
+    pos_err, att_err = strapdown_errors(truth)
+    assert pos_err.max() < 0.5
+    assert att_err.max() < 1e-4
     # forces over the mass are the specific force; the engine burns fuel
     F = np.column_stack([forces["F_x"], forces["F_y"], forces["F_z"]])
     np.testing.assert_allclose(F / info["mass_kg"][:, None], stack(truth, *ACC), rtol=1e-12)
@@ -138,16 +118,19 @@ def test_turn_follows_the_path_and_obeys_turn_physics(turn):
 
 
 def test_crosswind_crabs_and_holds_the_ground_track():
-    spec = spec_from_toml(STRAIGHT)
-    w = 8.0  # from the left of a 30 deg track: the air moves towards 120 deg
-    wind = (w * np.cos(np.radians(120.0)), w * np.sin(np.radians(120.0)), 0.0)
-    truth, _, info = simulate_jsbsim(spec, JsbsimParams(wind_n_mps=wind))
+    # 8 m/s from the left of a 30 deg track (from 300 deg: the air moves towards 120 deg)
+    w = 8.0
+    spec = spec_from_toml(STRAIGHT + f"[wind]\nspeed_mps = {w}\nfrom_deg = 300.0\n")
+    wind = np.array([w * np.cos(np.radians(120.0)), w * np.sin(np.radians(120.0)), 0.0])
+    truth, _, info = simulate_jsbsim(spec)
     k = truth["t"] > 5.0
+    np.testing.assert_allclose(stack(truth, "wind_n", "wind_e", "wind_d")[k],
+                               np.tile(wind, (k.sum(), 1)), atol=1e-9)
     course = np.degrees(np.arctan2(truth["vel_e"], truth["vel_n"]))[k]
     assert np.abs(course - 30.0).max() < 1.0
     assert np.abs(info["cross_track_m"]).max() < 3.0
     # heading - course = -asin(w_perp / V_air): the nose into the wind
-    v_air = stack(truth, *VEL)[k] - np.array(wind)
+    v_air = stack(truth, *VEL)[k] - wind
     crab = np.degrees(np.arcsin(w / np.linalg.norm(v_air, axis=1)))
     d = (np.degrees(truth["yaw"][k]) - course + 180.0) % 360.0 - 180.0
     np.testing.assert_allclose(d.mean(), -crab.mean(), atol=0.3)
@@ -155,18 +138,16 @@ def test_crosswind_crabs_and_holds_the_ground_track():
 
 def test_bad_input_is_named():
     with pytest.raises(UavfusionError, match="earth = \"wgs84\""):
-        simulate_jsbsim(spec_from_toml(TURN.replace('"wgs84"', '"flat"')), JsbsimParams())
-    with pytest.raises(UavfusionError, match="`aircraft` in \\[jsbsim\\] of x.toml.*c172x"):
-        build(JsbsimParams, {"aircraft": "b747"}, where="[jsbsim]", source="x.toml")
-    with pytest.raises(UavfusionError, match="too strong"):
-        simulate_jsbsim(spec_from_toml(STRAIGHT), JsbsimParams(wind_n_mps=(-60.0, 0.0, 0.0)))
+        simulate_jsbsim(spec_from_toml(TURN.replace('"wgs84"', '"flat"')))
+    with pytest.raises(UavfusionError, match="too strong"):  # a 60 m/s headwind
+        simulate_jsbsim(spec_from_toml(STRAIGHT + "[wind]\nspeed_mps = 60.0\nfrom_deg = 30.0\n"))
 
 
 def test_a_long_leg_stays_on_the_tangent_plane_path():
     # 8 km from the start the tangent plane is 5 m above the local level (d^2 / 2R): the
     # guidance works in the plane the path is in
     spec = spec_from_toml(STRAIGHT.replace("duration_s = 40", "duration_s = 160"))
-    truth, _, info = simulate_jsbsim(spec, JsbsimParams())
+    truth, _, info = simulate_jsbsim(spec)
     assert np.hypot(truth["pos_n"][-1], truth["pos_e"][-1]) > 7500.0
     assert np.abs(info["height_error_m"]).max() < 1.5
     assert np.abs(info["cross_track_m"]).max() < 3.0
@@ -174,7 +155,7 @@ def test_a_long_leg_stays_on_the_tangent_plane_path():
 
 def test_landing_touches_down_on_the_runway_mains_first():
     spec = spec_from_toml(LANDING)
-    truth, _, info = simulate_jsbsim(spec, JsbsimParams())
+    truth, _, info = simulate_jsbsim(spec)
     k = info["touchdown"]
     assert k == len(truth["t"]) - 1
     ref = info["ref"]
@@ -251,14 +232,12 @@ def test_spec_turbulence_buffets_the_aircraft():
 
 
 def test_spec_errors_name_the_key():
-    from uavfusion.pipeline.truth.flight import simulate
 
     with pytest.raises(UavfusionError, match=r"`dynamics` in \[vehicle\] of c.toml: jsbsim "
                        "flies fixed wings only"):
         spec_from_toml(C172.format(wind="").replace('dynamics = "jsbsim"', 'dynamics = '
                        '"jsbsim"\ntype = "multirotor"'), "c.toml")
-    bad = spec_from_toml(C172.format(wind="").replace('dynamics = "jsbsim"',
-                                                      'dynamics = "jsbsim"\naircraft = "c999"'),
-                         "c.toml")
-    with pytest.raises(UavfusionError, match=r"`aircraft` in \[vehicle\]: must be one of c172x"):
-        simulate(bad)
+    with pytest.raises(UavfusionError, match=r"`aircraft` in \[vehicle\] of c.toml: must be "
+                       "one of c172x, c172p, c172r"):
+        spec_from_toml(C172.format(wind="").replace(
+            'dynamics = "jsbsim"', 'dynamics = "jsbsim"\naircraft = "c999"'), "c.toml")
