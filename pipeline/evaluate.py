@@ -285,7 +285,6 @@ def _scored(on_grid, rate_hz, run=()):
             (k * (1e3 / rate_hz)).round().cast(pl.Int64).alias("tk_ms")]
 
 
-_rms = rms
 
 
 def _mean(expr):
@@ -509,7 +508,7 @@ def ensemble_over_time(lf, every_s=1.0):
     """Ensemble RMSE (horizontal, 3D) and ANEES against time, per filter (1 s bins)."""
     return (lf.with_columns((pl.col("t") / every_s).floor().alias("tb"))
             .group_by(["filter_name", "tb"])
-            .agg(pl.col("t").min().alias("t"), _rms(pl.col("e_h")).alias("rmse_h"),
+            .agg(pl.col("t").min().alias("t"), rms(pl.col("e_h")).alias("rmse_h"),
                  pl.col("e_h").quantile(0.05).alias("e_h_p05"),
                  pl.col("e_h").quantile(0.95).alias("e_h_p95"),
                  _mean(pl.col("nees")).alias("anees"), pl.col("seed").n_unique().alias("runs"))
@@ -846,18 +845,23 @@ INTEGRITY_COUNTS = ("mi_h", "hmi_h", "mi_v", "hmi_v", "over_hpl", "over_vpl", "m
                     "hmi_h_fd", "mi_v_fd", "hmi_v_fd", "over_hpl_fd", "over_vpl_fd")
 
 
-def _gate_probs(exp, filter_ids, have=None):
-    """Each run id's gate probability (``have``: an imported log's sensors, as
-    :func:`evaluate` builds its filters)."""
+def _filter_configs(exp, filter_ids, have=None):
+    """Each run id's filter config (``have``: an imported log's sensors, as :func:`evaluate`
+    builds its filters); a smoothed run (``-rts``) has its filter's."""
     from uavfusion.filters.smoother import SUFFIX
-    from uavfusion.pipeline.fusion import make_filter, table_run_id
+    from uavfusion.pipeline.fusion import make_filter, output_rate, run_id
 
     out = {}
     for table in exp.filters:
         cfg, _ = make_filter(table, exp.source, have=have)
-        _, fid = table_run_id(table, exp.source, exp.selection, have)
-        out[fid] = out[fid + SUFFIX] = cfg.gate_prob  # a smoothed run: its filter's gate
+        fid = run_id(cfg, exp.selection, output_rate(table, exp.source))
+        out[fid] = out[fid + SUFFIX] = cfg
     return {fid: out[fid] for _, fid in filter_ids if fid in out}
+
+
+def _gate_probs(exp, filter_ids, have=None):
+    """Each run id's gate probability."""
+    return {fid: c.gate_prob for fid, c in _filter_configs(exp, filter_ids, have).items()}
 
 
 def fault_levels(exp, filter_ids):
@@ -873,21 +877,14 @@ def fault_levels(exp, filter_ids):
         return None
     if not hasattr(gps, "pos_sigma_h_m"):
         return None
-    from uavfusion.filters.smoother import SUFFIX
-    from uavfusion.pipeline.fusion import make_filter, table_run_id
-
-    lam = {fid: detectable_noncentrality(p, DOFS["gps"])
-           for fid, p in _gate_probs(exp, filter_ids).items()}
-    # each filter's assumed fix accuracy: the model's Gauss-Markov part and its white part
-    # scaled as the filter's R is (measurement_noise_scale)
-    r_h, r_v = {}, {}
-    for table in exp.filters:
-        cfg, _ = make_filter(table, exp.source)
-        _, fid = table_run_id(table, exp.source, exp.selection)
+    # each filter's gate, and the fix accuracy it assumes: the model's Gauss-Markov part and
+    # its white part scaled as the filter's R is (measurement_noise_scale)
+    lam, r_h, r_v = {}, {}, {}
+    for fid, cfg in _filter_configs(exp, filter_ids).items():
+        lam[fid] = detectable_noncentrality(cfg.gate_prob, DOFS["gps"])
         k = float(np.sqrt(cfg.measurement_noise_scale))
-        for f in (fid, fid + SUFFIX):
-            r_h[f] = float(np.hypot(gps.pos_sigma_h_m, k * gps.pos_white_h_m))
-            r_v[f] = float(np.hypot(gps.pos_sigma_v_m, k * gps.pos_white_v_m))
+        r_h[fid] = float(np.hypot(gps.pos_sigma_h_m, k * gps.pos_white_h_m))
+        r_v[fid] = float(np.hypot(gps.pos_sigma_v_m, k * gps.pos_white_v_m))
 
     def per_filter(d):
         return pl.col("filter_id").replace_strict(d, default=float("nan"),
