@@ -362,14 +362,13 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
         else:
             batches.append([schema, [i], meta.num_rows])
 
-    def scan(rows, names):
+    def scan(rows, names, with_id=False):
         paths = ids["path"].gather(rows).to_list()
+        fid = [pl.col("path").replace_strict(paths, ids["filter_id"].gather(rows).to_list(),
+                                             return_dtype=pl.String).alias("filter_id")]
         lf = (pl.scan_parquet(paths, include_file_paths="path", hive_partitioning=False)
               .select(pl.col("path").replace_strict(paths, rows, return_dtype=pl.Int64)
-                      .alias("run"),
-                      pl.col("path").replace_strict(paths, ids["filter_id"].gather(rows)
-                                                    .to_list(), return_dtype=pl.String)
-                      .alias("filter_id"), *names)
+                      .alias("run"), *(fid if with_id else []), *names)
               .filter(pl.col("t") >= ev.skip_s))
         return lf.filter(pl.col("err_pos_n").is_not_nan()) if is_log else lf
 
@@ -386,7 +385,9 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
     rows_out, sums = [], {}
     for schema, rows, _ in batches:
         names = [c for c in _READ if c in schema.names]
-        lf = (scan(rows, names).with_columns(pl.col(pl.Float32).cast(pl.Float64))
+        # the filter id only where the fault-aware levels look a filter's gate up by it
+        lf = (scan(rows, names, levels is not None)
+              .with_columns(pl.col(pl.Float32).cast(pl.Float64))
               .rename(_STORED)
               .with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h")))
         on = [i for i in rows if use.get(names_of[i], False)]
