@@ -83,24 +83,42 @@ def fixed_point(sensor, cols, params):
     (saturated samples need not be: the column then stays float); ``round(x / step) *
     step`` of the others differs from ``x`` by at most half a step.
     """
-    out, steps = {}, {}
     spec = FIXED_POINT.get(sensor, {})
+    rules = {name: _step(spec.get(name), params) for name in cols}
+    return to_fixed_point({k: v for k, v in cols.items() if k not in DERIVED.get(sensor, ())},
+                          {k: s for k, (s, _) in rules.items() if s},
+                          exact={k for k, (s, e) in rules.items() if e})
+
+
+def to_fixed_point(cols, steps, *, exact=(), nulls=False):
+    """``(columns, steps)``: ``cols`` with those named in ``steps`` (``{column: step}``) as
+    int32 / int64 counts of their step (where the values are not too large for an int64),
+    and the steps of those encoded.  ``exact``: columns encoded only where every value is
+    a multiple of the step (else left float).  ``nulls``: NaN is stored as a null (a
+    ``numpy.ma`` array; read back as NaN by ``datasets.store.read_columns``), where
+    without it a column with a non-finite value stays float; a column with an infinity
+    always does."""
+    out, used = {}, {}
     for name, x in cols.items():
-        if name in DERIVED.get(sensor, ()):
-            continue
-        step, exact = _step(spec.get(name), params)
+        step = steps.get(name)
         x = np.asarray(x)
-        if not step or x.dtype.kind != "f" or not np.all(np.isfinite(x)):
+        if not step or x.dtype.kind != "f":
             out[name] = x
             continue
-        k = np.round(x / step)
-        if exact and not np.array_equal(k * step, x):
+        finite = np.isfinite(x)
+        if not finite.all() and (not nulls or np.isinf(x).any()):
+            out[name] = x
+            continue
+        k = np.round(np.where(finite, x, 0.0) / step)
+        if (exact and name in exact and not np.array_equal(k * step, x)) or \
+                np.abs(k).max(initial=0.0) >= 2**62:
             out[name] = x
             continue
         big = np.abs(k).max(initial=0.0) >= 2**31 - 1
-        out[name] = k.astype(np.int64 if big else np.int32)
-        steps[name] = step
-    return out, steps
+        k = k.astype(np.int64 if big else np.int32)
+        out[name] = k if finite.all() else np.ma.masked_array(k, ~finite)
+        used[name] = step
+    return out, used
 
 
 def from_fixed_point(name, values, steps):

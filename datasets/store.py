@@ -122,10 +122,11 @@ def default_root(store=None):
 
 
 def table_from_columns(columns, metadata=None, float32=()):
-    """A pyarrow Table from ``{name: 1-D array}``; names in ``float32`` are stored as float32."""
+    """A pyarrow Table from ``{name: 1-D array}``; names in ``float32`` are stored as float32,
+    the masked values of a ``numpy.ma`` array as nulls."""
     arrays, names = [], []
     for name, values in columns.items():
-        a = np.asarray(values)
+        a = np.asanyarray(values)
         if name in float32:
             a = a.astype(np.float32)
         arrays.append(pa.array(a))
@@ -160,7 +161,7 @@ def write_atomic(path, write):
         raise
 
 
-def write_table(path, table, plain=()):
+def write_table(path, table, plain=(), level=None):
     """Write a pyarrow Table to Parquet atomically.
 
     zstd with byte-stream-split floats and no dictionary: noisy float columns do not
@@ -169,7 +170,7 @@ def write_table(path, table, plain=()):
     Columns named in ``plain`` keep the plain encoding: polars decodes byte-stream-split
     at about half the speed, so the columns every evaluation scans are stored plain (an
     EKF run's estimates: 11.4 MB instead of 10.4 MB, evaluated in 0.24 s instead of
-    0.40 s for 16 runs, polars 2.2).
+    0.40 s for 16 runs, polars 2.2).  ``level``: the zstd level (None: pyarrow's, 1).
     """
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)
               and f.name not in plain]
@@ -177,7 +178,7 @@ def write_table(path, table, plain=()):
     ints = {f.name: "DELTA_BINARY_PACKED" for f in table.schema
             if f.type in (pa.int32(), pa.int64()) and f.name not in plain}
     write_atomic(path, lambda tmp: pq.write_table(
-        table, tmp, compression="zstd", use_dictionary=False,
+        table, tmp, compression="zstd", compression_level=level, use_dictionary=False,
         use_byte_stream_split=floats or False, column_encoding=ints or None))
 
 
@@ -339,15 +340,15 @@ def unreadable(path, full=False):
 
 def read_columns(path, columns=None):
     """Read a Parquet file into ``{name: numpy array}`` (float32 widened to float64, the
-    fixed-point columns of ``uavfusion.fixed_point`` metadata as count x step)."""
+    fixed-point columns of ``uavfusion.fixed_point`` metadata as count x step, a null as
+    NaN)."""
     try:
         table = read_table(path, columns=columns)
     except FileNotFoundError:
         raise UavfusionError(f"{path}: no such file in the store") from None
     except (pa.ArrowInvalid, OSError) as exc:
         raise UavfusionError(f"{path}: cannot read Parquet ({exc})") from None
-    meta = table.schema.metadata or {}
-    steps = json.loads(meta.get(b"uavfusion.fixed_point", b"{}"))
+    steps = fixed_point_steps(table.schema.metadata)
     out = {}
     for name in table.column_names:
         a = table.column(name).to_numpy()
@@ -355,6 +356,21 @@ def read_columns(path, columns=None):
         if name in steps:  # counts of a step (datasets.schema.fixed_point)
             out[name] = a.astype(np.float64) * steps[name]
     return out
+
+
+def fixed_point_steps(meta):
+    """``{column: step}`` of a file's fixed-point columns, from its key-value metadata (a
+    ``pyarrow.parquet.FileMetaData``'s ``metadata`` or a schema's); ``{}`` for none."""
+    return json.loads((meta or {}).get(b"uavfusion.fixed_point", b"{}"))
+
+
+def fixed_point_exprs(steps):
+    """Polars expressions decoding fixed-point columns as :func:`read_columns` does: count x
+    step in float64, a null as NaN."""
+    import polars as pl
+
+    return [(pl.col(c).cast(pl.Float64) * s).fill_null(float("nan")).alias(c)
+            for c, s in steps.items()]
 
 
 class Store:

@@ -79,7 +79,13 @@ import numpy as np
 import polars as pl
 from scipy import stats
 
-from uavfusion.datasets.store import parquet_metadata, read_metadata, write_atomic
+from uavfusion.datasets.store import (
+    fixed_point_exprs,
+    fixed_point_steps,
+    parquet_metadata,
+    read_metadata,
+    write_atomic,
+)
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.detection import clopper_pearson
 from uavfusion.pipeline.scoring import (
@@ -132,7 +138,9 @@ def scan_runs(store, traj_id, filter_ids, seeds, skip_s):
             f = store.estimates_path(traj_id, s, fid)
             if not f.is_file():
                 continue
+            steps = fixed_point_steps(parquet_metadata(f).metadata)
             lf = (pl.scan_parquet(str(f))
+                  .with_columns(*fixed_point_exprs(steps))  # format 3: counts of a step
                   .with_columns(pl.lit(name).alias("filter_name"), pl.lit(fid).alias("filter_id"),
                                 pl.lit(s, dtype=pl.Int64).alias("seed"))
                   .filter(pl.col("t") >= skip_s)
@@ -349,32 +357,37 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
                         "filter_name": [f[0] for f in files],
                         "filter_id": [f[1] for f in files],
                         "seed": np.array([f[2] for f in files], dtype=np.int64)})
-    batches = []  # consecutive files of one schema (one multi-file scan), batch_runs at most
+    # consecutive files of one schema and fixed-point steps (one multi-file scan),
+    # batch_runs at most
+    batches = []
     for i, f in enumerate(files):
         meta = parquet_metadata(f[3])  # local or remote
         schema = meta.schema.to_arrow_schema().remove_metadata()
         if "err_pos_n" not in schema.names:  # estimates without stored errors
             return None
-        if (batches and batches[-1][0].equals(schema) and len(batches[-1][1]) < batch_runs
+        steps = fixed_point_steps(meta.metadata)
+        if (batches and batches[-1][0].equals(schema) and batches[-1][3] == steps
+                and len(batches[-1][1]) < batch_runs
                 and batches[-1][2] + meta.num_rows <= batch_rows):
             batches[-1][1].append(i)
             batches[-1][2] += meta.num_rows
         else:
-            batches.append([schema, [i], meta.num_rows])
+            batches.append([schema, [i], meta.num_rows, steps])
 
-    def scan(rows, names, with_id=False):
+    def scan(rows, names, steps, with_id=False):
         paths = ids["path"].gather(rows).to_list()
         fid = [pl.col("path").replace_strict(paths, ids["filter_id"].gather(rows).to_list(),
                                              return_dtype=pl.String).alias("filter_id")]
         lf = (pl.scan_parquet(paths, include_file_paths="path", hive_partitioning=False)
               .select(pl.col("path").replace_strict(paths, rows, return_dtype=pl.Int64)
                       .alias("run"), *(fid if with_id else []), *names)
+              .with_columns(*fixed_point_exprs({c: steps[c] for c in names if c in steps}))
               .filter(pl.col("t") >= ev.skip_s))
         return lf.filter(pl.col("err_pos_n").is_not_nan()) if is_log else lf
 
     info = pl.concat(pl.collect_all(
-        [scan(rows, ["t"] + (["err_pos_n"] if is_log else []))
-         .group_by("run").agg(*_grid_info(ev.score_rate_hz)) for _, rows, _ in batches]))
+        [scan(rows, ["t"] + (["err_pos_n"] if is_log else []), steps)
+         .group_by("run").agg(*_grid_info(ev.score_rate_hz)) for _, rows, _, steps in batches]))
     info = info.join(ids.select("run", "filter_name"), on="run").sort("run")
     use, grid = _grid_decision(info.rows(named=True), ev.score_rate_hz, is_log)
     names_of = ids["filter_name"].to_list()
@@ -383,10 +396,10 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
     grid_cols = _scored(True, ev.score_rate_hz, run=("run",))
     own_cols = _scored(False, ev.score_rate_hz)
     rows_out, sums = [], {}
-    for schema, rows, _ in batches:
+    for schema, rows, _, steps in batches:
         names = [c for c in _READ if c in schema.names]
         # the filter id only where the fault-aware levels look a filter's gate up by it
-        lf = (scan(rows, names, levels is not None)
+        lf = (scan(rows, names, steps, levels is not None)
               .with_columns(pl.col(pl.Float32).cast(pl.Float64))
               .rename(_STORED)
               .with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h")))

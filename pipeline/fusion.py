@@ -9,13 +9,14 @@ the errors' NEES to the table.  Every filter step is one row of
 import dataclasses
 import functools
 import hashlib
+import re
 import time
 import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from uavfusion.datasets.schema import MEASUREMENTS_FORMAT
+from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, to_fixed_point
 from uavfusion.datasets.store import (
     is_remote,
     parquet_metadata,
@@ -195,11 +196,36 @@ FUSION_TRUTH = ("t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x"
                 "q_w", "roll", "pitch", "yaw", "lat", "lon", "alt")
 
 #: the estimates table's format: 2 adds ``output_rate_hz`` (rows at a stored rate) and
-#: leaves out :data:`NOT_STORED`
-ESTIMATES_FORMAT = 2
+#: leaves out ``lat, lon, alt``; 3 stores the columns of :data:`ESTIMATES_STEPS` as
+#: fixed-point counts (``uavfusion.fixed_point`` metadata, as the generations' format 2)
+#: and leaves out the Euler angles (:data:`NOT_STORED`)
+ESTIMATES_FORMAT = 3
 #: columns of :func:`estimates_table` a stored table leaves out: ``frames.earth.
-#: ned_to_geodetic`` of ``pos_*`` about the metadata's ``origin`` (:func:`geodetic_of`)
-NOT_STORED = ("lat", "lon", "alt")
+#: ned_to_geodetic`` of ``pos_*`` about the metadata's ``origin`` (:func:`geodetic_of`),
+#: and ``frames.attitude.quat_to_euler_fast`` of ``q_*`` (:func:`read_estimates` gives both)
+NOT_STORED = ("lat", "lon", "alt", "roll", "pitch", "yaw")
+
+#: the resolution each stored estimates column keeps (SI units: s, m, m/s, rad, m/s^2,
+#: rad/s; scale factors, NIS and NEES dimensionless), by full-match name pattern, first
+#: match; a column matching none stays float32.  Each is 1e-5 of the quantity's own sigma
+#: or finer on the racetrack EKF (position 0.8 m, velocity 0.01 m/s, attitude 3e-3 rad,
+#: gyro bias 2e-5 rad/s, ...), so a metric moves less than float32 storage moved it
+#: (docs/DESIGN.md, Throughput and store size).  ``true_*`` biases take the generation's
+#: own step where it has one (lossless: :func:`_estimates_steps`).
+ESTIMATES_STEPS = (
+    ("t", 1e-9),
+    (r"pos_[ned]", 1e-4), (r"vel_[ned]", 1e-5), (r"q_[xyzw]", 1e-7),  # 2e-7 rad
+    (r"err_pos_[ned]", 1e-5), (r"err_vel_[ned]", 1e-6), (r"err_(roll|pitch|yaw)", 1e-7),
+    (r"pos_[ned]_std", 1e-5), (r"pos_ne_cov", 1e-7), (r"vel_[ned]_std", 2e-6),
+    (r"(roll|pitch|yaw)_std", 2e-7),
+    (r"(true_)?acc_bias_[xyz](_std)?", 1e-6), (r"(true_)?gyr_bias_[xyz]", 1e-9),
+    (r"gyr_bias_[xyz]_std", 2e-9),
+    (r"(acc|gyr)_scale_[xyz](_std)?", 1e-7), (r"gps_err_[ned](_std)?", 1e-3),
+    (r"baro_bias(_std)?", 1e-3), (r"mag_heading_bias(_std)?", 1e-7),
+    (r"gps_innov_pos_[ned]|baro_innov", 1e-4), (r"gps_innov_vel_[ned]", 1e-5),
+    (r"mag_innov", 1e-7), (r"[a-z]+_nis", 1e-5), ("nees", 1e-4),
+    (r"nees_(pos|vel|att)", 1e-2),
+)
 
 
 def load_trajectory(store, traj_id, columns=None):
@@ -465,13 +491,18 @@ def code_key():
     return h.hexdigest()[:12]
 
 
-def generation_key(store, traj_id, seed):
+def generation_key(store, traj_id, seed, metas=None):
     """The sensor-config hashes of a seed's generation (a job's estimates are stale once
-    the measurements are regenerated from another config)."""
-    out = {}
-    for s in store.sensors(traj_id, seed):
-        out[s] = read_metadata(store.measurement_path(traj_id, seed, s)).get("config_hash")
-    return out
+    the measurements are regenerated from another config); ``metas``: its files' metadata
+    (:func:`generation_metadata`) when already read."""
+    metas = generation_metadata(store, traj_id, seed) if metas is None else metas
+    return {s: m.get("config_hash") for s, m in metas.items()}
+
+
+def generation_metadata(store, traj_id, seed):
+    """``{sensor: metadata}`` of a seed's generation files."""
+    return {s: read_metadata(store.measurement_path(traj_id, seed, s))
+            for s in store.sensors(traj_id, seed)}
 
 
 def selection_toml(selection):
@@ -570,13 +601,15 @@ def _tables(out, traj, tables, rate, every_step=False):
 def _write_estimates(store, traj, seed, cfg, filter_id, selection, rate, out, stored, dof,
                      extra):
     """Store a run's estimates (``stored`` columns, metadata ``extra`` added); its path."""
+    gens = generation_metadata(store, traj.traj_id, seed)
+    gen_steps = gens.get("imu", {}).get("fixed_point")
     meta = {"kind": "estimates", "trajectory": traj.traj_id, "seed": seed,
             "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
             "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
             "diverged": out.diverged or "", "nees_dof": dof, "notes": out.notes,
             "scored": traj.truth is not None,
             "reference": traj.is_reference,
-            "generation": generation_key(store, traj.traj_id, seed), "code": code_key(),
+            "generation": generation_key(store, traj.traj_id, seed, gens), "code": code_key(),
             "store_format": ESTIMATES_FORMAT, "output_rate_hz": rate,
             "origin": [float(np.degrees(traj.origin[0])), float(np.degrees(traj.origin[1])),
                        float(traj.origin[2])],
@@ -585,9 +618,44 @@ def _write_estimates(store, traj, seed, cfg, filter_id, selection, rate, out, st
             **extra}
     path = store.estimates_path(traj.traj_id, seed, filter_id)
     stored = {k: v for k, v in stored.items() if k not in NOT_STORED}
-    write_table(path, table_from_columns(stored, meta, float32=_float32(stored)),
-                plain=EVALUATED_COLUMNS)
+    cols, steps = to_fixed_point(stored, _estimates_steps(tuple(stored), gen_steps),
+                                 nulls=True)
+    meta["fixed_point"] = steps
+    write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
+                plain=_piecewise_constant(cols) + [c for c in EVALUATED_COLUMNS
+                                                   if c in cols and c not in steps], level=3)
     return path
+
+
+@functools.cache
+def _step_of(name):
+    return next((s for pat, s in ESTIMATES_STEPS if re.fullmatch(pat, name)), None)
+
+
+def _estimates_steps(names, gen_steps=None):
+    """``{column: step}`` of :data:`ESTIMATES_STEPS` for the columns ``names``; a ``true_*``
+    bias at the generation's step of its column (``gen_steps``, the IMU file's
+    ``fixed_point`` metadata) where it has one."""
+    gen_steps = gen_steps or {}
+    out = {}
+    for n in names:
+        step = gen_steps.get(n[5:]) if n.startswith("true_") else None
+        step = step or _step_of(n)
+        if step:
+            out[n] = step
+    return out
+
+
+def _piecewise_constant(cols):
+    """The integer columns most of whose steps repeat the last value (a filter's bias
+    estimates between updates): plain-encoded, zstd takes the repeats, where delta
+    encoding packs each miniblock at the width of its update's jump (3x larger)."""
+    out = []
+    for name, v in cols.items():
+        v = np.ma.getdata(v)
+        if v.dtype.kind == "i" and len(v) > 1 and 2 * np.count_nonzero(np.diff(v)) < len(v):
+            out.append(name)
+    return out
 
 
 def _smoothable(cfg, flt):
@@ -617,6 +685,31 @@ def _smoothed_result(store, traj, seed, cfg, filter_id, selection, rate, out, se
     return res
 
 
+def read_estimates(path, columns=None):
+    """A stored estimates table as ``{column: float64 array}`` (``datasets.store.
+    read_columns``: fixed-point counts as count x step, nulls as NaN) with the columns a
+    stored table leaves out (:data:`NOT_STORED`) derived: ``roll, pitch, yaw`` (rad) from the
+    quaternion, ``lat, lon`` (deg) and ``alt`` (m) from ``pos_*`` about the metadata's
+    origin.  ``columns``: only those (None: all)."""
+    want = None if columns is None else list(columns)
+    derive = set(NOT_STORED) if want is None else set(want) & set(NOT_STORED)
+    have = set(parquet_metadata(path).schema.names)
+    derive -= have
+    read = None if want is None else [c for c in dict.fromkeys(want + [
+        *(("q_x", "q_y", "q_z", "q_w") if derive & {"roll", "pitch", "yaw"} else ()),
+        *(("pos_n", "pos_e", "pos_d") if derive & {"lat", "lon", "alt"} else ())]) if c in have]
+    cols = read_columns(path, read)
+    if derive & {"roll", "pitch", "yaw"} and "q_w" in cols:
+        q = np.column_stack([cols[c] for c in ("q_x", "q_y", "q_z", "q_w")])
+        rpy = quat_to_euler_fast(np.ascontiguousarray(q)) if np.all(np.isfinite(q)) else \
+            np.full((len(q), 3), np.nan)
+        cols.update(zip(("roll", "pitch", "yaw"), rpy.T, strict=True))
+    meta = read_metadata(path) if derive & {"lat", "lon", "alt"} else {}
+    if "origin" in meta and "pos_n" in cols:
+        cols["lat"], cols["lon"], cols["alt"] = geodetic_of(cols, meta)
+    return cols if want is None else {c: cols[c] for c in want if c in cols}
+
+
 def geodetic_of(cols, meta):
     """``(lat, lon)`` (deg) and height (m) of an estimates table's ``pos_*`` columns, from
     the ``origin`` (lat, lon deg, h m) of its metadata (format 2 on)."""
@@ -628,8 +721,8 @@ def geodetic_of(cols, meta):
 
 
 def _float32(cols):
-    """The columns stored as float32: all floats but the time and the position (float64:
-    metres on a tangent plane kilometres wide); the quaternion's 2^-24 is 1e-5 deg."""
+    """The columns stored as float32: all floats not in fixed point (:data:`ESTIMATES_STEPS`)
+    but the time and the position (float64: metres on a tangent plane kilometres wide)."""
     keep64 = {"t", "pos_n", "pos_e", "pos_d"}
     return {c for c, v in cols.items() if c not in keep64 and np.asarray(v).dtype == np.float64}
 

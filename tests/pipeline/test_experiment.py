@@ -76,10 +76,14 @@ def test_rmse_equals_numpy_on_estimates_and_truth(small):
     k = _scored(est["t"], exp)  # the 100 Hz EKF scored at 10 Hz
     assert k.sum() == row["samples"] and k.sum() < 0.11 * len(k)
     j = np.searchsorted(truth["t"], est["t"][k] - 1e-9)
-    eh = np.hypot(est["pos_n"][k] - truth["pos_n"][j], est["pos_e"][k] - truth["pos_e"][j])
-    ed = est["pos_d"][k] - truth["pos_d"][j]
-    # the evaluation reads the stored float32 errors (2^-24 relative each): over the ~650
-    # scored samples their rounding averages to ~2e-9, no longer below 1e-9 as over 6500
+    # the stored errors are the stored estimate less the truth, each to its resolution
+    # (fixed point: position 1e-4 m, its error 1e-5 m)
+    for a in "ned":
+        e = est[f"pos_{a}"][k] - truth[f"pos_{a}"][j]
+        assert np.abs(est[f"err_pos_{a}"][k] - e).max() <= 0.5 * (1e-4 + 1e-5) * (1 + 1e-6)
+    # the evaluation reads those errors (fixed point, 1e-5 m): numpy on them gives its RMSE
+    eh = np.hypot(est["err_pos_n"][k], est["err_pos_e"][k])
+    ed = est["err_pos_d"][k]
     assert row["rmse_pos_h"] == pytest.approx(np.sqrt(np.mean(eh**2)), rel=1e-7)
     assert row["rmse_pos_3d"] == pytest.approx(np.sqrt(np.mean(eh**2 + ed**2)), rel=1e-7)
     assert row["mean_nees"] == pytest.approx(np.mean(est["nees"][k]), rel=1e-6)
@@ -218,7 +222,7 @@ def test_gps_resets_are_counted_when_the_estimates_have_them(small, tmp_path):
         for seed in exp.seeds:
             f = other.estimates_path(report.traj_id, seed, fid)
             t = pq.read_table(f)
-            tt = t.column("t").to_numpy()
+            tt = read_columns(f, ["t"])["t"]  # s (stored as counts of 1 ns)
             # two resets after skip_s (one off the 10 Hz grid), one before it
             reset = np.isin(np.round(tt * 100), [300, 1203, 2500])
             if "gps_reset" in t.column_names:  # the filters store their own (none here)
@@ -408,24 +412,34 @@ def test_stored_errors_give_the_metrics_of_a_join_to_the_truth(small, tmp_path):
     per-run metrics either way."""
     import shutil
 
-    import pyarrow.parquet as pq
+    from uavfusion.datasets.store import table_from_columns, write_table
+    from uavfusion.pipeline.fusion import read_estimates
 
     exp, store, report, _, runs, _ = small
     old = Store(tmp_path / "old")
     shutil.copytree(store.root, old.root)
     files = list((old.root / "estimates").rglob("estimates.parquet"))
     assert len(files) >= 8  # the experiment's 8 runs (and what other tests added)
-    for f in files:
-        t = pq.read_table(f)
-        assert "err_pos_n" in t.column_names
-        pq.write_table(t.drop([c for c in t.column_names if c.startswith("err_")]), f)
+    for f in files:  # as written then: floats, the Euler angles stored, no errors
+        meta = read_metadata(f)
+        cols = read_estimates(f)
+        assert "err_pos_n" in cols
+        cols = {c: v for c, v in cols.items() if not c.startswith("err_")
+                and c not in ("lat", "lon", "alt")}
+        meta = {k: v for k, v in meta.items() if k not in ("fixed_point", "version")}
+        write_table(f, table_from_columns(cols, meta, float32={  # what the join reads
+            "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z", "q_w", "roll", "pitch", "yaw"}))
     _, joined = evaluate(exp, old, report.traj_id, figures=False)
     assert joined.height == runs.height == 8
-    # tolerances: the stored errors are float32 (2^-24 relative); the join takes velocity
-    # and Euler angles from their float32 columns (2^-24 of 70 m/s and of pi rad)
-    for c, rtol, atol in (("rmse_pos_h", 1e-7, 0), ("rmse_pos_3d", 1e-7, 0),
-                          ("rmse_vel_3d", 1e-7, 70 * 2**-24),
-                          ("rmse_yaw_deg", 1e-7, np.degrees(np.pi * 2**-24)),
+    # tolerances: the stored errors and the estimates the join takes are each rounded to
+    # their resolution (fixed point: position 1e-4 m, its error 1e-5 m; velocity 1e-5 m/s,
+    # its error 1e-6 m/s, then float32 here: 2^-24 of 70 m/s; the quaternion 1e-7, the
+    # Euler angles from it then float32: 2^-24 of pi rad): an RMSE moves by at most the
+    # RMS of the roundings
+    for c, rtol, atol in (("rmse_pos_h", 1e-7, 0.5 * 1.1e-4 * 2**0.5),
+                          ("rmse_pos_3d", 1e-7, 0.5 * 1.1e-4 * 3**0.5),
+                          ("rmse_vel_3d", 1e-7, (0.5 * 1.1e-5 + 70 * 2**-24) * 3**0.5),
+                          ("rmse_yaw_deg", 1e-7, np.degrees(1e-6 + np.pi * 2**-24)),
                           ("mean_nees", 1e-12, 0)):
         a, b = runs[c].to_numpy(), joined[c].to_numpy()
         assert np.array_equal(np.isfinite(a), np.isfinite(b)) and np.isfinite(b).sum() >= 4

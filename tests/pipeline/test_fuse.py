@@ -42,8 +42,12 @@ def test_cli_fuse_writes_estimates_and_prints_a_summary(turn, capsys):
     # the stored RMSE is what a numpy computation on the file gives
     truth = simulated("turn")[1]
     j = np.searchsorted(truth["t"], cols["t"] - 1e-9)
-    e = np.hypot(cols["pos_n"] - truth["pos_n"][j], cols["pos_e"] - truth["pos_e"][j])
+    e = np.hypot(cols["err_pos_n"], cols["err_pos_e"])
     assert np.sqrt(np.mean(e**2)) == pytest.approx(info["rmse_pos_h"], rel=1e-6)
+    # and the stored position against the truth gives it to the position's resolution
+    # (1e-4 m, each value within half of it: the RMSE within sqrt(2) / 2 of it)
+    e = np.hypot(cols["pos_n"] - truth["pos_n"][j], cols["pos_e"] - truth["pos_e"][j])
+    assert abs(np.sqrt(np.mean(e**2)) - info["rmse_pos_h"]) <= 0.71e-4
     assert info["rmse_pos_h"] < info["rmse_gps_h"]
     assert "estimates/trajectory=" in path and "/seed=1/filter=" in path
 
@@ -209,5 +213,7 @@ def test_a_log_without_reference_or_gps_still_fuses(store, capsys):
     main(["--store", str(store.root), "fuse", traj_id, "--json"])
     info = json.loads(capsys.readouterr().out)
     assert info["scored"] is False and any("unobservable" in n for n in info["notes"])
-    cols = read_columns(info["estimates"])
+    from uavfusion.pipeline.fusion import read_estimates
+
+    cols = read_estimates(info["estimates"])  # roll: from the stored quaternion
     assert np.all(np.isfinite(cols["roll"])) and np.all(np.isnan(cols["err_pos_n"]))

@@ -76,7 +76,9 @@ def test_stored_rows_are_those_of_every_step(rates):
         grid = np.arange(np.ceil(ca["t"][0] * 10), np.floor(ca["t"][-1] * 10) + 1) / 10
         assert np.abs(cb["t"][np.searchsorted(cb["t"], grid).clip(0, len(cb["t"]) - 1)]
                       - grid).max() < 1e-3
-        assert 4 * file_size(b) < file_size(a)
+        # a fraction of its size (fixed point: the steps at 100 Hz delta-encode better
+        # than those at 10 Hz, 3.6x on this flight where float32 gave 4x and more)
+        assert 3 * file_size(b) < file_size(a)
 
 
 def test_the_evaluation_of_10hz_estimates_equals_that_of_every_step(rates):
@@ -95,7 +97,9 @@ def test_the_evaluation_of_10hz_estimates_equals_that_of_every_step(rates):
             np.testing.assert_array_equal(x, y, err_msg=c)
     cons = {c["filter"]: c for c in summary["consistency"]}
     for k, v in cons["every_step"].items():
-        if k != "filter" and not isinstance(v, str | bool | list) and v is not None:
+        if k != "filter" and not isinstance(v, str | bool) and v is not None:
+            # numbers (and the intervals' lists of them) to 1e-12: the sums run in polars'
+            # thread order
             assert cons["at_10hz"][k] == pytest.approx(v, rel=1e-12, nan_ok=True), k
         else:
             assert cons["at_10hz"][k] == v or k == "filter", k
@@ -263,3 +267,106 @@ def test_streaming_with_one_filter_on_the_grid_and_one_off_in_one_batch(tmp_path
     b = consistency(runs, store, traj, ids, [0, 1, 2], epochs=epochs)
     _same(a, b)
     assert a[0]["nees_epochs"] > 250 and a[1]["nis_gps_epochs"] > 30
+
+
+def test_fixed_point_estimates_read_back_to_their_resolution(rates):
+    """Format 3: every column of :data:`ESTIMATES_STEPS` comes back as the in-memory value
+    within half its step (NaN where it was NaN), polars' decoding equals ``read_columns``'s,
+    and the columns not stored (Euler angles, geodetic position) are derived by
+    ``read_estimates`` to the quaternion's and the position's resolution."""
+    import pyarrow.parquet as pq
+
+    from uavfusion.datasets.store import fixed_point_exprs, fixed_point_steps
+    from uavfusion.pipeline import fusion as F
+
+    exp, store, traj_id, _, _ = rates
+    for table in ({"type": "ekf"}, {"type": "kf"}):
+        res = run_fusion(store, traj_id, 3, table, selection=exp.selection)
+        meta = read_metadata(res.path)
+        assert meta["store_format"] == 3
+        steps = meta["fixed_point"]
+        back = F.read_estimates(res.path)
+        assert set(back) == set(res.columns)
+        assert {"t", "pos_n", "err_pos_n", "nees", "gps_nis"} <= set(steps)
+        assert not set(F.NOT_STORED) & set(pq.read_schema(res.path).names)
+        for c, x in res.columns.items():
+            x, y = np.asarray(x), back[c]
+            if x.dtype.kind != "f":
+                np.testing.assert_array_equal(y, x, err_msg=c)
+                continue
+            np.testing.assert_array_equal(np.isnan(y), np.isnan(x), err_msg=c)
+            ok = np.isfinite(x)
+            if c in steps:  # rounded to the step
+                assert np.all(np.abs(y[ok] - x[ok]) <= 0.5 * steps[c] * (1 + 1e-9)
+                              + 1e-15 * np.abs(x[ok])), c
+            elif c in ("roll", "pitch", "yaw"):  # from the quaternion of step 1e-7
+                d = np.angle(np.exp(1j * (y[ok] - x[ok])))
+                assert np.abs(d).max(initial=0) < 1e-6, c
+            elif c in ("lat", "lon"):  # deg, from a position of step 1e-4 m
+                assert np.abs(y[ok] - x[ok]).max(initial=0) < 1e-8, c
+            elif c == "alt":
+                assert np.abs(y[ok] - x[ok]).max(initial=0) < 1e-4, c
+            else:  # no declared step: float32
+                np.testing.assert_allclose(y[ok], x[ok], rtol=2**-23, err_msg=c)
+        # the evaluation's polars decoding, nulls as NaN
+        df = pl.read_parquet(res.path).with_columns(
+            *fixed_point_exprs(fixed_point_steps(pq.read_metadata(res.path).metadata)))
+        for c in steps:
+            np.testing.assert_array_equal(df[c].to_numpy(), back[c], err_msg=c)
+
+
+def test_fixed_point_estimates_leave_the_metrics_of_float32_ones(rates, tmp_path,
+                                                                 monkeypatch):
+    """The same runs stored as format 3 (fixed point) and as format 2 (float32, the Euler
+    angles stored): every per-run metric (RMSE, mean NEES and NIS, protection levels)
+    within 1e-6 relative, the integrity and reset counts and the summary's consistency
+    verdicts equal; a format-2 store still evaluates."""
+    import shutil
+
+    from uavfusion.pipeline import fusion as F
+
+    exp, store, traj_id, _, _ = rates
+    stores = {}
+    for fmt in (2, 3):
+        s = Store(tmp_path / f"f{fmt}")
+        for sub in ("trajectories", "truth", "forces", "measurements"):
+            shutil.copytree(store.root / sub, s.root / sub)
+        stores[fmt] = s
+    with monkeypatch.context() as m:  # format 2's writer
+        m.setattr(F, "ESTIMATES_STEPS", ())
+        m.setattr(F, "ESTIMATES_FORMAT", 2)
+        m.setattr(F, "NOT_STORED", ("lat", "lon", "alt"))
+        F._step_of.cache_clear()
+        for seed in exp.seeds:
+            for table in exp.filters:
+                F.run_fusion(stores[2], traj_id, seed, table, source=exp.source,
+                             selection=exp.selection)
+    F._step_of.cache_clear()
+    for seed in exp.seeds:
+        for table in exp.filters:
+            F.run_fusion(stores[3], traj_id, seed, table, source=exp.source,
+                         selection=exp.selection)
+    old_file = next((stores[2].root / "estimates").rglob("estimates.parquet"))
+    assert "roll" in read_columns(old_file) and read_metadata(old_file)["store_format"] == 2
+    out = {fmt: evaluate(exp, s, traj_id, figures=False) for fmt, s in stores.items()}
+    a, b = out[2][1], out[3][1]
+    assert a.height == b.height == 9
+    from uavfusion.pipeline.evaluate import INTEGRITY_COUNTS
+
+    worst = 0.0
+    for c in a.columns:
+        x, y = a[c].to_numpy(), b[c].to_numpy()
+        if c in INTEGRITY_COUNTS or x.dtype.kind != "f":
+            np.testing.assert_array_equal(y, x, err_msg=c)
+            continue
+        ok = np.isfinite(x)
+        np.testing.assert_array_equal(np.isfinite(y), ok, err_msg=c)
+        rel = np.abs(y[ok] - x[ok]) / np.maximum(np.abs(x[ok]), 1e-300)
+        worst = max(worst, rel.max(initial=0.0))
+        assert rel.max(initial=0.0) <= 1e-6, (c, rel.max())
+    assert worst > 0  # the formats do differ
+    for ca, cb in zip(out[2][0]["consistency"], out[3][0]["consistency"], strict=True):
+        for k, v in ca.items():
+            if isinstance(v, str | bool):
+                assert cb[k] == v, k
+    assert F.read_estimates(old_file)["roll"].dtype == np.float64
