@@ -128,7 +128,8 @@ def workers_main(args):
 #: in pipeline.fusion (the same in the base code); estimates_table includes the errors and
 #: the NEES, reported apart
 PHASES = ("load_trajectory", "load_streams", "estimates_table", "errors_vs_truth", "nees",
-          "run_metrics", "generation_key", "table_from_columns", "write_table")
+          "nees_blocks", "run_metrics", "generation_key", "generation_metadata",
+          "to_fixed_point", "table_from_columns", "write_table")
 
 
 def phases(store, traj_id, seeds, exp, reps=1):
@@ -166,7 +167,8 @@ def phases(store, traj_id, seeds, exp, reps=1):
                 row = {"total": time.perf_counter() - t0, "filter": res.seconds, **acc,
                        "MB": res.path.stat().st_size / 1e6, "rows": len(res.columns["t"]),
                        "path": str(res.path), "rmse_pos_h": res.metrics["rmse_pos_h"]}
-                row["estimates_table"] -= row["errors_vs_truth"] + row["nees"]
+                row["estimates_table"] -= (row["errors_vs_truth"] + row["nees"]
+                                           + row["nees_blocks"])
                 row["rest"] = row["total"] - row["filter"] - sum(row[p] for p in PHASES)
                 jobs.append(row)
     return jobs
@@ -276,9 +278,9 @@ def scale_main(args):
                 jobs.setdefault(which, []).extend(j)
         job = {w: _median_job(j) for w, j in jobs.items()}
         evals = {}
-        for which, store, n, py in (("10hz", new, 100, None), ("10hz", new, 1000, None),
-                                    ("every_step", new, 100, None),
-                                    ("base", old, 100, base_path)):
+        for which, store, n, py in () if args.jobs_only else (
+                ("10hz", new, 100, None), ("10hz", new, 1000, None),
+                ("every_step", new, 100, None), ("base", old, 100, base_path)):
             _link_runs(store, traj_id, [j["path"] for j in jobs[which][:k]], n)
             e = experiment(d, 0, n - 1, 10 if which == "10hz" else None)
             evals[f"{which}_{n}_runs"] = _sub(["--part", "evaluate", "--store", store.root,
@@ -304,7 +306,7 @@ def scale_main(args):
         "evaluation": evals,
         "evaluation_speedup_vs_base_100_runs": {
             w: round(evals["base_100_runs"]["evaluation_s"] / evals[f"{w}_100_runs"]
-                     ["evaluation_s"], 2) for w in ("10hz", "every_step")},
+                     ["evaluation_s"], 2) for w in ("10hz", "every_step") if evals},
         "seed0_rmse_pos_h": rmse,
         "notes": "runs beyond the 4 fused are hard links of their files under other seeds; "
                  "the base evaluates its own estimates (every step, format 1)",
@@ -320,6 +322,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--base", help="git revision of the code to compare with (default: "
                                    "the merge-base with main)")
+    ap.add_argument("--jobs-only", action="store_true",
+                    help="--part scale: the jobs, sizes and phases only (no evaluations)")
     # the parts run in a new process (this code or the base's)
     ap.add_argument("--store")
     ap.add_argument("--exp")

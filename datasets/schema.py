@@ -2,6 +2,7 @@
 the fixed-point storage of the generations' noisy columns."""
 
 import numpy as np
+from numba import njit
 
 TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z", "q_w",
          "roll", "pitch", "yaw", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z",
@@ -105,20 +106,47 @@ def to_fixed_point(cols, steps, *, exact=(), nulls=False):
         if not step or x.dtype.kind != "f":
             out[name] = x
             continue
-        finite = np.isfinite(x)
-        if not finite.all() and (not nulls or np.isinf(x).any()):
+        xf = x.astype(np.float64, copy=False)
+        k = np.empty(len(xf))
+        _rint_div(xf, float(step), k)
+        n_nan, ok, multiple, big = _scan(k, xf, float(step))
+        if not ok or (n_nan and not nulls) or (name in exact and not multiple):
             out[name] = x
             continue
-        k = np.round(np.where(finite, x, 0.0) / step)
-        if (exact and name in exact and not np.array_equal(k * step, x)) or \
-                np.abs(k).max(initial=0.0) >= 2**62:
-            out[name] = x
-            continue
-        big = np.abs(k).max(initial=0.0) >= 2**31 - 1
+        nan = np.isnan(k) if n_nan else None
+        if n_nan:
+            k[nan] = 0.0
         k = k.astype(np.int64 if big else np.int32)
-        out[name] = k if finite.all() else np.ma.masked_array(k, ~finite)
+        out[name] = np.ma.masked_array(k, nan) if n_nan else k
         used[name] = step
     return out, used
+
+
+@njit(cache=True)
+def _rint_div(x, step, out):
+    """``out = rint(x / step)`` (a loop the compiler vectorizes)."""
+    for i in range(x.shape[0]):
+        out[i] = np.rint(x[i] / step)
+
+
+@njit(cache=True)
+def _scan(k, x, step):
+    """``(number of NaN, encodable, every finite value a multiple of the step, some count
+    beyond int32)`` of the rounded counts ``k`` of ``x``; not encodable: an infinity, or a
+    count beyond 2**62."""
+    n_nan, multiple, big = 0, True, False
+    for i in range(k.shape[0]):
+        v = k[i]
+        if v != v:
+            n_nan += 1
+            continue
+        if not abs(v) < 2.0**62:  # an infinity too
+            return n_nan, False, False, False
+        if v * step != x[i]:
+            multiple = False
+        if abs(v) >= 2.0**31 - 1:
+            big = True
+    return n_nan, True, multiple, big
 
 
 def from_fixed_point(name, values, steps):

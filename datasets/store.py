@@ -161,7 +161,7 @@ def write_atomic(path, write):
         raise
 
 
-def write_table(path, table, plain=(), level=None):
+def write_table(path, table, plain=(), level=None, statistics=True):
     """Write a pyarrow Table to Parquet atomically.
 
     zstd with byte-stream-split floats and no dictionary: noisy float columns do not
@@ -170,7 +170,9 @@ def write_table(path, table, plain=(), level=None):
     Columns named in ``plain`` keep the plain encoding: polars decodes byte-stream-split
     at about half the speed, so the columns every evaluation scans are stored plain (an
     EKF run's estimates: 11.4 MB instead of 10.4 MB, evaluated in 0.24 s instead of
-    0.40 s for 16 runs, polars 2.2).  ``level``: the zstd level (None: pyarrow's, 1).
+    0.40 s for 16 runs, polars 2.2).  ``level``: the zstd level (None: pyarrow's, 1);
+    ``statistics``: True, or the columns whose min/max the footer holds (each costs time
+    and footer bytes: 10 ms and 12 kB of a 10-minute run's 80 estimates columns).
     """
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)
               and f.name not in plain]
@@ -179,6 +181,7 @@ def write_table(path, table, plain=(), level=None):
             if f.type in (pa.int32(), pa.int64()) and f.name not in plain}
     write_atomic(path, lambda tmp: pq.write_table(
         table, tmp, compression="zstd", compression_level=level, use_dictionary=False,
+        write_statistics=statistics,
         use_byte_stream_split=floats or False, column_encoding=ints or None))
 
 

@@ -1062,14 +1062,20 @@ def unaided_notes(streams, cfg):
 
 
 class Records:
-    """The per-step outputs of the INS filters over all IMU samples (NaN where no step)."""
+    """The per-step outputs of the INS filters over all IMU samples.
+
+    The state, covariance block and diagonal rows (``x``, ``P``, ``d``) are left
+    uninitialized: a filter step writes its row whole, and :func:`run_segments` outputs only
+    the rows of steps run (``segment >= 0``, before a divergence), so filling 80 MB with
+    NaN first (a 10-minute 100 Hz flight) only cost time.  The update records (``nis``,
+    ``inn``) are NaN where no update."""
 
     def __init__(self, imu):
         self.imu, self.t = imu, np.asarray(imu["t"])
         n = len(self.t)
-        self.x = np.full((n, NX), np.nan)
-        self.P = np.full((n, 9, 9), np.nan)
-        self.d = np.full((n, NS), np.nan)
+        self.x = np.empty((n, NX))
+        self.P = np.empty((n, 9, 9))
+        self.d = np.empty((n, NS))
         self.nis = np.full((n, 3), np.nan)
         self.rej = np.zeros((n, 3), bool)
         self.inn = np.full((n, 8), np.nan)
@@ -1104,17 +1110,19 @@ def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
     else:
         lat0, lon0, h0 = streams.origin
         pos = E.geodetic_to_ned(X[:, 0], X[:, 1], X[:, 2], lat0, lon0, h0)
-    sd = np.sqrt(D)
+    def sd(i):  # the sigma of error state i (only those output: D holds all NS)
+        return np.sqrt(D[:, i])
+
     biases = {}
     for name, ix, iP in (("acc_bias", XBA, IBA), ("gyr_bias", XBG, IBG),
                          ("gps_err", XGE, IGE)):
         for j, a in enumerate("ned" if name == "gps_err" else "xyz"):
-            biases[f"{name}_{a}"] = (X[:, ix + j], sd[:, iP + j])
+            biases[f"{name}_{a}"] = (X[:, ix + j], sd(iP + j))
     for j, a in enumerate("xyz"):
-        biases[f"gyr_scale_{a}"] = (X[:, XM + 4 * j], sd[:, ISG + 4 * j])
-        biases[f"acc_scale_{a}"] = (X[:, XMA + 4 * j], sd[:, ISA + 4 * j])
-    biases["baro_bias"] = (X[:, XBB], sd[:, IBB])
-    biases["mag_heading_bias"] = (X[:, XMB], sd[:, IMB])
+        biases[f"gyr_scale_{a}"] = (X[:, XM + 4 * j], sd(ISG + 4 * j))
+        biases[f"acc_scale_{a}"] = (X[:, XMA + 4 * j], sd(ISA + 4 * j))
+    biases["baro_bias"] = (X[:, XBB], sd(IBB))
+    biases["mag_heading_bias"] = (X[:, XMB], sd(IMB))
     out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
                  diverged=diverged)
     for j, s in enumerate(AIDING):

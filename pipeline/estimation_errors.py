@@ -92,41 +92,55 @@ def nees(err, P, idx):
     """NEES ``e_i^T B^-1 e_i`` of the error components ``idx`` with the matching block ``B``
     of each row's covariance ``P`` (n, 9, 9); NaN where either is not finite.  A singular
     block (a collapsed covariance) takes its pseudo-inverse."""
-    return _nees(np.ascontiguousarray(err), np.ascontiguousarray(P),
-                 np.asarray(idx, dtype=np.int64))
+    return nees_blocks(err, P, [idx])[0]
+
+
+def nees_blocks(err, P, blocks):
+    """:func:`nees` of each of ``blocks`` (lists of error components), in one pass over the
+    rows (each row's covariance read once): ``(len(blocks), n)``."""
+    m = max(len(b) for b in blocks)
+    idx = np.full((len(blocks), m), -1, dtype=np.int64)
+    for i, b in enumerate(blocks):
+        idx[i, :len(b)] = b
+    return _nees(np.ascontiguousarray(err), np.ascontiguousarray(P), idx,
+                 np.array([len(b) for b in blocks], dtype=np.int64))
 
 
 @njit(cache=True)
-def _nees(err, P, idx):
-    n, m = err.shape[0], idx.shape[0]
-    out = np.full(n, np.nan)
-    B = np.empty((m, m))
-    L = np.empty((m, m))  # only its lower triangle is written and read
-    y = np.empty(m)
+def _nees(err, P, idx_all, sizes):
+    n, nb, mm = err.shape[0], sizes.shape[0], idx_all.shape[1]
+    out = np.full((nb, n), np.nan)
+    B_all = np.empty((nb, mm, mm))
+    L_all = np.empty((nb, mm, mm))  # only their lower triangles are written and read
+    y = np.empty(mm)
+    v = np.empty(mm)
     for r in range(n):
         e = err[r]
-        finite = True
-        for a in range(m):
-            if not np.isfinite(e[idx[a]]):
-                finite = False
-            for b in range(m):
-                B[a, b] = P[r, idx[a], idx[b]]
-                if not np.isfinite(B[a, b]):
+        for blk in range(nb):
+            m = sizes[blk]
+            idx = idx_all[blk]
+            B, L = B_all[blk, :m, :m], L_all[blk, :m, :m]
+            finite = True
+            for a in range(m):
+                if not np.isfinite(e[idx[a]]):
                     finite = False
-        if not finite:
-            continue
-        if cholesky(B, L):  # B = L L^T, then |L^-1 e|^2
-            q = 0.0
-            for a in range(m):
-                s = e[idx[a]]
-                for k in range(a):
-                    s -= L[a, k] * y[k]
-                y[a] = s / L[a, a]
-                q += y[a] * y[a]
-            out[r] = q
-        else:
-            v = np.empty(m)
-            for a in range(m):
-                v[a] = e[idx[a]]
-            out[r] = v @ (np.linalg.pinv(B) @ v)
+                for b in range(m):
+                    B[a, b] = P[r, idx[a], idx[b]]
+                    if not np.isfinite(B[a, b]):
+                        finite = False
+            if not finite:
+                continue
+            if cholesky(B, L):  # B = L L^T, then |L^-1 e|^2
+                q = 0.0
+                for a in range(m):
+                    s = e[idx[a]]
+                    for k in range(a):
+                        s -= L[a, k] * y[k]
+                    y[a] = s / L[a, a]
+                    q += y[a] * y[a]
+                out[blk, r] = q
+            else:
+                for a in range(m):
+                    v[a] = e[idx[a]]
+                out[blk, r] = v[:m] @ (np.linalg.pinv(B.copy()) @ v[:m])
     return out

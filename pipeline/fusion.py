@@ -37,7 +37,7 @@ from uavfusion.pipeline.estimation_errors import (
     REFERENCE_TOLERANCE_S,
     error_columns,
     errors_vs_truth,
-    nees,
+    nees_blocks,
     truth_at,
 )
 from uavfusion.pipeline.generate import rng_for
@@ -437,10 +437,12 @@ def estimates_table(out, traj, imu_table=None):
         cols.update(error_columns(out.t, err, rpy, tr,
                                   traj.truth["t"] if traj.is_log else None))
     dof = 9 if has_att else 6
-    cols["nees"] = nees(err, out.P, list(range(dof)))
-    cols["nees_pos"] = nees(err, out.P, [0, 1, 2])
-    cols["nees_vel"] = nees(err, out.P, [3, 4, 5])
-    cols["nees_att"] = nees(err, out.P, [6, 7, 8]) if has_att else np.full(len(out.t), np.nan)
+    blocks = {"nees": range(dof), "nees_pos": [0, 1, 2], "nees_vel": [3, 4, 5]}
+    if has_att:
+        blocks["nees_att"] = [6, 7, 8]
+    cols.update(zip(blocks, nees_blocks(err, out.P, list(blocks.values())), strict=True))
+    if not has_att:
+        cols["nees_att"] = np.full(len(out.t), np.nan)
     if imu_table is not None and "gyr_bias_x" in imu_table and "gyr_bias_x" in out.biases:
         it = imu_table["t"]
         j = np.clip(np.searchsorted(it, out.t), 0, len(it) - 1)
@@ -623,7 +625,8 @@ def _write_estimates(store, traj, seed, cfg, filter_id, selection, rate, out, st
     meta["fixed_point"] = steps
     write_table(path, table_from_columns(cols, meta, float32=_float32(cols)),
                 plain=_piecewise_constant(cols) + [c for c in EVALUATED_COLUMNS
-                                                   if c in cols and c not in steps], level=3)
+                                                   if c in cols and c not in steps], level=3,
+                statistics=["t"])
     return path
 
 
