@@ -15,6 +15,7 @@ import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, to_fixed_point
 from uavfusion.datasets.store import (
@@ -656,9 +657,18 @@ def _piecewise_constant(cols):
     out = []
     for name, v in cols.items():
         v = np.ma.getdata(v)
-        if v.dtype.kind == "i" and len(v) > 1 and 2 * np.count_nonzero(np.diff(v)) < len(v):
+        if v.dtype.kind == "i" and len(v) > 1 and 2 * _changes(v) < len(v):
             out.append(name)
     return out
+
+
+@njit(cache=True)
+def _changes(v):
+    """How many of ``v[1:]`` differ from the value before."""
+    n = 0
+    for i in range(1, v.shape[0]):
+        n += v[i] != v[i - 1]
+    return n
 
 
 def _smoothable(cfg, flt):

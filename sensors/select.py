@@ -97,11 +97,13 @@ def select_imu(table, selection, rng, *, name="imu"):
     starts = np.concatenate([[max(first, 0)], idx[:-1] + 1])
     counts = idx - starts + 1
     out = {}
+    single = bool(np.all(counts == 1))  # at the dense rate: each mean is the sample itself
     for k, v in table.items():
         if k == "t":
             continue
         v = np.asarray(v, float)
-        out[k] = np.add.reduceat(v[starts[0]:idx[-1] + 1], starts - starts[0]) / counts
+        out[k] = v[idx] if single else np.add.reduceat(v[starts[0]:idx[-1] + 1],
+                                                       starts - starts[0]) / counts
     out["t"] = t[idx]
     # each dense sample stands for its own interval (the first: the median step)
     out[INTERVAL] = t[idx] - np.concatenate([[t[starts[0]] - dt], t[starts[1:] - 1]])
