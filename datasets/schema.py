@@ -109,14 +109,18 @@ def to_fixed_point(cols, steps, *, exact=(), nulls=False):
         xf = x.astype(np.float64, copy=False)
         k = np.empty(len(xf))
         _rint_div(xf, float(step), k)
-        n_nan, ok, multiple, big = _scan(k, xf, float(step))
-        if not ok or (n_nan and not nulls) or (name in exact and not multiple):
+        nan = np.isnan(k)
+        n_nan = int(np.count_nonzero(nan))
+        if n_nan and not nulls:
             out[name] = x
             continue
-        nan = np.isnan(k) if n_nan else None
         if n_nan:
             k[nan] = 0.0
-        k = k.astype(np.int64 if big else np.int32)
+        top = float(np.abs(k).max(initial=0.0))  # inf for an infinity
+        if not top < 2.0**62 or (name in exact and not _multiples(k, xf, float(step))):
+            out[name] = x
+            continue
+        k = k.astype(np.int64 if top >= 2**31 - 1 else np.int32)
         out[name] = np.ma.masked_array(k, nan) if n_nan else k
         used[name] = step
     return out, used
@@ -130,23 +134,12 @@ def _rint_div(x, step, out):
 
 
 @njit(cache=True)
-def _scan(k, x, step):
-    """``(number of NaN, encodable, every finite value a multiple of the step, some count
-    beyond int32)`` of the rounded counts ``k`` of ``x``; not encodable: an infinity, or a
-    count beyond 2**62."""
-    n_nan, multiple, big = 0, True, False
+def _multiples(k, x, step):
+    """Whether every ``x`` is ``k`` steps exactly."""
     for i in range(k.shape[0]):
-        v = k[i]
-        if v != v:
-            n_nan += 1
-            continue
-        if not abs(v) < 2.0**62:  # an infinity too
-            return n_nan, False, False, False
-        if v * step != x[i]:
-            multiple = False
-        if abs(v) >= 2.0**31 - 1:
-            big = True
-    return n_nan, True, multiple, big
+        if k[i] * step != x[i]:
+            return False
+    return True
 
 
 def from_fixed_point(name, values, steps):
