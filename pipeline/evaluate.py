@@ -378,11 +378,14 @@ def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000,
         paths = ids["path"].gather(rows).to_list()
         fid = [pl.col("path").replace_strict(paths, ids["filter_id"].gather(rows).to_list(),
                                              return_dtype=pl.String).alias("filter_id")]
+        # the rows after skip_s chosen on the stored column (the reader then decodes only
+        # those), each column then decoded (fixed point: count x step)
+        t = pl.col("t") if "t" not in steps else pl.col("t").cast(pl.Float64) * steps["t"]
         lf = (pl.scan_parquet(paths, include_file_paths="path", hive_partitioning=False)
               .select(pl.col("path").replace_strict(paths, rows, return_dtype=pl.Int64)
                       .alias("run"), *(fid if with_id else []), *names)
-              .with_columns(*fixed_point_exprs({c: steps[c] for c in names if c in steps}))
-              .filter(pl.col("t") >= ev.skip_s))
+              .filter(t >= ev.skip_s)
+              .with_columns(*fixed_point_exprs({c: steps[c] for c in names if c in steps})))
         return lf.filter(pl.col("err_pos_n").is_not_nan()) if is_log else lf
 
     info = pl.concat(pl.collect_all(
