@@ -114,10 +114,24 @@ def _nees(err, P, idx_all, sizes):
     L_all = np.empty((nb, mm, mm))  # only their lower triangles are written and read
     y = np.empty(mm)
     v = np.empty(mm)
+    # a block whose components lead the first block's: its NEES is the first block's sum
+    # over them (the Cholesky factor of a leading block is the factor's leading block;
+    # the same operations in the same order), where the first block was finite and PD
+    lead = np.zeros(nb, np.bool_)
+    for blk in range(1, nb):
+        lead[blk] = sizes[blk] <= sizes[0]
+        for a in range(sizes[blk]):
+            if idx_all[blk, a] != idx_all[0, a]:
+                lead[blk] = False
+    partial = np.empty(mm)  # the first block's sum after each component
     for r in range(n):
         e = err[r]
+        first_ok = False
         for blk in range(nb):
             m = sizes[blk]
+            if lead[blk] and first_ok:
+                out[blk, r] = partial[m - 1]
+                continue
             idx = idx_all[blk]
             B, L = B_all[blk, :m, :m], L_all[blk, :m, :m]
             finite = True
@@ -138,7 +152,11 @@ def _nees(err, P, idx_all, sizes):
                         s -= L[a, k] * y[k]
                     y[a] = s / L[a, a]
                     q += y[a] * y[a]
+                    if blk == 0:
+                        partial[a] = q
                 out[blk, r] = q
+                if blk == 0:
+                    first_ok = True
             else:
                 for a in range(m):
                     v[a] = e[idx[a]]

@@ -414,8 +414,7 @@ def estimates_table(out, traj, imu_table=None):
         J[:, 0, 0], J[:, 0, 1] = cy / cp, sy / cp
         J[:, 1, 0], J[:, 1, 1] = -sy, cy
         J[:, 2, 0], J[:, 2, 1], J[:, 2, 2] = cy * tp, sy * tp, 1.0
-        Pe = J @ out.P[:, 6:9, 6:9] @ np.transpose(J, (0, 2, 1))
-        esd = np.sqrt(np.abs(np.diagonal(Pe, axis1=1, axis2=2)))
+        esd = np.sqrt(np.abs(_jpjt_diagonal(J, out.P)))
     else:
         esd = np.full((len(out.t), 3), np.nan)
     for i, a in enumerate(("roll", "pitch", "yaw")):
@@ -659,6 +658,28 @@ def _piecewise_constant(cols):
         v = np.ma.getdata(v)
         if v.dtype.kind == "i" and len(v) > 1 and 2 * _changes(v) < len(v):
             out.append(name)
+    return out
+
+
+@njit(cache=True)
+def _jpjt_diagonal(J, P):
+    """The diagonal of ``J_r P_r J_r^T`` (n, 3) for each row's (3, 3) ``J`` and the attitude
+    block ``P[r, 6:9, 6:9]``, summed in the order of numpy's ``J @ B @ J^T``."""
+    n = J.shape[0]
+    out = np.empty((n, 3))
+    A = np.empty((3, 3))
+    for r in range(n):
+        for i in range(3):
+            for k in range(3):
+                s = 0.0
+                for j in range(3):
+                    s += J[r, i, j] * P[r, 6 + j, 6 + k]
+                A[i, k] = s
+        for i in range(3):
+            s = 0.0
+            for k in range(3):
+                s += A[i, k] * J[r, i, k]
+            out[r, i] = s
     return out
 
 

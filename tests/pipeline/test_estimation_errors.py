@@ -71,3 +71,24 @@ def test_error_columns_wrap_angles_and_blank_steps_far_from_a_reference():
     assert np.isnan(cols["err_pos_n"][0]) and np.isnan(cols["err_yaw"][0])
     cols = error_columns(np.array([2.0]), err[:1], rpy[:1], {k: v[:1] for k, v in tr.items()})
     assert cols["err_pos_n"][0] == 1.0  # simulated: every step has its truth
+
+
+def test_nees_blocks_equal_one_block_at_a_time():
+    """The four NEES in one pass (a leading block from the first block's factor) equal
+    each block's own: random covariances, a row with a NaN attitude error (the first
+    block not finite: the position block on its own), a singular row (pseudo-inverse)."""
+    from uavfusion.pipeline.estimation_errors import nees_blocks
+
+    rng = np.random.default_rng(3)
+    n = 200
+    A = rng.normal(size=(n, 9, 9))
+    P = A @ np.transpose(A, (0, 2, 1)) + 0.1 * np.eye(9)
+    err = rng.normal(size=(n, 9))
+    err[5, 7] = np.nan
+    P[9] = np.outer(np.arange(1.0, 10.0), np.arange(1.0, 10.0))  # rank one
+    blocks = [list(range(9)), [0, 1, 2], [3, 4, 5], [6, 7, 8]]
+    got = nees_blocks(err, P, blocks)
+    for b, row in zip(blocks, got, strict=True):
+        np.testing.assert_array_equal(row, nees(err, P, b))
+    assert np.isnan(got[0, 5]) and np.isfinite(got[1, 5]) and np.isnan(got[3, 5])
+    assert np.all(np.isfinite(got[:, 9]))
