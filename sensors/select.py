@@ -97,18 +97,33 @@ def select_imu(table, selection, rng, *, name="imu"):
     starts = np.concatenate([[max(first, 0)], idx[:-1] + 1])
     counts = idx - starts + 1
     out = {}
-    single = bool(np.all(counts == 1))  # at the dense rate: each mean is the sample itself
     for k, v in table.items():
         if k == "t":
             continue
-        v = np.asarray(v, float)
-        out[k] = v[idx] if single else np.add.reduceat(v[starts[0]:idx[-1] + 1],
-                                                       starts - starts[0]) / counts
+        out[k] = _box_means(np.asarray(v, float), starts, counts, idx)
     out["t"] = t[idx]
     # each dense sample stands for its own interval (the first: the median step)
     out[INTERVAL] = t[idx] - np.concatenate([[t[starts[0]] - dt], t[starts[1:] - 1]])
     keep = _loss(t, idx, selection, rng)
-    return {k: out[k][keep] for k in ("t", *[c for c in table if c != "t"], INTERVAL)}
+    names = ("t", *[c for c in table if c != "t"], INTERVAL)
+    if keep.all():
+        return {k: out[k] for k in names}
+    return {k: out[k][keep] for k in names}
+
+
+def _box_means(v, starts, counts, idx):
+    """The means of ``v`` over the rows ``starts[k] .. idx[k]`` (``counts[k]`` of them):
+    ``np.add.reduceat``'s sums, by slices where every interval but the first holds one or
+    two samples (the dense rate, or twice the selected one: the sums are the same
+    additions, bit for bit; reduceat costs 4x as much)."""
+    if np.all(counts == 1):  # each mean is the sample itself
+        return v[idx]
+    if len(counts) > 1 and counts[0] <= 2 and np.all(counts[1:] == 2):
+        s = np.empty(len(counts))
+        s[1:] = v[starts[1]:idx[-1] + 1:2] + v[starts[1] + 1:idx[-1] + 1:2]
+        s[0] = v[starts[0]] if counts[0] == 1 else v[starts[0]] + v[starts[0] + 1]
+        return s / counts
+    return np.add.reduceat(v[starts[0]:idx[-1] + 1], starts - starts[0]) / counts
 
 
 def select(table, selection, rng, *, name="sensor"):

@@ -39,3 +39,19 @@ def test_rate_above_the_dense_rate_is_refused():
     t = np.arange(100) / 10.0
     with pytest.raises(UavfusionError, match="above the dense rate"):
         select_indices(t, Selection(rate_hz=20), rng(), name="gps")
+
+
+def test_box_means_by_slices_equal_reduceat_bit_for_bit():
+    """Intervals of one or two samples (the dense rate, half of it) take slices, not
+    reduceat: the same sums; other counts take reduceat."""
+    from uavfusion.sensors.select import _box_means
+
+    rng = np.random.default_rng(2)
+    for first, rest in ((1, 1), (1, 2), (2, 2), (1, 3), (2, 5)):
+        counts = np.full(500, rest)
+        counts[0] = first
+        starts = 3 + np.concatenate([[0], np.cumsum(counts)[:-1]])
+        idx = starts + counts - 1
+        v = rng.normal(size=idx[-1] + 4) * 10.0 ** rng.uniform(-3, 3, idx[-1] + 4)
+        want = np.add.reduceat(v[starts[0]:idx[-1] + 1], starts - starts[0]) / counts
+        np.testing.assert_array_equal(_box_means(v, starts, counts, idx), want)
