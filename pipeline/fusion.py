@@ -41,7 +41,7 @@ from uavfusion.pipeline.estimation_errors import (
     nees_blocks,
     truth_at,
 )
-from uavfusion.pipeline.generate import rng_for
+from uavfusion.pipeline.seeds import rng_for
 from uavfusion.sensors.config import MODELS, Selection
 from uavfusion.sensors.gps import geodetic as gps_geodetic
 

@@ -6,7 +6,6 @@ stable 32-bit hash, so a sensor's noise does not change when another sensor is a
 changed, and parallel workers give bit-identical data to a serial run.
 """
 
-import hashlib
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -22,6 +21,7 @@ from uavfusion.datasets.store import (
 )
 from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
+from uavfusion.pipeline.seeds import rng_for, stable_hash32  # noqa: F401 (their old home)
 from uavfusion.pipeline.truth.simulate import load_truth
 
 #: columns stored as float32 (their noise is far above float32's resolution) unless stored
@@ -34,16 +34,6 @@ FLOAT32 = {
     "baro": {"pressure", "bias"},
     "mag": {f"{q}_{a}" for q in ("mag", "mag_bias") for a in "xyz"},
 }
-
-
-def stable_hash32(text):
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
-
-
-def rng_for(traj_id, seed, *stream):
-    """The Generator of one stream: ``rng_for(traj, seed, "imu")``, ``(..., "imu", "loss")``."""
-    key = (stable_hash32(traj_id), *(stable_hash32(s) for s in stream))
-    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=key))
 
 
 def generate_seed(truth, traj_id, seed, config, sensors=None, realized=None):
