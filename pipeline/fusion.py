@@ -208,10 +208,11 @@ NOT_STORED = ("lat", "lon", "alt", "roll", "pitch", "yaw")
 
 #: the resolution each stored estimates column keeps (SI units: s, m, m/s, rad, m/s^2,
 #: rad/s; scale factors, NIS and NEES dimensionless), by full-match name pattern, first
-#: match; a column matching none stays float32.  Each is 1e-5 of the quantity's own sigma
-#: or finer on the racetrack EKF (position 0.8 m, velocity 0.01 m/s, attitude 3e-3 rad,
-#: gyro bias 2e-5 rad/s, ...), so a metric moves less than float32 storage moved it
-#: (docs/DESIGN.md, Throughput and store size).  ``true_*`` biases take the generation's
+#: match; a column matching none stays float32.  On the racetrack EKF (position sigma
+#: 0.8 m, velocity 0.01 m/s, attitude 3e-3 rad, gyro bias 2e-5 rad/s, ...) the columns the
+#: evaluation scores (errors, NEES, NIS, the protection levels' sigmas) keep 1e-5 of their
+#: sigma or finer, so a metric moves less than 1e-6 relative; the rest 1e-3 of it or finer
+#: (docs/DESIGN.md, Estimates in fixed point).  ``true_*`` biases take the generation's
 #: own step where it has one (lossless: :func:`_estimates_steps`).
 ESTIMATES_STEPS = (
     ("t", 1e-9),
