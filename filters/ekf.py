@@ -34,6 +34,9 @@ its time of validity, from the shared models of :mod:`uavfusion.filters.gpsins`;
 GPS, the accelerometer as gravity (2).  Joseph form, chi-square gate on the NIS, error
 reset into the nominal after each update.  A run is cut into segments at IMU gaps and
 clipped samples (:func:`run_segments`); a filter locked out by its gate resets to GPS.
+The step loop :func:`ekf_run` is the shared fusion loop (:mod:`uavfusion.filters.loop`)
+with these steps inlined and compiled; :mod:`uavfusion.filters.ekf_loop` runs the same
+steps on the Python loop (tested equal).
 """
 
 from dataclasses import dataclass

@@ -1,15 +1,21 @@
-"""The fusion loop of the kinematic (GPS + baro, no IMU) filters, written once.
+"""The fusion loop, written once for every filter: :func:`run_steps`.
 
-:class:`KinematicFilter` runs the loop: the first GPS fix (and a baro sample that sets the
-baro bias) initializes the state, then every later GPS fix and baro sample is an event in
-time order; at each event time the filter predicts, every measurement of that time is gated
-(chi-square on its NIS at ``gate_prob``), an accepted one is fused, a GPS lock-out by the
-gate resets the filter to a fix (``gps_reset_s``, :mod:`uavfusion.filters.lockout`),
-and the estimate is buffered.  The shared model (state order, F and Q, H and R, the first
-fix, the output) is :mod:`uavfusion.filters.kinematic`.
+A run is a sequence of steps (the IMU samples of an INS filter, the aiding times of a
+kinematic one).  At each step the filter predicts to the step's time, then every measurement
+due at that time is taken, sensor by sensor in a fixed order: the filter's model turns it
+into ``(z, H, R)``, the chi-square gate on its NIS (at ``gate_prob``) accepts or rejects it,
+an accepted one is fused, and a GPS lock-out by the gate resets the filter to a fix
+(``gps_reset_s``, :mod:`uavfusion.filters.lockout`); then the step ends (extra updates) and
+the estimate is buffered, with a divergence check.  The loop owns the events, the gating
+bookkeeping, the lock-out rule and the output buffers; a filter supplies its steps
+(:class:`Steps`).
 
-A filter subclasses it and supplies the textbook steps on its estimate ``x`` (10,) and
-covariance ``P`` (10, 10) (filterpy's names):
+:class:`KinematicFilter` runs the loop for the kinematic (GPS + baro, no IMU) filters: the
+first GPS fix (and a baro sample that sets the baro bias) initializes the state, every later
+GPS fix and baro sample is a step.  The shared model (state order, F and Q, H and R, the
+first fix, the output) is :mod:`uavfusion.filters.kinematic`.  A kinematic filter subclasses
+it and supplies the textbook steps on its estimate ``x`` (10,) and covariance ``P`` (10, 10)
+(filterpy's names):
 
 * ``predict(F, Q)``: move the estimate over one step of the transition ``F`` with process
   noise ``Q`` (called when the step is longer than zero);
@@ -22,10 +28,17 @@ defaults: ``initialize(x, P)`` (sets ``x``, ``P``), ``nis(z, H, R)`` (against ``
 step's measurements), ``estimate()`` (``x``, ``P`` buffered for step ``k``, in the order
 ``output_order`` maps to the model's) and
 ``finish(out)`` (extras on the :class:`~uavfusion.filters.base.Output`).
+
+The INS filters (:mod:`uavfusion.filters.ukf`; :mod:`uavfusion.filters.ekf_loop` for the
+EKF) run the same loop over the IMU steps of each segment with the models of
+:mod:`uavfusion.filters.gpsins`; the EKF's compiled kernel
+(:func:`uavfusion.filters.ekf.ekf_run`) is this loop with the EKF's steps inlined, for
+speed, and is tested equal to :mod:`uavfusion.filters.ekf_loop`.
 """
 
 import numpy as np
 
+from uavfusion.filters import lockout
 from uavfusion.filters.base import chi2_gate
 from uavfusion.filters.kinematic import (
     events,
@@ -37,10 +50,87 @@ from uavfusion.filters.kinematic import (
     tangent_velocity,
     transition,
 )
-from uavfusion.filters.lockout import GpsReset
 from uavfusion.frames import UavfusionError
 
 GPS, BARO = 0, 1  #: event kinds, the columns of the NIS / rejected buffers
+DIVERGED = 3  #: the status :func:`run_steps` returns when the filter diverged
+
+
+class Steps:
+    """What a filter supplies to :func:`run_steps` (step ``k`` counts from the run's first).
+
+    * ``advance(k)``: predict from step ``k - 1`` to step ``k`` (``k >= 1``);
+    * ``begin_step(k)``: before the measurements of step ``k`` (default: nothing);
+    * ``measure(j, i, k)``: ``(z, H, R, consider)`` of measurement ``i`` of sensor ``j`` at
+      step ``k`` against the current estimate (``consider``: None, or ``(lo, hi)``, states
+      the update must not correct);
+    * ``gated_update(z, H, R, gate, consider)``: ``(nis, accepted)``: fuse the measurement
+      when its NIS is at most ``gate``;
+    * ``lockout_reset(z, R, j, i, k)``: re-initialize from the rejected GPS fix ``i``;
+    * ``end_step(k)``: after the measurements (default: nothing);
+    * ``record(k)``: buffer the estimate of step ``k``; False if it is not finite.
+    """
+
+    def begin_step(self, k):
+        pass
+
+    def end_step(self, k):
+        pass
+
+
+class Buffers:
+    """The loop's per-step outputs: ``nis`` (n, m) NaN where no update, ``rej`` (n, m),
+    ``reset`` (n,) and, when ``inn`` is given, the innovations (n, w), sensor ``j`` from
+    column ``inn_at[j]``."""
+
+    def __init__(self, nis, rej, reset, inn=None, inn_at=()):
+        self.nis, self.rej, self.reset, self.inn, self.inn_at = nis, rej, reset, inn, inn_at
+
+
+def run_steps(f, times, pending, gates, gps, reset_s, gstate, out, k0=0, tol=0.0):
+    """Run the fusion loop (module docstring) of the steps ``f`` (:class:`Steps`) over the
+    step times ``times`` (n,) (s).
+
+    ``pending`` lists, for each sensor ``j`` in fusing order, ``(t, index)``: the times
+    (sorted) and indices of its measurements; one is taken at the first step at or after
+    its time (to ``tol`` s).  ``gates[j]``: sensor ``j``'s chi-square threshold; ``gps``:
+    the sensor the lock-out rule watches (-1: none), with ``reset_s`` and the lock-out
+    state ``gstate`` (:mod:`uavfusion.filters.lockout`).  Step ``k`` is row ``k0 + k`` of
+    ``out`` (:class:`Buffers`).  Returns ``(0, n)``, or ``(DIVERGED, k)`` when step ``k``'s
+    estimate is not finite or a factorization failed.
+    """
+    ptr = [0] * len(pending)
+    k = 0
+    try:
+        for k in range(len(times)):
+            t = times[k]
+            kk = k0 + k
+            if k > 0:
+                f.advance(k)
+            f.begin_step(k)
+            for j, (at, idx) in enumerate(pending):
+                while ptr[j] < len(at) and at[ptr[j]] <= t + tol:
+                    i = idx[ptr[j]]
+                    ptr[j] += 1
+                    z, H, R, consider = f.measure(j, i, k)
+                    if out.inn is not None:
+                        out.inn[kk, out.inn_at[j]:out.inn_at[j] + len(z)] = z
+                    d2, ok = f.gated_update(z, H, R, gates[j], consider)
+                    out.nis[kk, j] = d2
+                    if ok:
+                        if j == gps:
+                            lockout.accepted(gstate)
+                        continue
+                    out.rej[kk, j] = True
+                    if j == gps and lockout.rejected(gstate, float(t), float(reset_s)):
+                        f.lockout_reset(z, R, j, i, k)
+                        out.reset[kk] = True
+            f.end_step(k)
+            if not f.record(k):
+                return DIVERGED, k
+    except np.linalg.LinAlgError:
+        return DIVERGED, k
+    return 0, len(times)
 
 
 class KinematicFilter:
@@ -90,6 +180,34 @@ class KinematicFilter:
     def finish(self, out):
         """Add extras to the run's :class:`~uavfusion.filters.base.Output`."""
 
+    # --- the loop protocol (:class:`Steps`) -------------------------------------------------
+    def advance(self, k):
+        F, Q = self.transition(self._times[k] - self._times[k - 1])
+        self.predict(F, Q)
+        if self._Fs is not None:
+            self._Fs[k], self._Qs[k] = F, Q
+
+    def begin_step(self, k):
+        pass
+
+    def measure(self, j, i, k):
+        z, H, R = measurement(self._streams, j, i, self._vel_t, self.position(), self._models)
+        return z, H, R, None
+
+    def gated_update(self, z, H, R, gate, consider):
+        d2 = self.nis(z, H, R)
+        if d2 > gate:
+            return d2, False
+        self.update(z, H, R)
+        return d2, True
+
+    def lockout_reset(self, z, R, j, i, k):
+        self.reset(z, R)
+
+    def record(self, k):
+        self._X[k], self._P[k] = self.estimate()
+        return True
+
     # --- the loop ------------------------------------------------------------------------------
     def transition(self, dt):
         """``(F, Q)`` over ``dt`` (s) of the shared model, computed once per distinct step."""
@@ -107,42 +225,24 @@ class KinematicFilter:
         x0, P0, t0, baro0 = initial(streams, am, cfg)
         self._trans = {}
         self.initialize(x0, P0)
-        models = measurement_models(am, cfg)
-        vel_t = tangent_velocity(streams)
+        self._streams, self._models = streams, measurement_models(am, cfg)
+        self._vel_t = tangent_velocity(streams)
         gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
         ev, times = events(streams, cfg.sensors, t0, baro0)
+        self._times = times
         n = len(times)
-        X, P = np.empty((n, 10)), np.empty((n, 10, 10))
-        nis, rej = np.full((n, 2), np.nan), np.zeros((n, 2), bool)
-        resets, lockout = np.zeros(n, bool), GpsReset(cfg.gps_reset_s)
-        t_prev, j = t0, 0
-        Fs = np.tile(np.eye(10), (n, 1, 1)) if self.record_smoother else None
-        Qs = np.zeros((n, 10, 10)) if self.record_smoother else None
-        for k, t in enumerate(times):
-            dt = t - t_prev
-            t_prev = t
-            if dt > 0:
-                F, Q = self.transition(dt)
-                self.predict(F, Q)
-                if Fs is not None:
-                    Fs[k], Qs[k] = F, Q
-            while j < len(ev) and ev[j][0] == t:
-                _, which, i = ev[j]
-                j += 1
-                z, H, R = measurement(streams, which, i, vel_t, self.position(), models)
-                d2 = self.nis(z, H, R)
-                nis[k, which] = d2
-                if d2 > gates[which]:
-                    rej[k, which] = True
-                    if which == GPS and lockout.rejected(t):
-                        self.reset(z, R)
-                        resets[k] = True
-                    continue
-                if which == GPS:
-                    lockout.accepted()
-                self.update(z, H, R)
-            self.end_step(k)
-            X[k], P[k] = self.estimate()
+        self._X, self._P = X, P = np.empty((n, 10)), np.empty((n, 10, 10))
+        buf = Buffers(np.full((n, 2), np.nan), np.zeros((n, 2), bool), np.zeros(n, bool))
+        self._Fs = Fs = np.tile(np.eye(10), (n, 1, 1)) if self.record_smoother else None
+        self._Qs = Qs = np.zeros((n, 10, 10)) if self.record_smoother else None
+        pending = [([e[0] for e in ev if e[1] == w], [e[2] for e in ev if e[1] == w])
+                   for w in (GPS, BARO)]
+        status, k = run_steps(self, times, pending, gates, GPS, cfg.gps_reset_s,
+                              lockout.new_state(), buf)
+        if status:
+            raise np.linalg.LinAlgError(
+                f"filter {cfg.filter_id} diverged at t = {times[k]:.3f} s")
+        nis, rej, resets = buf.nis, buf.rej, buf.reset
         if self.output_order is not None:  # the filter's own state order, to the model's
             o = self.output_order
             X, P = X[:, o], P[:, o][:, :, o]

@@ -12,8 +12,10 @@ each update (``state_add`` composes rotations): quaternions are never averaged a
 The measurements are the shared models of :mod:`uavfusion.filters.gpsins`, linear in the
 error state: a sigma point's predicted measurement is ``H`` times it.  The prediction
 (Cholesky, sigma points, propagation, unscented transform) is one numba call; sigma points
-are re-drawn only before an update.  Segments, resets, time of validity and the no-GPS
-levelling are the EKF's (:func:`uavfusion.filters.ekf.run_segments`).
+are re-drawn only before an update.  The steps (:class:`_UkfSteps`) run on the shared
+fusion loop (:func:`uavfusion.filters.loop.run_steps`: gating, lock-out resets, buffers);
+segments, resets, time of validity and the no-GPS levelling are the EKF's
+(:func:`uavfusion.filters.ekf.run_segments`).
 """
 
 from dataclasses import dataclass
@@ -22,7 +24,6 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import ekf as K
-from uavfusion.filters import lockout
 from uavfusion.filters.base import AIDING, chi2_gate, register
 from uavfusion.filters.gpsins import (
     baro_height,
@@ -32,6 +33,7 @@ from uavfusion.filters.gpsins import (
     mag_heading,
 )
 from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
+from uavfusion.filters.loop import Buffers, Steps, run_steps
 from uavfusion.filters.model import sampling_variance
 from uavfusion.frames.config import positive
 
@@ -245,142 +247,173 @@ class UKF:
         cfg = self.config
         par = K._params(self.assumed, cfg)
         opts = K.run_options(streams, cfg)
-        scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
         self._srec = [] if self.record_smoother else None
 
         def segment(sub, x, P, init, k0, b0, rec, gstate):
-            return self._segment(sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate)
+            return self._segment(sub, cfg, par, opts, x, P, init, k0, b0, rec, gstate)
         out = K.run_segments(streams, cfg, self.assumed, par, segment)
         if self._srec is not None:
             out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
                                       "flat": bool(streams.flat), "origin": streams.origin}
         return out
 
-    def _segment(self, sub, cfg, par, opts, scale, x, P, init, k0, b0, rec, gstate):
-        """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``)."""
-        ukf = UnscentedError(clamp_yaw(P, scale), cfg.alpha, cfg.beta, cfg.kappa)
-        t = rec.t[k0:b0]
-        f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
-        w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
-        n = len(t)
-        flat, g, mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
-        q_samp = sampling_variance(t, f_m, w_m, mean, par[K.Q_A], par[K.Q_G])
-        gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
-                 chi2_gate(cfg.gate_prob, 1))
-        s_r = cfg.measurement_noise_scale
-        Rg = np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2] + [par[K.R_GV] ** 2] * 3) * s_r
-        Rb = np.array([[par[K.R_B] ** 2 * s_r]])
-        aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
-        level_t = K.levelling_times(rec, t)
-        ptr = dict.fromkeys(aid, 0)
-        ptr["level"] = 0
-        Hf = np.zeros((2, K.NS))
-        # the process noise of each distinct step (to 1 ns)
-        dts, step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
-        Qs = np.zeros((len(dts), K.NS, K.NS))
-        for i, dt in enumerate(dts):
-            K.fill_qd(dt, par, cfg.process_noise_scale, Qs[i])
-        C = np.empty((3, 3))
-        H = {"gps": np.zeros((6, K.NS)), "baro": np.zeros((1, K.NS)), "mag": np.zeros((1, K.NS))}
-        h_tilt, acc_n = np.empty(2), np.zeros(3)
-        w1 = w_m[0]
-        srec = None
-        if self._srec is not None:  # the EKF's records: its linearization at this estimate
-            srec = K.smoother_records(n, sum(len(a[0]) for a in aid.values()) + len(level_t))
-            self._srec.append((k0, np.array(t), srec))
-        try:
-            for k in range(n):
-                kk = k0 + k
-                if k > 0:
-                    dt = t[k] - t[k - 1]
-                    a = k if mean else k - 1
-                    Q = Qs[step[k - 1]]
-                    if not mean or par[K.Q_MB] > 0:
-                        qd = np.zeros(K.NS)
-                        qd[K.IA:K.IA + 3] = q_samp[k, 0]
-                        qd[K.IV:K.IV + 3] = q_samp[k, 1]
-                        if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
-                            quat_to_dcm(x[6:10], C)
-                            qd[K.IMB] = (par[K.Q_MB] * abs(K.heading_rate(C, w_m[k])) * dt
-                                         * cfg.process_noise_scale)
-                        Q = Q + np.diag(qd)
-                    ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, scale, Q,
-                                                 f_m[a], f_m[k], w_m[a], w_m[k], dt, flat, g,
-                                                 par)
-                    w1 = w_m[k] - x[K.XBG:K.XBG + 3]
-                    if srec is not None:
-                        K.record_linearization(srec, k, x, f_m[k], w_m[k], dt, flat, par)
-                if srec is not None:
-                    srec[6][1] = k
-                quat_to_dcm(x[6:10], C)
-                acc_n[:] = C @ (f_m[k] - x[K.XBA:K.XBA + 3])
-                g_k = g if flat else gravity(x[0], x[2])
-                acc_n[2] += g_k
-                for j, s in enumerate(AIDING):
-                    at, av, av2 = aid[s]
-                    while ptr[s] < len(at) and at[ptr[s]] <= t[k] + 1e-9:
-                        i = ptr[s]
-                        ptr[s] += 1
-                        late = max(t[k] - at[i], 0.0)
-                        z, Hs = np.empty(6 if s == "gps" else 1), H[s]
-                        if s == "gps":
-                            gps_fix(x, av[i], av2[i], flat, late, acc_n, z, Hs)
-                            R = Rg
-                        elif s == "baro":
-                            baro_height(x, av[i], flat, opts[K.O_H0], late, z, Hs)
-                            R = Rb
-                        else:
-                            mag_heading(x, av[i], opts[K.O_DEC], opts[K.O_TAN_INCL], late,
-                                        K.heading_rate(C, w1), z, Hs, h_tilt)
-                            Hs[0, K.IA:K.IA + 2] = h_tilt  # exact row, the tilt considered
-                            R = np.array([[par[K.R_M] ** 2 * s_r]])
-                        ukf.redraw()
-                        zs = ukf.sigmas_f @ Hs.T  # the models are linear in the error
-                        zp, S = ut(zs, ukf.Wm, ukf.Wc, R)
-                        y = z - zp
-                        d2 = float(y @ np.linalg.solve(S, y))
-                        rec.nis[kk, j] = d2
-                        rec.inn[kk, (0 if s == "gps" else 6 if s == "baro" else 7):][:len(z)] = z
-                        if d2 > gates[j]:
-                            rec.rej[kk, j] = True
-                            if s == "gps" and lockout.rejected(gstate, t[k],
-                                                                 float(cfg.gps_reset_s)):
-                                K._correct(x, ukf.x, flat)  # reset to the fix (filters.ekf)
-                                ukf.x = np.zeros(K.NS)
-                                gps_fix(x, av[i], av2[i], flat, late, acc_n, z, Hs)
-                                K.reset_to_gps(x, ukf.P, z, R, flat)
-                                rec.reset[kk] = True
-                            continue
-                        if s == "gps":
-                            lockout.accepted(gstate)
-                        self._update(ukf, x, z, R, zs, zp, S, flat,
-                                     (K.IA, K.IA + 2) if s == "mag" else None, srec, Hs)
-                while ptr["level"] < len(level_t) and level_t[ptr["level"]] <= t[k] + 1e-9:
-                    ptr["level"] += 1
-                    z = np.empty(2)
-                    level_from_gravity(x, f_m[k], z, Hf)
-                    Rf = np.eye(2) * level_variance(f_m[k], g_k, opts[K.O_NOAID])
-                    ukf.redraw()
-                    zs = ukf.sigmas_f @ Hf.T
-                    zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)
-                    self._update(ukf, x, z, Rf, zs, zp, S, flat, None, srec, Hf)
-                if srec is not None:
-                    K._record_rows(srec, k, ukf.P)
-                if not record(x, ukf.x, ukf.P, flat, kk, rec.x, rec.P, rec.d):
-                    raise np.linalg.LinAlgError("non-finite state or covariance")
-        except np.linalg.LinAlgError:
-            return 3, kk
-        K._correct(x, ukf.x, flat)  # the segment's end state, for the next one
-        P[:, :] = ukf.P
+    def _segment(self, sub, cfg, par, opts, x, P, init, k0, b0, rec, gstate):
+        """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``) on the
+        shared loop (:func:`~uavfusion.filters.loop.run_steps`)."""
+        steps = _UkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec, self._srec)
+        pending = [(steps.aid[s][0], range(len(steps.aid[s][0]))) for s in AIDING]
+        gates = [chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
+                 chi2_gate(cfg.gate_prob, 1)]
+        buf = Buffers(rec.nis, rec.rej, rec.reset, rec.inn, INN_AT)
+        status, k = run_steps(steps, steps.t, pending, gates, AIDING.index("gps"),
+                              cfg.gps_reset_s, gstate, buf, k0=k0, tol=1e-9)
+        if status:
+            return status, k0 + k
+        K._correct(x, steps.ukf.x, sub.flat)  # the segment's end state, for the next one
+        P[:, :] = steps.ukf.P
         return 0, b0
 
-    @staticmethod
-    def _update(ukf, x, z, R, zs, zp, S, flat, consider=None, srec=None, H=None):
+
+#: the first column of each aiding sensor's innovations in the INS records (gps 6, baro 1,
+#: mag 1)
+INN_AT = (0, 6, 7)
+
+
+class _UkfSteps(Steps):
+    """The UKF's steps (:class:`~uavfusion.filters.loop.Steps`) over the IMU samples
+    ``k0:b0`` of one segment: the nominal INS state ``x`` (NX,) propagated with the IMU and
+    the error's sigma points (:func:`predict_numba`); the measurements are the
+    :mod:`uavfusion.filters.gpsins` models, linear in the error state, so a sigma point's
+    predicted measurement is ``H`` times it; each update is folded into the nominal."""
+
+    def __init__(self, sub, cfg, par, opts, x, P, init, k0, b0, rec, srecs):
+        self.cfg, self.par, self.opts, self.x, self.k0, self.rec = cfg, par, opts, x, k0, rec
+        self.scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
+        self.ukf = UnscentedError(clamp_yaw(P, self.scale), cfg.alpha, cfg.beta, cfg.kappa)
+        self.t = t = rec.t[k0:b0]
+        self.f_m = f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
+        self.w_m = w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
+        n = len(t)
+        self.flat, self.g, self.mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
+        self.q_samp = sampling_variance(t, f_m, w_m, self.mean, par[K.Q_A], par[K.Q_G])
+        s_r = cfg.measurement_noise_scale
+        self.R = {
+            "gps": np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2]
+                           + [par[K.R_GV] ** 2] * 3) * s_r,
+            "baro": np.array([[par[K.R_B] ** 2 * s_r]]),
+            "mag": np.array([[par[K.R_M] ** 2 * s_r]])}
+        self.aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
+        self.level_t = K.levelling_times(rec, t)
+        self.i_level = 0
+        self.Hf = np.zeros((2, K.NS))
+        # the process noise of each distinct step (to 1 ns)
+        dts, self.step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
+        self.Qs = np.zeros((len(dts), K.NS, K.NS))
+        for i, dt in enumerate(dts):
+            K.fill_qd(dt, par, cfg.process_noise_scale, self.Qs[i])
+        self.C = np.empty((3, 3))
+        self.H = {s: np.zeros((6 if s == "gps" else 1, K.NS)) for s in AIDING}
+        self.h_tilt, self.acc_n = np.empty(2), np.zeros(3)
+        self.w1 = w_m[0]
+        self.srec = None
+        if srecs is not None:  # the EKF's records: its linearization at this estimate
+            self.srec = K.smoother_records(
+                n, sum(len(a[0]) for a in self.aid.values()) + len(self.level_t))
+            srecs.append((k0, np.array(t), self.srec))
+
+    def advance(self, k):
+        par, x, w_m, f_m, ukf = self.par, self.x, self.w_m, self.f_m, self.ukf
+        dt = self.t[k] - self.t[k - 1]
+        a = k if self.mean else k - 1
+        Q = self.Qs[self.step[k - 1]]
+        if not self.mean or par[K.Q_MB] > 0:
+            qd = np.zeros(K.NS)
+            qd[K.IA:K.IA + 3] = self.q_samp[k, 0]
+            qd[K.IV:K.IV + 3] = self.q_samp[k, 1]
+            if par[K.Q_MB] > 0:  # the heading bias walks as the vehicle turns
+                quat_to_dcm(x[6:10], self.C)
+                qd[K.IMB] = (par[K.Q_MB] * abs(K.heading_rate(self.C, w_m[k])) * dt
+                             * self.cfg.process_noise_scale)
+            Q = Q + np.diag(qd)
+        ukf.x, ukf.P = predict_numba(ukf.x, ukf.P, x, ukf.Wm, ukf.Wc, self.scale, Q, f_m[a],
+                                     f_m[k], w_m[a], w_m[k], dt, self.flat, self.g, par)
+        self.w1 = w_m[k] - x[K.XBG:K.XBG + 3]
+        if self.srec is not None:
+            K.record_linearization(self.srec, k, x, f_m[k], w_m[k], dt, self.flat, par)
+
+    def begin_step(self, k):
+        x = self.x
+        if self.srec is not None:
+            self.srec[6][1] = k
+        quat_to_dcm(x[6:10], self.C)
+        self.acc_n[:] = self.C @ (self.f_m[k] - x[K.XBA:K.XBA + 3])
+        self.g_k = self.g if self.flat else gravity(x[0], x[2])
+        self.acc_n[2] += self.g_k
+
+    def measure(self, j, i, k):
+        s = AIDING[j]
+        at, av, av2 = self.aid[s]
+        late = max(self.t[k] - at[i], 0.0)
+        z, Hs, x = np.empty(6 if s == "gps" else 1), self.H[s], self.x
+        if s == "gps":
+            gps_fix(x, av[i], av2[i], self.flat, late, self.acc_n, z, Hs)
+            return z, Hs, self.R[s], None
+        if s == "baro":
+            baro_height(x, av[i], self.flat, self.opts[K.O_H0], late, z, Hs)
+            return z, Hs, self.R[s], None
+        mag_heading(x, av[i], self.opts[K.O_DEC], self.opts[K.O_TAN_INCL], late,
+                    K.heading_rate(self.C, self.w1), z, Hs, self.h_tilt)
+        Hs[0, K.IA:K.IA + 2] = self.h_tilt  # exact row, the tilt considered
+        return z, Hs, self.R[s], (K.IA, K.IA + 2)
+
+    def gated_update(self, z, H, R, gate, consider):
+        ukf = self.ukf
+        ukf.redraw()
+        zs = ukf.sigmas_f @ H.T  # the models are linear in the error
+        zp, S = ut(zs, ukf.Wm, ukf.Wc, R)
+        y = z - zp
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > gate:
+            return d2, False
+        self._update(z, R, zs, zp, S, consider, H)
+        return d2, True
+
+    def lockout_reset(self, z, R, j, i, k):
+        """Reset to the fix (:func:`uavfusion.filters.ekf.reset_to_gps`)."""
+        x, ukf = self.x, self.ukf
+        K._correct(x, ukf.x, self.flat)
+        ukf.x = np.zeros(K.NS)
+        at, av, av2 = self.aid["gps"]
+        gps_fix(x, av[i], av2[i], self.flat, max(self.t[k] - at[i], 0.0), self.acc_n, z,
+                self.H["gps"])
+        K.reset_to_gps(x, ukf.P, z, R, self.flat)
+
+    def end_step(self, k):
+        ukf, f_m, lt = self.ukf, self.f_m, self.level_t
+        while self.i_level < len(lt) and lt[self.i_level] <= self.t[k] + 1e-9:
+            self.i_level += 1
+            z = np.empty(2)
+            level_from_gravity(self.x, f_m[k], z, self.Hf)
+            Rf = np.eye(2) * level_variance(f_m[k], self.g_k, self.opts[K.O_NOAID])
+            ukf.redraw()
+            zs = ukf.sigmas_f @ self.Hf.T
+            zp, S = ut(zs, ukf.Wm, ukf.Wc, Rf)
+            self._update(z, Rf, zs, zp, S, None, self.Hf)
+        if self.srec is not None:
+            K._record_rows(self.srec, k, ukf.P)
+
+    def record(self, k):
+        rec = self.rec
+        return record(self.x, self.ukf.x, self.ukf.P, self.flat, self.k0 + k, rec.x, rec.P,
+                      rec.d)
+
+    def _update(self, z, R, zs, zp, S, consider, H):
+        ukf = self.ukf
         ukf.update_with(z, R, zs, zp, S, consider)
-        if srec is not None:  # the models are linear in the error: H is the update's
-            K._record_update(srec, ukf.y, H, ukf.K, np.linalg.inv(S))
+        if self.srec is not None:  # the models are linear in the error: H is the update's
+            K._record_update(self.srec, ukf.y, H, ukf.K, np.linalg.inv(S))
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
-        K._correct(x, ukf.x, flat)  # fold the error into the nominal
+        K._correct(self.x, ukf.x, self.flat)  # fold the error into the nominal
         ukf.x = np.zeros(K.NS)
 
 
