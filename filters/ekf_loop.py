@@ -13,64 +13,32 @@ no smoother records and runs a segment in one piece (no live chunks).
 import numpy as np
 
 from uavfusion.filters import ekf as K
-from uavfusion.filters.base import AIDING
-from uavfusion.filters.gpsins import (
-    baro_height,
-    gps_fix,
-    level_from_gravity,
-    level_variance,
-    mag_heading,
-)
+from uavfusion.filters.gpsins import level_from_gravity, level_variance
 from uavfusion.filters.ins import gravity, nav_rates, quat_to_dcm
-from uavfusion.filters.loop import Buffers, Steps, run_steps
-from uavfusion.filters.model import sampling_variance
-from uavfusion.filters.ukf import INN_AT
+from uavfusion.filters.ins_steps import InsSteps
 
 
 class EkfOnLoop(K.EKF):
     """The EKF (same config, model and output) run on the shared Python loop."""
 
-    def run(self, streams):
-        """Fuse ``streams`` into an :class:`~uavfusion.filters.base.Output`."""
-        return super().run(streams)
-
     def _segment(self, sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate, on_chunk,
                  chunk_s):
-        steps = _EkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec)
-        pending = [(steps.aid[s][0], range(len(steps.aid[s][0]))) for s in AIDING]
-        buf = Buffers(rec.nis, rec.rej, rec.reset, rec.inn, INN_AT)
-        status, k = run_steps(steps, steps.t, pending, gates, AIDING.index("gps"),
-                              opts[K.O_RESET], gstate, buf, k0=k0, tol=1e-9)
+        status, k = _EkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec).run(gates, gstate)
         return (status, k0 + k) if status else (0, b0)
 
 
-class _EkfSteps(Steps):
+class _EkfSteps(InsSteps):
     """The EKF's predict and update (:class:`~uavfusion.filters.loop.Steps`) over the IMU
     samples ``k0:b0`` of one segment; ``x`` (NX,) and ``P`` (NS, NS) are updated in place."""
 
     def __init__(self, sub, cfg, par, opts, x, P, init, k0, b0, rec):
-        self.par, self.opts, self.x, self.P, self.k0, self.rec = par, opts, x, P, k0, rec
-        self.t = t = np.ascontiguousarray(rec.t[k0:b0])
-        self.f_m = f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
-        self.w_m = w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
-        self.flat, self.g_flat = opts[K.O_FLAT] > 0.5, opts[K.O_G]
-        self.mean = opts[K.O_MEAN] > 0.5
-        self.q_samp = sampling_variance(t, f_m, w_m, self.mean, par[K.Q_A], par[K.Q_G])
-        self.aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
-        self.level_t, self.i_level = K.levelling_times(rec, t), 0
-        s_r = opts[K.O_SR]
-        self.R = {
-            "gps": np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2]
-                           + [par[K.R_GV] ** 2] * 3) * s_r,
-            "baro": np.array([[par[K.R_B] ** 2 * s_r]]),
-            "mag": np.array([[par[K.R_M] ** 2 * s_r]])}
-        self.H = {s: np.zeros((6 if s == "gps" else 1, K.NS)) for s in AIDING}
-        self.C, self.F = np.empty((3, 3)), np.zeros((K.ND, K.NS))
-        self.A, self.qd = np.empty((K.ND, K.NS)), np.zeros(K.NS)
+        super().__init__(sub, cfg, par, opts, x, init, k0, b0, rec)
+        self.P = P
+        self.F, self.A = np.zeros((K.ND, K.NS)), np.empty((K.ND, K.NS))
+        self.qd, self.pws = np.zeros(K.NS), np.empty(K.PWS)
         self.w_ie, self.w_en, self.fn = np.empty(3), np.empty(3), np.empty(3)
-        self.h_tilt, self.pws = np.empty(2), np.empty(K.PWS)
-        self.f1 = f_m[0] - x[K.XBA:K.XBA + 3]
-        self.w1 = w_m[0] - x[K.XBG:K.XBG + 3]
+        self.f1 = self.f_m[0] - x[K.XBA:K.XBA + 3]
+        self.w1 = self.w_m[0] - x[K.XBG:K.XBG + 3]
 
     def _rotate_f(self):
         """The specific force in n, summed in the kernel's order."""
@@ -102,23 +70,10 @@ class _EkfSteps(Steps):
             quat_to_dcm(self.x[6:10], self.C)
             self._rotate_f()
 
-    def measure(self, j, i, k):
-        s, x = AIDING[j], self.x
-        at, av, av2 = self.aid[s]
-        late = max(self.t[k] - at[i], 0.0)
-        z, H = np.empty(6 if s == "gps" else 1), self.H[s]
-        if s == "gps":
-            acc_n = self.fn.copy()  # to move the velocity back to the fix's time
-            acc_n[2] += self.g_flat if self.flat else gravity(x[0], x[2])
-            gps_fix(x, av[i], av2[i], self.flat, late, acc_n, z, H)
-            return z, H, self.R[s], None
-        if s == "baro":
-            baro_height(x, av[i], self.flat, self.opts[K.O_H0], late, z, H)
-            return z, H, self.R[s], None
-        mag_heading(x, av[i], self.opts[K.O_DEC], self.opts[K.O_TAN_INCL], late,
-                    K.heading_rate(self.C, self.w1), z, H, self.h_tilt)
-        H[0, K.IA], H[0, K.IA + 1] = self.h_tilt  # the exact row, the tilt considered
-        return z, H, self.R[s], (K.IA, K.IA + 2)
+    def gps_acc_n(self):
+        acc_n = self.fn.copy()
+        acc_n[2] += self.g_flat if self.flat else gravity(self.x[0], self.x[2])
+        return acc_n
 
     def gated_update(self, z, H, R, gate, consider):
         lo, hi = consider if consider is not None else (0, 0)

@@ -24,17 +24,14 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import ekf as K
-from uavfusion.filters.base import AIDING, chi2_gate, register
+from uavfusion.filters.base import chi2_gate, register
 from uavfusion.filters.gpsins import (
-    baro_height,
     gps_fix,
     level_from_gravity,
     level_variance,
-    mag_heading,
 )
 from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
-from uavfusion.filters.loop import Buffers, Steps, run_steps
-from uavfusion.filters.model import sampling_variance
+from uavfusion.filters.ins_steps import InsSteps
 from uavfusion.frames.config import positive
 
 
@@ -261,12 +258,9 @@ class UKF:
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``) on the
         shared loop (:func:`~uavfusion.filters.loop.run_steps`)."""
         steps = _UkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec, self._srec)
-        pending = [(steps.aid[s][0], range(len(steps.aid[s][0]))) for s in AIDING]
         gates = [chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
                  chi2_gate(cfg.gate_prob, 1)]
-        buf = Buffers(rec.nis, rec.rej, rec.reset, rec.inn, INN_AT)
-        status, k = run_steps(steps, steps.t, pending, gates, AIDING.index("gps"),
-                              cfg.gps_reset_s, gstate, buf, k0=k0, tol=1e-9)
+        status, k = steps.run(gates, gstate)
         if status:
             return status, k0 + k
         K._correct(x, steps.ukf.x, sub.flat)  # the segment's end state, for the next one
@@ -274,12 +268,7 @@ class UKF:
         return 0, b0
 
 
-#: the first column of each aiding sensor's innovations in the INS records (gps 6, baro 1,
-#: mag 1)
-INN_AT = (0, 6, 7)
-
-
-class _UkfSteps(Steps):
+class _UkfSteps(InsSteps):
     """The UKF's steps (:class:`~uavfusion.filters.loop.Steps`) over the IMU samples
     ``k0:b0`` of one segment: the nominal INS state ``x`` (NX,) propagated with the IMU and
     the error's sigma points (:func:`predict_numba`); the measurements are the
@@ -287,38 +276,22 @@ class _UkfSteps(Steps):
     predicted measurement is ``H`` times it; each update is folded into the nominal."""
 
     def __init__(self, sub, cfg, par, opts, x, P, init, k0, b0, rec, srecs):
-        self.cfg, self.par, self.opts, self.x, self.k0, self.rec = cfg, par, opts, x, k0, rec
+        super().__init__(sub, cfg, par, opts, x, init, k0, b0, rec)
         self.scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
         self.ukf = UnscentedError(clamp_yaw(P, self.scale), cfg.alpha, cfg.beta, cfg.kappa)
-        self.t = t = rec.t[k0:b0]
-        self.f_m = f_m = np.ascontiguousarray(rec.imu["acc"][k0:b0])
-        self.w_m = w_m = np.ascontiguousarray(rec.imu["gyr"][k0:b0])
-        n = len(t)
-        self.flat, self.g, self.mean = sub.flat, sub.g_flat, opts[K.O_MEAN] > 0.5
-        self.q_samp = sampling_variance(t, f_m, w_m, self.mean, par[K.Q_A], par[K.Q_G])
-        s_r = cfg.measurement_noise_scale
-        self.R = {
-            "gps": np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2]
-                           + [par[K.R_GV] ** 2] * 3) * s_r,
-            "baro": np.array([[par[K.R_B] ** 2 * s_r]]),
-            "mag": np.array([[par[K.R_M] ** 2 * s_r]])}
-        self.aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
-        self.level_t = K.levelling_times(rec, t)
-        self.i_level = 0
+        t, self.g = self.t, sub.g_flat
         self.Hf = np.zeros((2, K.NS))
         # the process noise of each distinct step (to 1 ns)
         dts, self.step = np.unique(np.round(np.diff(t), 9), return_inverse=True)
         self.Qs = np.zeros((len(dts), K.NS, K.NS))
         for i, dt in enumerate(dts):
             K.fill_qd(dt, par, cfg.process_noise_scale, self.Qs[i])
-        self.C = np.empty((3, 3))
-        self.H = {s: np.zeros((6 if s == "gps" else 1, K.NS)) for s in AIDING}
-        self.h_tilt, self.acc_n = np.empty(2), np.zeros(3)
-        self.w1 = w_m[0]
+        self.acc_n = np.zeros(3)
+        self.w1 = self.w_m[0]
         self.srec = None
         if srecs is not None:  # the EKF's records: its linearization at this estimate
             self.srec = K.smoother_records(
-                n, sum(len(a[0]) for a in self.aid.values()) + len(self.level_t))
+                len(t), sum(len(a[0]) for a in self.aid.values()) + len(self.level_t))
             srecs.append((k0, np.array(t), self.srec))
 
     def advance(self, k):
@@ -350,21 +323,8 @@ class _UkfSteps(Steps):
         self.g_k = self.g if self.flat else gravity(x[0], x[2])
         self.acc_n[2] += self.g_k
 
-    def measure(self, j, i, k):
-        s = AIDING[j]
-        at, av, av2 = self.aid[s]
-        late = max(self.t[k] - at[i], 0.0)
-        z, Hs, x = np.empty(6 if s == "gps" else 1), self.H[s], self.x
-        if s == "gps":
-            gps_fix(x, av[i], av2[i], self.flat, late, self.acc_n, z, Hs)
-            return z, Hs, self.R[s], None
-        if s == "baro":
-            baro_height(x, av[i], self.flat, self.opts[K.O_H0], late, z, Hs)
-            return z, Hs, self.R[s], None
-        mag_heading(x, av[i], self.opts[K.O_DEC], self.opts[K.O_TAN_INCL], late,
-                    K.heading_rate(self.C, self.w1), z, Hs, self.h_tilt)
-        Hs[0, K.IA:K.IA + 2] = self.h_tilt  # exact row, the tilt considered
-        return z, Hs, self.R[s], (K.IA, K.IA + 2)
+    def gps_acc_n(self):
+        return self.acc_n
 
     def gated_update(self, z, H, R, gate, consider):
         ukf = self.ukf
