@@ -32,8 +32,10 @@ def quat_to_dcm(q_nb):
 
 
 def wrap_pi(angle):
-    """Wrap angles (rad) into [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+    """Wrap angles (rad) into [-pi, pi): a number, an array, a sequence or a polars
+    expression (of the same kind, a sequence as an array)."""
+    a = np.asarray(angle) if isinstance(angle, list | tuple) else angle
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 # -- closed-form batched versions for hot paths ---------------------------------------------

@@ -81,6 +81,7 @@ from scipy import stats
 
 from uavfusion.datasets.store import parquet_metadata, read_metadata, write_atomic
 from uavfusion.frames import UavfusionError
+from uavfusion.frames.attitude import wrap_pi
 from uavfusion.pipeline.detection import clopper_pearson
 from uavfusion.pipeline.scoring import (
     detectable_noncentrality,
@@ -167,8 +168,7 @@ def _join_truth(lf, truth, simulated):
 
 
 def _errors(lf):
-    def wrap(e):
-        return (e + np.pi) % (2 * np.pi) - np.pi
+    wrap = wrap_pi
 
     return lf.with_columns(
         (pl.col("pos_n") - pl.col("true_pos_n")).alias("e_n"),

@@ -31,6 +31,7 @@ from scipy.special import comb
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_pi
 from uavfusion.pipeline.truth import kinematics as K
 from uavfusion.pipeline.truth.waypoints import leg_vectors
 
@@ -252,7 +253,7 @@ class _Planner:
             if np.linalg.norm(d) < 1e-6:
                 continue
             if s.yaw == "course" and np.hypot(d[0], d[1]) > 0.5:
-                dyaw = (np.arctan2(d[1], d[0]) - self.yaw + np.pi) % (2 * np.pi) - np.pi
+                dyaw = wrap_pi(np.arctan2(d[1], d[0]) - self.yaw)
                 if abs(dyaw) > 1e-6:
                     self.turn_yaw(dyaw, np.radians(s.yaw_rate_dps), i)
             self.line(d, pt[3] if pt[3] > 0 else s.speed_mps, s.accel_mps2, i)

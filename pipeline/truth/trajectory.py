@@ -36,6 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_pi
 from uavfusion.pipeline.truth import kinematics as K
 from uavfusion.pipeline.truth import wind as W
 from uavfusion.pipeline.truth.waypoints import leg_vectors
@@ -310,7 +311,7 @@ class _Compiler:
     def _turn_toward(self, i, s, j, tgt):
         def heading_error():
             d = tgt - self.ne
-            return (np.arctan2(d[1], d[0]) - self.psi + np.pi) % (2 * np.pi) - np.pi
+            return wrap_pi(np.arctan2(d[1], d[0]) - self.psi)
 
         dpsi = heading_error()
         if abs(dpsi) < 1e-9:

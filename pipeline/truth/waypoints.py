@@ -18,6 +18,7 @@ import numpy as np
 
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
+from uavfusion.frames.attitude import wrap_pi
 
 NAV = {16: "waypoint", 19: "loiter_time", 20: "return_to_launch", 21: "land", 22: "takeoff"}
 CHANGE_SPEED = 178
@@ -190,6 +191,6 @@ def leg_vectors(start, points, flat):
         return np.diff(ned, axis=0)
     mid, hm = 0.5 * (lat[1:] + lat[:-1]), 0.5 * (h[1:] + h[:-1])
     r_n, r_e = E.radii(mid)
-    dlon = (np.diff(lon) + np.pi) % (2 * np.pi) - np.pi
+    dlon = wrap_pi(np.diff(lon))
     return np.stack([np.diff(lat) * (r_n + hm), dlon * (r_e + hm) * np.cos(mid), -np.diff(h)],
                     axis=1)
