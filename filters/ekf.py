@@ -541,6 +541,18 @@ def _record_update(srec, y, H, K, Si):
     cnt[0] = u + 1
 
 
+@njit(cache=True)
+def aiding_noise(par, scale_r):
+    """The aiding measurements' noise covariances ``(R_gps (6, 6), R_baro (1, 1), R_mag
+    (1, 1))`` of the parameters ``par``, scaled by ``scale_r``."""
+    Rg = np.zeros((6, 6))
+    Rg[0, 0] = Rg[1, 1] = par[R_GWH] ** 2 * scale_r
+    Rg[2, 2] = par[R_GWV] ** 2 * scale_r
+    for i in range(3, 6):
+        Rg[i, i] = par[R_GV] ** 2 * scale_r
+    return Rg, np.array([[par[R_B] ** 2 * scale_r]]), np.array([[par[R_M] ** 2 * scale_r]])
+
+
 #: the scalars of :func:`ekf_run`, packed in one float array
 (O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
@@ -584,15 +596,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     fn = np.empty(3)
     acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
-    Rg = np.zeros((6, 6))
-    Rg[0, 0] = Rg[1, 1] = par[R_GWH] ** 2 * scale_r
-    Rg[2, 2] = par[R_GWV] ** 2 * scale_r
-    for i in range(3, 6):
-        Rg[i, i] = par[R_GV] ** 2 * scale_r
+    Rg, Rb, Rm = aiding_noise(par, scale_r)
     Hb = np.zeros((1, NS))
-    Rb = np.array([[par[R_B] ** 2 * scale_r]])
     Hm = np.zeros((1, NS))
-    Rm = np.empty((1, 1))
     h_tilt = np.empty(2)
     Hf = np.zeros((2, NS))
     Rf = np.zeros((2, 2))
@@ -675,7 +681,6 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
-            Rm[0, 0] = par[R_M] ** 2 * scale_r
             nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
             o_nis[k, 2] = nis
             o_rej[k, 2] = not ok

@@ -38,12 +38,7 @@ class InsSteps(Steps):
         self.q_samp = sampling_variance(t, f_m, w_m, self.mean, par[K.Q_A], par[K.Q_G])
         self.aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
         self.level_t, self.i_level = K.levelling_times(rec, t), 0
-        s_r = opts[K.O_SR]
-        self.R = {
-            "gps": np.diag([par[K.R_GWH] ** 2] * 2 + [par[K.R_GWV] ** 2]
-                           + [par[K.R_GV] ** 2] * 3) * s_r,
-            "baro": np.array([[par[K.R_B] ** 2 * s_r]]),
-            "mag": np.array([[par[K.R_M] ** 2 * s_r]])}
+        self.R = dict(zip(AIDING, K.aiding_noise(par, opts[K.O_SR]), strict=True))
         self.H = {s: np.zeros((6 if s == "gps" else 1, K.NS)) for s in AIDING}
         self.C, self.h_tilt = np.empty((3, 3)), np.empty(2)
 
