@@ -228,7 +228,8 @@ def propagate_cov(P, F, dt, ea, qd, A):
     GPS-error diagonal ``ea``, for this filter's F: zero outside its first :data:`ND` rows.
 
     The dense product costs 2 NS^3 = 110k multiply-adds a step; this one about 4k: below
-    ND, the rows of Phi are the identity or (ge) a scale, and F's rows are sparse.
+    ND, the rows of Phi are the identity or (ge) a scale, and F's rows are sparse: only
+    the entries :data:`F_NZ` lists are visited.
 
     Parameters
     ----------
@@ -238,11 +239,12 @@ def propagate_cov(P, F, dt, ea, qd, A):
     A : (ND, NS) scratch.
     """
     n = P.shape[0]  # a run-time trip count: LLVM vectorizes it (a constant one it unrolls)
-    # A = Phi[:ND] P
+    # A = Phi[:ND] P, over the entries of F that can be nonzero (F_NZ)
     for r in range(ND):
         for j in range(n):
             A[r, j] = P[r, j]
-        for k in range(n):
+        for q in range(F_NNZ[r]):
+            k = F_NZ[r, q]
             f = F[r, k] * dt
             if f != 0.0:
                 for j in range(n):
@@ -251,7 +253,8 @@ def propagate_cov(P, F, dt, ea, qd, A):
     for i in range(ND):
         for c in range(i + 1):
             s = A[i, c]
-            for k in range(n):
+            for q in range(F_NNZ[c]):
+                k = F_NZ[c, q]
                 f = F[c, k] * dt
                 if f != 0.0:
                     s += f * A[i, k]
@@ -313,6 +316,22 @@ def fill_F(F, C, fn, f1, w1, w_ie, w_en):
             for m in range(3):
                 F[IA + i, ISG + 3 * j + m] = -C[i, j] * w1[m]
                 F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
+
+
+def _f_pattern():
+    """The columns (ND, NS) and count (ND,) of the entries of each row of F that
+    :func:`fill_F` can set to anything but zero (every input one)."""
+    F, ones = np.zeros((ND, NS)), np.ones(3)
+    fill_F(F, np.ones((3, 3)), ones, ones, ones, ones, ones)
+    nz, count = np.zeros((ND, NS), np.int64), np.zeros(ND, np.int64)
+    for r in range(ND):
+        cols = np.flatnonzero(F[r])
+        nz[r, :len(cols)], count[r] = cols, len(cols)
+    return nz, count
+
+
+#: F's structure, for :func:`propagate_cov` (numba takes the arrays as constants)
+F_NZ, F_NNZ = _f_pattern()
 
 
 @njit(cache=True)

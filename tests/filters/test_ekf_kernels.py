@@ -12,10 +12,24 @@ def _spd(rng, n):
 
 
 def _dynamics(rng):
-    """A random F with the filter's structure: only the first ND rows are not zero."""
+    """A random F with the filter's structure (``fill_F`` at random inputs: only the first
+    ND rows, only the entries the error dynamics have), some of them zero."""
     F = np.zeros((K.ND, K.NS))
-    F[:] = rng.standard_normal((K.ND, K.NS)) * (rng.random((K.ND, K.NS)) < 0.4)
-    return F
+    C = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+    K.fill_F(F, C, *rng.standard_normal((5, 3)))
+    return F * (rng.random(F.shape) < 0.8)
+
+
+def test_the_structure_covers_every_entry_fill_f_sets():
+    rng = np.random.default_rng(7)
+    inside = np.zeros((K.ND, K.NS), bool)
+    for r in range(K.ND):
+        inside[r, K.F_NZ[r, :K.F_NNZ[r]]] = True
+    for _ in range(20):
+        F = np.zeros((K.ND, K.NS))
+        K.fill_F(F, np.linalg.qr(rng.standard_normal((3, 3)))[0], *rng.standard_normal((5, 3)))
+        assert not np.any(F[~inside])
+        assert np.all(F[inside] != 0.0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
