@@ -33,6 +33,8 @@ REGISTRY = {}
 #: them; with the IMU, what a filter may take (``FUSABLE``); with the sensors measured but
 #: not fused yet, every sensor a generation or a log import knows (``SENSORS``)
 AIDING = ("gps", "baro", "mag")
+#: each aiding measurement's dimension: the degrees of freedom of its NIS
+AIDING_DOF = {"gps": 6, "baro": 1, "mag": 1}
 FUSABLE = ("imu", *AIDING)
 SENSORS = (*FUSABLE, "airspeed")
 
@@ -138,3 +140,8 @@ def chi2_gate(gate_prob, dof):
     from scipy.stats import chi2
 
     return float("inf") if gate_prob >= 1.0 else float(chi2.ppf(gate_prob, dof))
+
+
+def aiding_gates(gate_prob, sensors=AIDING):
+    """The chi-square gate thresholds (len(sensors),) of ``sensors`` at ``gate_prob``."""
+    return np.array([chi2_gate(gate_prob, AIDING_DOF[s]) for s in sensors])

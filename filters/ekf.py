@@ -46,7 +46,14 @@ from numba import njit
 
 from uavfusion.filters import lockout
 from uavfusion.filters.alignment import initial_state, leveling_jacobian
-from uavfusion.filters.base import AIDING, FilterConfig, Output, chi2_gate, register
+from uavfusion.filters.base import (
+    AIDING,
+    FilterConfig,
+    Output,
+    aiding_gates,
+    chi2_gate,
+    register,
+)
 from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
     IA,
     IBA,
@@ -872,8 +879,7 @@ class EKF:
         cfg = self.config
         par = _params(self.assumed, cfg)
         opts = run_options(streams, cfg)
-        gates = np.array([chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
-                          chi2_gate(cfg.gate_prob, 1)])
+        gates = aiding_gates(cfg.gate_prob)
 
         self._srec = [] if self.record_smoother else None
         if self.record_smoother:

@@ -39,7 +39,7 @@ speed, and is tested equal to :mod:`uavfusion.filters.ekf_loop`.
 import numpy as np
 
 from uavfusion.filters import lockout
-from uavfusion.filters.base import chi2_gate
+from uavfusion.filters.base import aiding_gates
 from uavfusion.filters.kinematic import (
     events,
     initial,
@@ -227,7 +227,7 @@ class KinematicFilter:
         self.initialize(x0, P0)
         self._streams, self._models = streams, measurement_models(am, cfg)
         self._vel_t = tangent_velocity(streams)
-        gates = (chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1))
+        gates = aiding_gates(cfg.gate_prob, ("gps", "baro"))
         ev, times = events(streams, cfg.sensors, t0, baro0)
         self._times = times
         n = len(times)

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import ekf as K
-from uavfusion.filters.base import chi2_gate, register
+from uavfusion.filters.base import aiding_gates, register
 from uavfusion.filters.gpsins import (
     gps_fix,
     level_from_gravity,
@@ -258,8 +258,7 @@ class UKF:
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``) on the
         shared loop (:func:`~uavfusion.filters.loop.run_steps`)."""
         steps = _UkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec, self._srec)
-        gates = [chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
-                 chi2_gate(cfg.gate_prob, 1)]
+        gates = aiding_gates(cfg.gate_prob)
         status, k = steps.run(gates, gstate)
         if status:
             return status, k0 + k

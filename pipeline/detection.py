@@ -25,9 +25,9 @@ fix) this module derives, without touching a filter:
 import numpy as np
 
 from uavfusion.datasets.store import read_metadata
-from uavfusion.filters.base import AIDING
+from uavfusion.filters.base import AIDING, AIDING_DOF
 
-DOFS = {"gps": 6, "baro": 1, "mag": 1}
+DOFS = AIDING_DOF
 #: a rejection this long after a fault ended (s) still detects it; 0: only while it acts (the
 #: end of a ramp the filter followed is a step back that the gate rejects, which is no
 #: detection of the ramp: racetrack_faults measured it 200.06 s after a 200 s ramp began)

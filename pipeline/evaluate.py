@@ -80,6 +80,7 @@ import polars as pl
 from scipy import stats
 
 from uavfusion.datasets.store import parquet_metadata, read_metadata, write_atomic
+from uavfusion.filters.base import AIDING_DOF
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.attitude import wrap_pi
 from uavfusion.pipeline.detection import clopper_pearson
@@ -92,7 +93,7 @@ from uavfusion.pipeline.scoring import (
     rmse_metrics,
 )
 
-DOFS = {"gps": 6, "baro": 1, "mag": 1}
+DOFS = AIDING_DOF
 
 
 def _key(col="t"):

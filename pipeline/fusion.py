@@ -759,9 +759,8 @@ def format_summary(res):
     if "rmse_roll_deg" in m:
         lines.append(f"  attitude RMSE  roll {m['rmse_roll_deg']:.3f}  pitch "
                      f"{m['rmse_pitch_deg']:.3f}  yaw {m['rmse_yaw_deg']:.3f} deg")
-    dofs = {"gps": 6, "baro": 1, "mag": 1}
-    nis = "  ".join(f"{s} {m[f'mean_nis_{s}']:.2f} (dof {dofs[s]}, {m[f'rejected_{s}']} "
-                    f"rejected)" for s in dofs if f"mean_nis_{s}" in m)
+    nis = "  ".join(f"{s} {m[f'mean_nis_{s}']:.2f} (dof {d}, {m[f'rejected_{s}']} rejected)"
+                    for s, d in base.AIDING_DOF.items() if f"mean_nis_{s}" in m)
     if nis:
         lines.append(f"  mean NIS       {nis}")
     lines.append(f"  mean NEES      {m['mean_nees']:.2f} (dof {m['nees_dof']})")
