@@ -34,6 +34,9 @@ its time of validity, from the shared models of :mod:`uavfusion.filters.gpsins`;
 GPS, the accelerometer as gravity (2).  Joseph form, chi-square gate on the NIS, error
 reset into the nominal after each update.  A run is cut into segments at IMU gaps and
 clipped samples (:func:`run_segments`); a filter locked out by its gate resets to GPS.
+The step loop :func:`ekf_run` is the shared fusion loop (:mod:`uavfusion.filters.loop`)
+with these steps inlined and compiled; :mod:`uavfusion.filters.ekf_loop` runs the same
+steps on the Python loop (tested equal).
 """
 
 from dataclasses import dataclass
@@ -43,7 +46,14 @@ from numba import njit
 
 from uavfusion.filters import lockout
 from uavfusion.filters.alignment import initial_state, leveling_jacobian
-from uavfusion.filters.base import AIDING, FilterConfig, Output, chi2_gate, register
+from uavfusion.filters.base import (
+    AIDING,
+    FilterConfig,
+    Output,
+    aiding_gates,
+    chi2_gate,
+    register,
+)
 from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
     IA,
     IBA,
@@ -225,7 +235,8 @@ def propagate_cov(P, F, dt, ea, qd, A):
     GPS-error diagonal ``ea``, for this filter's F: zero outside its first :data:`ND` rows.
 
     The dense product costs 2 NS^3 = 110k multiply-adds a step; this one about 4k: below
-    ND, the rows of Phi are the identity or (ge) a scale, and F's rows are sparse.
+    ND, the rows of Phi are the identity or (ge) a scale, and F's rows are sparse: only
+    the entries :data:`F_NZ` lists are visited.
 
     Parameters
     ----------
@@ -235,11 +246,12 @@ def propagate_cov(P, F, dt, ea, qd, A):
     A : (ND, NS) scratch.
     """
     n = P.shape[0]  # a run-time trip count: LLVM vectorizes it (a constant one it unrolls)
-    # A = Phi[:ND] P
+    # A = Phi[:ND] P, over the entries of F that can be nonzero (F_NZ)
     for r in range(ND):
         for j in range(n):
             A[r, j] = P[r, j]
-        for k in range(n):
+        for q in range(F_NNZ[r]):
+            k = F_NZ[r, q]
             f = F[r, k] * dt
             if f != 0.0:
                 for j in range(n):
@@ -248,7 +260,8 @@ def propagate_cov(P, F, dt, ea, qd, A):
     for i in range(ND):
         for c in range(i + 1):
             s = A[i, c]
-            for k in range(n):
+            for q in range(F_NNZ[c]):
+                k = F_NZ[c, q]
                 f = F[c, k] * dt
                 if f != 0.0:
                     s += f * A[i, k]
@@ -310,6 +323,22 @@ def fill_F(F, C, fn, f1, w1, w_ie, w_en):
             for m in range(3):
                 F[IA + i, ISG + 3 * j + m] = -C[i, j] * w1[m]
                 F[IV + i, ISA + 3 * j + m] = -C[i, j] * f1[m]
+
+
+def _f_pattern():
+    """The columns (ND, NS) and count (ND,) of the entries of each row of F that
+    :func:`fill_F` can set to anything but zero (every input one)."""
+    F, ones = np.zeros((ND, NS)), np.ones(3)
+    fill_F(F, np.ones((3, 3)), ones, ones, ones, ones, ones)
+    nz, count = np.zeros((ND, NS), np.int64), np.zeros(ND, np.int64)
+    for r in range(ND):
+        cols = np.flatnonzero(F[r])
+        nz[r, :len(cols)], count[r] = cols, len(cols)
+    return nz, count
+
+
+#: F's structure, for :func:`propagate_cov` (numba takes the arrays as constants)
+F_NZ, F_NNZ = _f_pattern()
 
 
 @njit(cache=True)
@@ -538,6 +567,18 @@ def _record_update(srec, y, H, K, Si):
     cnt[0] = u + 1
 
 
+@njit(cache=True)
+def aiding_noise(par, scale_r):
+    """The aiding measurements' noise covariances ``(R_gps (6, 6), R_baro (1, 1), R_mag
+    (1, 1))`` of the parameters ``par``, scaled by ``scale_r``."""
+    Rg = np.zeros((6, 6))
+    Rg[0, 0] = Rg[1, 1] = par[R_GWH] ** 2 * scale_r
+    Rg[2, 2] = par[R_GWV] ** 2 * scale_r
+    for i in range(3, 6):
+        Rg[i, i] = par[R_GV] ** 2 * scale_r
+    return Rg, np.array([[par[R_B] ** 2 * scale_r]]), np.array([[par[R_M] ** 2 * scale_r]])
+
+
 #: the scalars of :func:`ekf_run`, packed in one float array
 (O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
@@ -581,15 +622,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     fn = np.empty(3)
     acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
-    Rg = np.zeros((6, 6))
-    Rg[0, 0] = Rg[1, 1] = par[R_GWH] ** 2 * scale_r
-    Rg[2, 2] = par[R_GWV] ** 2 * scale_r
-    for i in range(3, 6):
-        Rg[i, i] = par[R_GV] ** 2 * scale_r
+    Rg, Rb, Rm = aiding_noise(par, scale_r)
     Hb = np.zeros((1, NS))
-    Rb = np.array([[par[R_B] ** 2 * scale_r]])
     Hm = np.zeros((1, NS))
-    Rm = np.empty((1, 1))
     h_tilt = np.empty(2)
     Hf = np.zeros((2, NS))
     Rf = np.zeros((2, 2))
@@ -672,7 +707,6 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
-            Rm[0, 0] = par[R_M] ** 2 * scale_r
             nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
             o_nis[k, 2] = nis
             o_rej[k, 2] = not ok
@@ -845,8 +879,7 @@ class EKF:
         cfg = self.config
         par = _params(self.assumed, cfg)
         opts = run_options(streams, cfg)
-        gates = np.array([chi2_gate(cfg.gate_prob, 6), chi2_gate(cfg.gate_prob, 1),
-                          chi2_gate(cfg.gate_prob, 1)])
+        gates = aiding_gates(cfg.gate_prob)
 
         self._srec = [] if self.record_smoother else None
         if self.record_smoother:

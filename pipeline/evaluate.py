@@ -86,7 +86,9 @@ from uavfusion.datasets.store import (
     read_metadata,
     write_atomic,
 )
+from uavfusion.filters.base import AIDING_DOF
 from uavfusion.frames import UavfusionError
+from uavfusion.frames.attitude import wrap_pi
 from uavfusion.pipeline.detection import clopper_pearson
 from uavfusion.pipeline.scoring import (
     detectable_noncentrality,
@@ -97,7 +99,7 @@ from uavfusion.pipeline.scoring import (
     rmse_metrics,
 )
 
-DOFS = {"gps": 6, "baro": 1, "mag": 1}
+DOFS = AIDING_DOF
 
 
 def _key(col="t"):
@@ -175,8 +177,7 @@ def _join_truth(lf, truth, simulated):
 
 
 def _errors(lf):
-    def wrap(e):
-        return (e + np.pi) % (2 * np.pi) - np.pi
+    wrap = wrap_pi
 
     return lf.with_columns(
         (pl.col("pos_n") - pl.col("true_pos_n")).alias("e_n"),
