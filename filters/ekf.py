@@ -124,6 +124,54 @@ def _correct(x, dx, flat):
 
 
 @njit(cache=True)
+def correction_rotation(dth):
+    """``exp(-[dth x])`` (3, 3): the rotation :func:`_correct` turns the nominal attitude by
+    for the attitude error ``dth`` (3,) (Rodrigues)."""
+    a = np.sqrt(dth[0] ** 2 + dth[1] ** 2 + dth[2] ** 2)
+    if a == 0.0:
+        return np.eye(3)
+    kx, ky, kz = -dth[0] / a, -dth[1] / a, -dth[2] / a
+    c, s = np.cos(a), np.sin(a)
+    v = 1.0 - c
+    return np.array([[c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s],
+                     [ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s],
+                     [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v]])
+
+@njit(cache=True)
+def rotate_attitude_cov(P, dth):
+    """Carry P's attitude rows and columns through the nominal's correction by ``dth`` (3,),
+    ``C_new = exp(-[dth x]) C_old``: ``P <- T P T^T`` with ``T = exp(-[dth x])`` on the
+    attitude block (the identity elsewhere).
+
+    The navigation-frame attitude error of a body-frame error source is
+    ``theta_n = C theta_b``: a sensor-frame rotation of the whole IMU (antisymmetric gyro
+    and accelerometer misalignment with the attitude) and, in unaccelerated flight, the
+    tilt against the accelerometer bias are directions no GPS fix sees, and they are
+    written in P through the estimated ``C``.  F (evaluated at the nominal) carries them
+    consistently from step to step; a correction that turns the nominal without turning
+    P leaves them at the old ``C``, where F and H see them: each correction (the heading's,
+    by degrees in the first turn) gains information on a direction that has none.
+    Rotating the attitude rows with the nominal keeps the body-frame error
+    ``theta_b = C^T theta_n`` of every state unchanged by the correction, as an EKF on the
+    body-frame error does."""
+    if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
+        return
+    T = correction_rotation(dth)
+    r = np.empty(3)
+    for j in range(P.shape[0]):
+        if IA <= j < IA + 3:
+            continue
+        for i in range(3):
+            r[i] = T[i, 0] * P[IA, j] + T[i, 1] * P[IA + 1, j] + T[i, 2] * P[IA + 2, j]
+        for i in range(3):
+            P[IA + i, j] = P[j, IA + i] = r[i]
+    B = T @ np.ascontiguousarray(P[IA:IA + 3, IA:IA + 3]) @ T.T
+    for i in range(3):
+        for j in range(3):
+            P[IA + i, IA + j] = 0.5 * (B[i, j] + B[j, i])
+
+
+@njit(cache=True)
 def fill_qd_diag(dt, par, scale_q, qd):
     """Discrete process noise over dt, a diagonal (NS,): white IMU noise per sample, bias
     random walks, and the exact Gauss-Markov GPS error."""
@@ -420,6 +468,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
                 a -= D[i, r] * K[j, r]
                 b -= D[j, r] * K[i, r]
             P[i, j] = P[j, i] = 0.5 * (a + b)
+    rotate_attitude_cov(P, dx[IA:IA + 3])
     _correct(x, dx, flat)
     if srec is not None:
         _record_update(srec, y, H, K, Si)

@@ -124,6 +124,26 @@ def _undo_update(lam, Lam, H, Kg, Si, y, m, G, W):
 
 
 @njit(cache=True)
+def _undo_rotation(lam, Lam, Kg, y, m):
+    """Undo, backwards, the turn of P's attitude rows that followed an update
+    (:func:`uavfusion.filters.ekf.rotate_attitude_cov`, ``e <- T e`` on the attitude error,
+    ``T = exp(-[dth x])``, ``dth`` the update's attitude correction ``K y``): ``lambda <-
+    T^T lambda``, ``Lambda <- T^T Lambda T``."""
+    dth = np.zeros(3)
+    for i in range(3):
+        for r in range(m):
+            dth[i] += Kg[K.IA + i, r] * y[r]
+    if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
+        return
+    T = K.correction_rotation(dth)
+    a = np.empty(3)
+    for i in range(3):
+        a[i] = T[0, i] * lam[K.IA] + T[1, i] * lam[K.IA + 1] + T[2, i] * lam[K.IA + 2]
+    for i in range(3):
+        lam[K.IA + i] = a[i]
+    K.rotate_attitude_cov(Lam, -dth)  # exp(+[dth x]) = T^T
+
+@njit(cache=True)
 def _back_through(lam, Lam, lin, F, B):
     """``lambda <- Phi^T lambda``, ``Lambda <- Phi^T Lambda Phi`` for the step whose
     linearization is ``lin`` (:data:`~uavfusion.filters.ekf.NLIN`,): ``Phi = I + E``, E
@@ -221,6 +241,7 @@ def mbf_segment(lin, Pr, rows, u_step, u_m, u_H, u_K, u_Si, u_y, n_upd, breaks, 
             for c in range(nr):
                 Ps[k, r, c] = P[r, rows[c]] - 0.5 * (S[r, c] + S[c, r])
         while u >= 0 and u_step[u] == k:
+            _undo_rotation(lam, Lam, u_K[u], u_y[u], u_m[u])
             _undo_update(lam, Lam, u_H[u], u_K[u], u_Si[u], u_y[u], u_m[u], G, W)
             u -= 1
         if breaks[k] or k == 0 or not np.isfinite(lin[k, 21]):

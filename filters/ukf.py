@@ -380,6 +380,7 @@ class UKF:
         if srec is not None:  # the models are linear in the error: H is the update's
             K._record_update(srec, ukf.y, H, ukf.K, np.linalg.inv(S))
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
+        K.rotate_attitude_cov(ukf.P, ukf.x[K.IA:K.IA + 3])  # P follows the turned nominal
         K._correct(x, ukf.x, flat)  # fold the error into the nominal
         ukf.x = np.zeros(K.NS)
 

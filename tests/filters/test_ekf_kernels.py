@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 
@@ -46,6 +47,10 @@ def test_update_equals_the_joseph_form(m):
     Kg = P @ H.T @ np.linalg.inv(S)
     A = np.eye(K.NS) - Kg @ H
     want = A @ P @ A.T + Kg @ R @ Kg.T
+    # then the attitude rows turn with the nominal's correction (rotate_attitude_cov)
+    G = np.eye(K.NS)
+    G[K.IA:K.IA + 3, K.IA:K.IA + 3] = Rotation.from_rotvec(-(Kg @ y)[K.IA:K.IA + 3]).as_matrix()
+    want = G @ want @ G.T
     x = np.zeros(K.NX)
     x[9] = 1.0
     nis, ok = K._update(x, P, y, H, R, 1e9, True)

@@ -59,8 +59,9 @@ def _dense_phi(lin):
 
 
 def test_mbf_equals_rts_on_a_linear_model():
-    """A linear KF with the EKF's Phi (random attitudes, forces, rates) and sparse H of 6
-    and 1 rows: the MBF pass on its records gives the RTS smoothed mean and covariance."""
+    """A linear KF with the EKF's Phi (random attitudes, forces, rates), sparse H of 6
+    and 1 rows and the EKF's turn of the attitude rows after each update: the MBF pass on
+    its records gives the RTS smoothed mean and covariance."""
     rng = np.random.default_rng(7)
     n, ns = 60, K.NS
     lin = np.full((n, K.NLIN), np.nan)
@@ -80,6 +81,7 @@ def test_mbf_equals_rts_on_a_linear_model():
     X, Ps, Fs, Qs = np.zeros((n, ns)), np.zeros((n, ns, ns)), np.zeros((n, ns, ns)), \
         np.zeros((n, ns, ns))
     ups = []
+    Gk = np.tile(np.eye(ns), (n, 1, 1))  # each step's turns of the attitude rows, composed
     for k in range(n):
         if k:
             Phi = _dense_phi(lin[k])
@@ -96,9 +98,22 @@ def test_mbf_equals_rts_on_a_linear_model():
             x = x + Kg @ y
             IKH = np.eye(ns) - Kg @ H
             P = IKH @ P @ IKH.T + Kg @ R @ Kg.T
+            # the attitude rows turn with the correction, as the filters' P does
+            # (ekf.rotate_attitude_cov): a linear map of the error after the update
+            G = np.eye(ns)
+            G[K.IA:K.IA + 3, K.IA:K.IA + 3] = K.correction_rotation((Kg @ y)[K.IA:K.IA + 3])
+            x, P = G @ x, G @ P @ G.T
+            Gk[k] = G @ Gk[k]
             ups.append((k, m, H, Kg, np.linalg.inv(S), y))
         X[k], Ps[k] = x, P
-    Xs, Pss = rts(X, Ps, Fs, Qs)
+    # the reference RTS in each step's coordinates before its turns: the transition into
+    # step k is then Phi_k Gk_(k-1), and its smoothed estimates are turned back
+    Gi = np.linalg.inv(Gk)
+    Ft = Fs.copy()
+    Ft[1:] = Fs[1:] @ Gk[:-1]
+    Xt, Pt = rts(np.einsum("kij,kj->ki", Gi, X), Gi @ Ps @ np.transpose(Gi, (0, 2, 1)), Ft, Qs)
+    Xs = np.einsum("kij,kj->ki", Gk, Xt)
+    Pss = Gk @ Pt @ np.transpose(Gk, (0, 2, 1))
     rows = K.SROWS
     nu = len(ups)
     u_step = np.array([u[0] for u in ups])
