@@ -15,7 +15,7 @@ from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_from_euler_zyx
 
 
-def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
+def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0, wind_sigma=0.0):
     """``dict(t0, pos (3,), llh (3,), vel (3,), q (4,), sig_pos (3,), sig_vel, sig_rp, sig_yaw,
     gps_t, yaw, f_level)``.
 
@@ -23,7 +23,8 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
     moved forward to it by its velocity; ``gps_t`` is that fix's time (the filter must not
     fuse it again).  Without a GPS fix the horizontal position is the origin's, with sigma
     ``no_gps_sigma_h`` (m), the height the first baro sample's and the velocity zero
-    (``gps_t`` is NaN).
+    (``gps_t`` is NaN).  ``wind_sigma`` (m/s, per horizontal axis): the unknown wind a
+    heading from the GPS course allows for (:func:`heading`).
     """
     imu, gps = streams.imu, streams.gps
     t_first = float(imu["t"][0]) if imu is not None else float(streams.step_times[0])
@@ -66,7 +67,7 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
     have_mag = streams.mag is not None and len(streams.mag["t"]) and \
         streams.mag_field_n is not None
     use_mag = have_mag and (use_mag or speed <= 3.0)  # no usable course: the magnetometer
-    yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
+    yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag, wind_sigma)
     sig_level = 0.0
     acc = gps_acceleration(gps, t0, assumed.gps_vel_sigma)
     if imu is not None and acc is not None:
@@ -76,7 +77,8 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
             # force is not gravity: level with the GPS acceleration taken out
             roll, pitch = level_in_motion(f, acc[0] - np.array([0.0, 0.0, g]), yaw)
             if use_mag:
-                yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag)
+                yaw, sig_yaw = heading(streams, t0, roll, pitch, vel, assumed, use_mag,
+                                       wind_sigma)
             sig_level = acc[1] / g
         else:  # with no heading the acceleration cannot be put in the body frame
             sig_level = float(np.hypot(acc[1], np.linalg.norm(acc[0][:2]))) / g
@@ -88,9 +90,15 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0):
                 len(streams.baro["t"]) > 0)
 
 
-def heading(streams, t0, roll, pitch, vel, assumed, use_mag):
+def heading(streams, t0, roll, pitch, vel, assumed, use_mag, wind_sigma=0.0):
     """Initial yaw and its sigma (rad): the magnetometer's levelled heading over the first
-    half second, else the GPS course above 3 m/s, else unknown (sigma pi)."""
+    half second, else the GPS course above 3 m/s, else unknown (sigma pi).
+
+    The course is the heading of the velocity over the ground; the nose points along the
+    velocity through the air.  A wind ``w`` across the track turns them apart by the crab
+    angle ``atan(w / v)``: with the wind unknown, of sigma ``wind_sigma`` (m/s) across the
+    track, the course's sigma includes ``atan(wind_sigma / v)`` (a 10 m/s crosswind at
+    60 m/s is 9.5 deg; 3 deg alone made that start a 3-sigma heading error)."""
     speed = float(np.hypot(vel[0], vel[1]))
     if use_mag:
         mt = streams.mag["t"]
@@ -103,8 +111,9 @@ def heading(streams, t0, roll, pitch, vel, assumed, use_mag):
         return float(dec - np.arctan2(my, mx)), float(np.hypot(assumed.mag_heading_bias_init,
                                                               np.radians(2.0)))
     if speed > 3.0:  # course: heading if there is no sideslip
-        return float(np.arctan2(vel[1], vel[0])), float(np.hypot(assumed.gps_vel_sigma / speed,
-                                                                np.radians(3.0)))
+        crab = np.arctan2(wind_sigma, speed)
+        return float(np.arctan2(vel[1], vel[0])), float(np.sqrt(
+            (assumed.gps_vel_sigma / speed) ** 2 + np.radians(3.0) ** 2 + crab**2))
     return 0.0, np.pi
 
 

@@ -760,6 +760,10 @@ class EkfConfig(FilterConfig):
     accel_bias_noise_scale: float = 1.0
     estimate_scale_factor: bool = True  #: IMU scale-factor and misalignment states
     init_level_sigma_deg: float = 0.5  #: leveling error beyond accelerometer errors
+    #: m/s per horizontal axis: the unknown wind an initial heading from the GPS course
+    #: allows for (the crab angle, :func:`uavfusion.filters.alignment.heading`); a light to
+    #: moderate wind at a few hundred metres above ground
+    init_wind_sigma_mps: float = 5.0
     #: once GPS fixes have been rejected for this long (s), the next rejected one resets
     #: position and velocity to it (0: never)
     gps_reset_s: float = 5.0
@@ -772,6 +776,7 @@ class EkfConfig(FilterConfig):
         positive(self.gyro_bias_noise_scale, "gyro_bias_noise_scale")
         positive(self.accel_bias_noise_scale, "accel_bias_noise_scale")
         non_negative(self.gps_reset_s, "gps_reset_s")
+        non_negative(self.init_wind_sigma_mps, "init_wind_sigma_mps")
         positive(self.no_gps_accel_sigma_mps2, "no_gps_accel_sigma_mps2")
 
 
@@ -795,7 +800,7 @@ def initial_filter_state(streams, assumed, cfg):
     """Nominal x (NX,) and P (NS, NS) from the first measurements, and the
     :func:`~uavfusion.filters.alignment.initial_state` they come from."""
     use_mag = "mag" in cfg.sensors
-    init = initial_state(streams, assumed, use_mag)
+    init = initial_state(streams, assumed, use_mag, wind_sigma=cfg.init_wind_sigma_mps)
     x = np.zeros(NX)
     if streams.flat:
         x[0:3] = init["pos"]
