@@ -761,9 +761,10 @@ class EkfConfig(FilterConfig):
     estimate_scale_factor: bool = True  #: IMU scale-factor and misalignment states
     init_level_sigma_deg: float = 0.5  #: leveling error beyond accelerometer errors
     #: m/s per horizontal axis: the unknown wind an initial heading from the GPS course
-    #: allows for (the crab angle, :func:`uavfusion.filters.alignment.heading`); a light to
-    #: moderate wind at a few hundred metres above ground
-    init_wind_sigma_mps: float = 5.0
+    #: allows for (the crab angle, :func:`uavfusion.filters.alignment.heading`); 0: none,
+    #: the course is the heading within 3 deg (calm air).  A looser heading costs dead
+    #: reckoning in calm air (docs/DESIGN.md, attitude consistency)
+    init_wind_sigma_mps: float = 0.0
     #: once GPS fixes have been rejected for this long (s), the next rejected one resets
     #: position and velocity to it (0: never)
     gps_reset_s: float = 5.0

@@ -156,14 +156,12 @@ def test_a_filter_locked_out_by_its_gate_resets_to_gps(turn, kind):
     # R / 20 and Q / 100: the gate rejects nearly every fix from the start; without the
     # reset the INS drifts away unaided (measured: 146 m RMSE), with it every 5 s without
     # an accepted fix puts position and velocity back on the fix (measured: 9.0 m EKF and
-    # UKF).  The flight has no wind: its heading prior is the course's without a crab
-    # allowance (with the default 5 m/s the few accepted fixes of this overconfident
-    # filter turn a looser heading further: 12.9 / 13.4 m)
+    # UKF)
     store, traj_id = turn
     rmse = {}
     for reset in (0.0, 5.0):
         table = {"type": kind, "gps_reset_s": reset, "measurement_noise_scale": 0.05,
-                 "process_noise_scale": 0.01, "init_wind_sigma_mps": 0.0}
+                 "process_noise_scale": 0.01}
         c = run_fusion(store, traj_id, 0, table, write=False).columns
         k = c["t"] > 10.0
         assert np.mean(c["gps_rejected"][np.isfinite(c["gps_nis"]) & k]) > 0.9
