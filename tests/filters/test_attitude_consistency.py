@@ -8,7 +8,7 @@ IMU's own rotation (antisymmetric gyro and accelerometer misalignment with the a
 and the tilt against the accelerometer bias are directions no fix sees, held in P through
 the estimated attitude: a correction that turned the nominal without turning P made the
 filter gain information on them (these six seeds: attitude NEES 21.7 for dof 3 before,
-4.0 after, the band 1.4-5.3; twenty seeds after: 3.98).
+4.17 after, the band 1.4-5.3; twenty seeds after: 4.01, the UKF 4.37).
 """
 
 import numpy as np
