@@ -159,7 +159,8 @@ def test_gps_latency_is_fused_at_the_time_of_validity(tmp_path):
 def test_a_filter_locked_out_by_its_gate_resets_to_gps(turn, kind):
     # R / 20 and Q / 100: the gate rejects nearly every fix from the start; without the
     # reset the INS drifts away unaided (measured: 146 m RMSE), with it every 5 s without
-    # an accepted fix puts position and velocity back on the fix (measured: 5.4-5.7 m)
+    # an accepted fix puts position and velocity back on the fix (measured: 9.0 m EKF and
+    # UKF)
     store, traj_id = turn
     rmse = {}
     for reset in (0.0, 5.0):
