@@ -148,25 +148,16 @@ def correction_rotation(dth):
                      [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v]])
 
 @njit(cache=True)
-def rotate_attitude_cov(P, dth):
-    """Carry P's attitude rows and columns through the nominal's correction by ``dth`` (3,),
-    ``C_new = exp(-[dth x]) C_old``: ``P <- T P T^T`` with ``T = exp(-[dth x])`` on the
-    attitude block (the identity elsewhere).
+def attitude_turn(dth):
+    """``T`` (3, 3): the turn :func:`rotate_attitude_cov` gives P's attitude rows for the
+    attitude correction ``dth`` (3,), the nominal's own, ``exp(-[dth x])``; the one place
+    it is defined (the RTS smoother undoes it with ``T^T``)."""
+    return correction_rotation(dth)
 
-    The navigation-frame attitude error of a body-frame error source is
-    ``theta_n = C theta_b``: a sensor-frame rotation of the whole IMU (antisymmetric gyro
-    and accelerometer misalignment with the attitude) and, in unaccelerated flight, the
-    tilt against the accelerometer bias are directions no GPS fix sees, and they are
-    written in P through the estimated ``C``.  F (evaluated at the nominal) carries them
-    consistently from step to step; a correction that turns the nominal without turning
-    P leaves them at the old ``C``, where F and H see them: each correction (the heading's,
-    by degrees in the first turn) gains information on a direction that has none.
-    Rotating the attitude rows with the nominal keeps the body-frame error
-    ``theta_b = C^T theta_n`` of every state unchanged by the correction, as an EKF on the
-    body-frame error does."""
-    if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
-        return
-    T = correction_rotation(dth)
+
+@njit(cache=True)
+def turn_attitude_rows(P, T):
+    """``P <- G P G^T`` in place, G the identity but ``T`` (3, 3) on the attitude block."""
     r = np.empty(3)
     for j in range(P.shape[0]):
         if IA <= j < IA + 3:
@@ -179,6 +170,34 @@ def rotate_attitude_cov(P, dth):
     for i in range(3):
         for j in range(3):
             P[IA + i, IA + j] = 0.5 * (B[i, j] + B[j, i])
+
+
+@njit(cache=True)
+def rotate_attitude_cov(P, dth):
+    """Carry P's attitude rows and columns through the nominal's correction by ``dth`` (3,),
+    ``C_new = exp(-[dth x]) C_old``: ``P <- G P G^T``, G the identity but
+    ``T = exp(-[dth x])`` (:func:`attitude_turn`) on the attitude block.
+
+    This is more than the reset Jacobian of the error state (``I - [dth x] / 2`` to first
+    order, Sola 2017, sec. 7.2; exact: the right Jacobian of SO(3) at ``dth``): it is the
+    reset plus a re-linearization of the attitude error the body-frame states explain.
+    The navigation-frame attitude error of a body-frame error source is
+    ``theta_n = C theta_b``: a rotation of the whole IMU (antisymmetric gyro and
+    accelerometer misalignment with the attitude) and, in unaccelerated flight, the tilt
+    against the accelerometer bias are directions no GPS fix sees, written in P through the
+    estimated ``C``.  A correction that turns the nominal leaves them at the old ``C``
+    (turned by half with the reset alone), where F and H see them: each correction (the
+    heading's, by degrees in the first turn) gains information on a direction that has
+    none.  The full turn writes them at the new ``C`` exactly; it equals the split
+    congruence that turns only the body-explained part fully and the rest by the reset
+    (``[[J, (T - J) A], [0, I]]``, ``A = P_ab P_bb^-1``) to within 0.1 of the attitude
+    NEES on the flights measured, where the attitude covariance is almost all
+    body-explained; attitude error the body states do not explain is over-turned by
+    ``dth / 2``, a second-order amount.  A congruence keeps P symmetric positive
+    definite, and the Joseph update before it stays exact for the gain applied."""
+    if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
+        return
+    turn_attitude_rows(P, attitude_turn(dth))
 
 
 @njit(cache=True)
@@ -500,7 +519,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
     rotate_attitude_cov(P, dx[IA:IA + 3])
     _correct(x, dx, flat)
     if srec is not None:
-        _record_update(srec, y, H, K, Si)
+        _record_update(srec, y, H, K, Si, dx[IA:IA + 3])
     return nis, True
 
 
@@ -544,14 +563,15 @@ def smoother_records(n_steps, n_updates):
     """Empty records for an RTS smoother over ``n_steps`` IMU steps with at most
     ``n_updates`` updates: ``(lin (n, NLIN), Prows (n, len(SROWS), NS) float32, u_step
     (u,), u_m (u,), u_H (u, 6, NS), u_K (u, NS, 6), counters [updates, step], u_Si (u, 6,
-    6), u_y (u, 6))``.  float32 rows of P: 237 MB for 10 minutes at 100 Hz in float64
-    would be twice that, and the smoother's products lose nothing that matters (relative
-    precision 6e-8)."""
+    6), u_y (u, 6), u_turn (u, 3))``, ``u_turn`` the attitude correction P's attitude rows
+    were turned by after the update (:func:`rotate_attitude_cov`).  float32 rows of P:
+    237 MB for 10 minutes at 100 Hz in float64 would be twice that, and the smoother's
+    products lose nothing that matters (relative precision 6e-8)."""
     nu = n_updates + 1  # one spare: a full pool means updates were lost
     return (np.full((n_steps, NLIN), np.nan), np.zeros((n_steps, len(SROWS), NS), np.float32),
             np.full(nu, -1, np.int64), np.zeros(nu, np.int64), np.zeros((nu, 6, NS)),
             np.zeros((nu, NS, 6)), np.zeros(2, np.int64), np.zeros((nu, 6, 6)),
-            np.zeros((nu, 6)))
+            np.zeros((nu, 6)), np.zeros((nu, 3)))
 
 
 @njit(cache=True)
@@ -598,7 +618,7 @@ def _record_rows(srec, k, P):
 
 
 @njit(cache=True)
-def _record_update(srec, y, H, K, Si):
+def _record_update(srec, y, H, K, Si, turn):
     cnt = srec[6]
     u = cnt[0]
     if u >= srec[2].shape[0]:
@@ -606,6 +626,8 @@ def _record_update(srec, y, H, K, Si):
     m = y.shape[0]
     srec[2][u] = cnt[1]
     srec[3][u] = m
+    for i in range(3):
+        srec[9][u, i] = turn[i]
     for r in range(m):
         srec[8][u, r] = y[r]
         for c in range(m):

@@ -124,24 +124,21 @@ def _undo_update(lam, Lam, H, Kg, Si, y, m, G, W):
 
 
 @njit(cache=True)
-def _undo_rotation(lam, Lam, Kg, y, m):
-    """Undo, backwards, the turn of P's attitude rows that followed an update
-    (:func:`uavfusion.filters.ekf.rotate_attitude_cov`, ``e <- T e`` on the attitude error,
-    ``T = exp(-[dth x])``, ``dth`` the update's attitude correction ``K y``): ``lambda <-
-    T^T lambda``, ``Lambda <- T^T Lambda T``."""
-    dth = np.zeros(3)
-    for i in range(3):
-        for r in range(m):
-            dth[i] += Kg[K.IA + i, r] * y[r]
-    if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
+def _undo_rotation(lam, Lam, turn):
+    """Undo, backwards, the turn of P's attitude rows that followed an update by the
+    attitude correction ``turn`` (3,) (:func:`uavfusion.filters.ekf.rotate_attitude_cov`,
+    ``e <- T e`` on the attitude error, ``T`` = :func:`~uavfusion.filters.ekf.attitude_turn`):
+    ``lambda <- T^T lambda``, ``Lambda <- T^T Lambda T``."""
+    if turn[0] == 0.0 and turn[1] == 0.0 and turn[2] == 0.0:
         return
-    T = K.correction_rotation(dth)
+    T = K.attitude_turn(turn)
     a = np.empty(3)
     for i in range(3):
         a[i] = T[0, i] * lam[K.IA] + T[1, i] * lam[K.IA + 1] + T[2, i] * lam[K.IA + 2]
     for i in range(3):
         lam[K.IA + i] = a[i]
-    K.rotate_attitude_cov(Lam, -dth)  # exp(+[dth x]) = T^T
+    K.turn_attitude_rows(Lam, np.ascontiguousarray(T.T))
+
 
 @njit(cache=True)
 def _back_through(lam, Lam, lin, F, B):
@@ -209,7 +206,8 @@ def _back_through(lam, Lam, lin, F, B):
 
 
 @njit(cache=True)
-def mbf_segment(lin, Pr, rows, u_step, u_m, u_H, u_K, u_Si, u_y, n_upd, breaks, dX, Ps):
+def mbf_segment(lin, Pr, rows, u_step, u_m, u_H, u_K, u_Si, u_y, u_turn, n_upd, breaks, dX,
+                Ps):
     """The backward pass over one segment's steps 0..n-1 (see the module docstring).
 
     ``lin`` (n, NLIN): each step's linearization (NaN: no transition into it).
@@ -241,7 +239,7 @@ def mbf_segment(lin, Pr, rows, u_step, u_m, u_H, u_K, u_Si, u_y, n_upd, breaks, 
             for c in range(nr):
                 Ps[k, r, c] = P[r, rows[c]] - 0.5 * (S[r, c] + S[c, r])
         while u >= 0 and u_step[u] == k:
-            _undo_rotation(lam, Lam, u_K[u], u_y[u], u_m[u])
+            _undo_rotation(lam, Lam, u_turn[u])
             _undo_update(lam, Lam, u_H[u], u_K[u], u_Si[u], u_y[u], u_m[u], G, W)
             u -= 1
         if breaks[k] or k == 0 or not np.isfinite(lin[k, 21]):
@@ -264,7 +262,7 @@ def _ins_output(out, rec):
     resets = np.asarray(out.extras.get("gps_reset", np.zeros(n, bool)), bool)
     done = np.zeros(n, bool)
     for _k0, seg_t, srec in rec["segments"]:
-        lin, Pr, u_step, u_m, u_H, u_K, cnt, u_Si, u_y = srec
+        lin, Pr, u_step, u_m, u_H, u_K, cnt, u_Si, u_y, u_turn = srec
         j = np.searchsorted(t, seg_t)
         ok = (j < n) & (np.abs(t[np.minimum(j, n - 1)] - seg_t) <= 1e-9)
         m = len(ok) if ok.all() else int(np.argmin(ok))  # rows up to a divergence
@@ -279,7 +277,7 @@ def _ins_output(out, rec):
         p = np.zeros((m, nr, nr))
         mbf_segment(lin[:m], Pr[:m], rows, u_step[:nu][keep],
                     u_m[:nu][keep], u_H[:nu][keep], u_K[:nu][keep], u_Si[:nu][keep],
-                    u_y[:nu][keep], int(keep.sum()), resets[jj], d, p)
+                    u_y[:nu][keep], u_turn[:nu][keep], int(keep.sum()), resets[jj], d, p)
         dX[jj], Ps[jj], done[jj] = d, p, True
     # fold the smoothed errors into the filter's estimate as an update is folded
     pos = out.pos_n.copy()

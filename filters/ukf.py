@@ -370,7 +370,8 @@ class _UkfSteps(InsSteps):
         ukf = self.ukf
         ukf.update_with(z, R, zs, zp, S, consider)
         if self.srec is not None:  # the models are linear in the error: H is the update's
-            K._record_update(self.srec, ukf.y, H, ukf.K, np.linalg.inv(S))
+            K._record_update(self.srec, ukf.y, H, ukf.K, np.linalg.inv(S),
+                             ukf.x[K.IA:K.IA + 3])
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
         K.rotate_attitude_cov(ukf.P, ukf.x[K.IA:K.IA + 3])  # P follows the turned nominal
         K._correct(self.x, ukf.x, self.flat)  # fold the error into the nominal

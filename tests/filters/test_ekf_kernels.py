@@ -113,3 +113,33 @@ def test_reset_to_gps_takes_the_fix_and_its_covariance():
     assert np.all(P[v][:, others] == 0.0)
     assert np.array_equal(P, P.T)
     assert np.linalg.eigvalsh(P).min() > -1e-12
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_covariance_turns_with_the_nominal(seed):
+    """The attitude rows of P turn by the rotation the nominal's correction applies
+    (``_correct``: C_new = T C_old), so an error written as C_old phi (a body-frame
+    rotation phi, e.g. the IMU's mounting) is C_new phi after it; the other rows stay."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros(K.NX)
+    q = rng.normal(size=4)
+    x[6:10] = q / np.linalg.norm(q)
+    x[0:3] = 0.7, -0.1, 500.0
+    dth = rng.normal(size=3) * 0.05
+    dx = np.zeros(K.NS)
+    dx[K.IA:K.IA + 3] = dth
+    C_old, C_new = np.empty((3, 3)), np.empty((3, 3))
+    K.quat_to_dcm(x[6:10], C_old)
+    K._correct(x, dx, True)
+    K.quat_to_dcm(x[6:10], C_new)
+    T = K.attitude_turn(dth)
+    np.testing.assert_allclose(C_new, T @ C_old, atol=1e-12)
+    phi = rng.normal(size=3) * 0.01
+    v = np.zeros(K.NS)
+    v[K.IA:K.IA + 3] = C_old @ phi
+    v[K.IBA:K.IBA + 3] = rng.normal(size=3)  # a body-frame state moving with it
+    P = np.outer(v, v) + np.eye(K.NS) * 1e-9
+    K.rotate_attitude_cov(P, dth)
+    w = v.copy()
+    w[K.IA:K.IA + 3] = C_new @ phi
+    np.testing.assert_allclose(P, np.outer(w, w) + np.eye(K.NS) * 1e-9, atol=1e-14)

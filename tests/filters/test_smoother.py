@@ -101,10 +101,11 @@ def test_mbf_equals_rts_on_a_linear_model():
             # the attitude rows turn with the correction, as the filters' P does
             # (ekf.rotate_attitude_cov): a linear map of the error after the update
             G = np.eye(ns)
-            G[K.IA:K.IA + 3, K.IA:K.IA + 3] = K.correction_rotation((Kg @ y)[K.IA:K.IA + 3])
+            turn = (Kg @ y)[K.IA:K.IA + 3]
+            G[K.IA:K.IA + 3, K.IA:K.IA + 3] = K.attitude_turn(turn)
             x, P = G @ x, G @ P @ G.T
             Gk[k] = G @ Gk[k]
-            ups.append((k, m, H, Kg, np.linalg.inv(S), y))
+            ups.append((k, m, H, Kg, np.linalg.inv(S), y, turn))
         X[k], Ps[k] = x, P
     # the reference RTS in each step's coordinates before its turns: the transition into
     # step k is then Phi_k Gk_(k-1), and its smoothed estimates are turned back
@@ -119,11 +120,12 @@ def test_mbf_equals_rts_on_a_linear_model():
     u_step = np.array([u[0] for u in ups])
     u_m = np.array([u[1] for u in ups])
     u_H, u_K = np.zeros((nu, 6, ns)), np.zeros((nu, ns, 6))
-    u_Si, u_y = np.zeros((nu, 6, 6)), np.zeros((nu, 6))
-    for i, (_, m, H, Kg, Si, y) in enumerate(ups):
+    u_Si, u_y, u_turn = np.zeros((nu, 6, 6)), np.zeros((nu, 6)), np.zeros((nu, 3))
+    for i, (_, m, H, Kg, Si, y, turn) in enumerate(ups):
         u_H[i, :m], u_K[i, :, :m], u_Si[i, :m, :m], u_y[i, :m] = H, Kg, Si, y
+        u_turn[i] = turn
     dX, Pm = np.zeros((n, len(rows))), np.zeros((n, len(rows), len(rows)))
-    mbf_segment(lin, Ps[:, rows, :], rows, u_step, u_m, u_H, u_K, u_Si, u_y, nu,
+    mbf_segment(lin, Ps[:, rows, :], rows, u_step, u_m, u_H, u_K, u_Si, u_y, u_turn, nu,
                 np.zeros(n, bool), dX, Pm)
     # MBF: the smoothed correction of the filtered estimate (for the EKF: its error)
     np.testing.assert_allclose(X[:, rows] + dX, Xs[:, rows], atol=1e-8, rtol=1e-6)
