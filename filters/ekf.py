@@ -194,7 +194,12 @@ def rotate_attitude_cov(P, dth):
     NEES on the flights measured, where the attitude covariance is almost all
     body-explained; attitude error the body states do not explain is over-turned by
     ``dth / 2``, a second-order amount.  A congruence keeps P symmetric positive
-    definite, and the Joseph update before it stays exact for the gain applied."""
+    definite, and the Joseph update before it stays exact for the gain applied.
+
+    The filters do not turn P after the magnetometer's heading update (fused with the
+    tilt considered): on the PX4 SITL log any turn after it, full, half or split, made
+    the filter overconfident (NEES 6.4 without, 10.7 full, 21 half, 11.3 split; dof 9)
+    and it did nothing measurable on the synthetic copter mission; why is open."""
     if dth[0] == 0.0 and dth[1] == 0.0 and dth[2] == 0.0:
         return
     turn_attitude_rows(P, attitude_turn(dth))
@@ -516,10 +521,11 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
                 a -= D[i, r] * K[j, r]
                 b -= D[j, r] * K[i, r]
             P[i, j] = P[j, i] = 0.5 * (a + b)
-    rotate_attitude_cov(P, dx[IA:IA + 3])
+    turn = dx[IA:IA + 3] if consider_hi == 0 else np.zeros(3)
+    rotate_attitude_cov(P, turn)  # not after the heading update (rotate_attitude_cov)
     _correct(x, dx, flat)
     if srec is not None:
-        _record_update(srec, y, H, K, Si, dx[IA:IA + 3])
+        _record_update(srec, y, H, K, Si, turn)
     return nis, True
 
 
