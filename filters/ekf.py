@@ -762,7 +762,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
             nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec)
             o_nis[k, 0] = nis
-            o_rej[k, 0] = not ok
+            o_rej[k, 0] = o_rej[k, 0] or not ok  # any of the step's fixes
             if ok:
                 lockout.accepted(gstate)
             elif lockout.rejected(gstate, t, reset_s):
@@ -775,7 +775,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
             nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec)
             o_nis[k, 1] = nis
-            o_rej[k, 1] = not ok
+            o_rej[k, 1] = o_rej[k, 1] or not ok
             o_inn[k, 6] = yb[0]
             ib += 1
         while im < mag_t.shape[0] and mag_t[im] <= t + 1e-9:
@@ -786,7 +786,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             Hm[0, IA + 1] = h_tilt[1]
             nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
             o_nis[k, 2] = nis
-            o_rej[k, 2] = not ok
+            o_rej[k, 2] = o_rej[k, 2] or not ok
             o_inn[k, 7] = yb[0]
             im += 1
         while iff < level_t.shape[0] and level_t[iff] <= t + 1e-9:

@@ -21,6 +21,8 @@ from uavfusion.filters.ins_steps import InsSteps
 class EkfOnLoop(K.EKF):
     """The EKF (same config, model and output) run on the shared Python loop."""
 
+    smoothable = False  #: it keeps no smoother records
+
     def _segment(self, sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate, on_chunk,
                  chunk_s):
         status, k = _EkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec).run(gates, gstate)
@@ -64,6 +66,8 @@ class _EkfSteps(InsSteps):
             qd[K.IA + i] += self.q_samp[k, 0]
             qd[K.IV + i] += self.q_samp[k, 1]
         K.propagate_cov(self.P, self.F, dt, ea, qd, self.A)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(np.diagonal(self.P)))):
+            raise np.linalg.LinAlgError("non-finite state or covariance")  # as the kernel
 
     def begin_step(self, k):
         if k == 0:

@@ -1,7 +1,8 @@
 """The EKF's compiled kernel is the shared fusion loop with the EKF's steps inlined: the same
 EKF run on the Python loop (:mod:`uavfusion.filters.ekf_loop`) gives the same estimates,
 covariances, NIS, rejections and resets, with the magnetometer, through a GPS outage in a
-turn, locked out by its own gate (resets) and without GPS (levelling)."""
+turn, locked out by its own gate (resets), without GPS (levelling) and with two samples of
+one sensor due at one step."""
 
 import numpy as np
 import pytest
@@ -20,6 +21,9 @@ CASES = {
     "outage": ({}, {"gps": Selection(rate_hz=5.0, outages=((20.0, 40.0),))}),
     "lockout": (MISTUNED, None),
     "no_gps": ({"sensors": ["imu", "baro", "mag"]}, None),
+    # two baro samples due at each IMU step (a step's rejected flag: any of its samples)
+    "two_per_step": ({"measurement_noise_scale": 0.05},
+                     {"imu": Selection(rate_hz=50.0), "baro": Selection(rate_hz=100.0)}),
 }
 
 
@@ -60,3 +64,5 @@ def test_kernel_equals_the_shared_loop(case, turn):
     assert np.array_equal(a.extras["gps_reset"], b.extras["gps_reset"])
     if case == "lockout":  # the case exercises the lock-out reset
         assert np.sum(a.extras["gps_reset"]) >= 1
+    if case == "two_per_step":  # and rejections
+        assert np.sum(a.rejected["baro"]) >= 1
