@@ -396,9 +396,8 @@ def estimates_table(out, traj, imu_table=None):
         cols[a] = out.vel_n[:, i]
     for i, a in enumerate(("q_x", "q_y", "q_z", "q_w")):
         cols[a] = out.q_nb[:, i]
-    has_att = bool(np.all(np.isfinite(out.q_nb)))
-    rpy = quat_to_euler_fast(np.ascontiguousarray(out.q_nb)) if has_att else np.full(
-        (len(out.t), 3), np.nan)
+    has_att = bool(np.any(np.isfinite(out.q_nb)))  # the filter estimates an attitude
+    rpy = quat_to_euler_fast(np.ascontiguousarray(out.q_nb))  # NaN rows stay NaN
     for i, a in enumerate(("roll", "pitch", "yaw")):
         cols[a] = rpy[:, i]
     lat, lon, h = E.ned_to_geodetic(out.pos_n, *traj.origin)
@@ -736,8 +735,7 @@ def read_estimates(path, columns=None):
     cols = read_columns(path, read)
     if derive & {"roll", "pitch", "yaw"} and "q_w" in cols:
         q = np.column_stack([cols[c] for c in ("q_x", "q_y", "q_z", "q_w")])
-        rpy = quat_to_euler_fast(np.ascontiguousarray(q)) if np.all(np.isfinite(q)) else \
-            np.full((len(q), 3), np.nan)
+        rpy = quat_to_euler_fast(np.ascontiguousarray(q))  # NaN rows stay NaN
         cols.update(zip(("roll", "pitch", "yaw"), rpy.T, strict=True))
     meta = read_metadata(path) if derive & {"lat", "lon", "alt"} else {}
     if "origin" in meta and "pos_n" in cols:

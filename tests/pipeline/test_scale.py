@@ -370,3 +370,20 @@ def test_fixed_point_estimates_leave_the_metrics_of_float32_ones(rates, tmp_path
             if isinstance(v, str | bool):
                 assert cb[k] == v, k
     assert F.read_estimates(old_file)["roll"].dtype == np.float64
+
+
+def test_derived_euler_angles_are_nan_only_where_the_quaternion_is(tmp_path):
+    """A quaternion column with one missing row (a gap) keeps the Euler angles of the others."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from uavfusion.pipeline.fusion import read_estimates
+
+    half = np.sqrt(0.5)
+    q = np.array([[0, 0, 0, 1.0], [np.nan] * 4, [0, 0, half, half]])
+    path = tmp_path / "estimates.parquet"
+    pq.write_table(pa.table({"t": [0.0, 0.1, 0.2], **{f"q_{a}": q[:, i]
+                                                      for i, a in enumerate("xyzw")}}), path)
+    cols = read_estimates(path, ["t", "roll", "yaw"])
+    np.testing.assert_allclose(cols["yaw"][[0, 2]], [0.0, np.pi / 2], atol=1e-12)
+    assert np.isnan(cols["yaw"][1]) and np.isnan(cols["roll"][1])
