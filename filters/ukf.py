@@ -369,7 +369,7 @@ class _UkfSteps(InsSteps):
     def _update(self, z, R, zs, zp, S, consider, H):
         ukf = self.ukf
         ukf.update_with(z, R, zs, zp, S, consider)
-        # P follows the turned nominal, but after the heading update (ekf.rotate_attitude_cov)
+        # P follows the turned nominal, not after the heading update (ekf.rotate_attitude_cov)
         turn = ukf.x[K.IA:K.IA + 3] if consider is None else np.zeros(3)
         if self.srec is not None:  # the models are linear in the error: H is the update's
             K._record_update(self.srec, ukf.y, H, ukf.K, np.linalg.inv(S), turn)
