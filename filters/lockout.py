@@ -44,21 +44,3 @@ def rejected(state, t, reset_s):
         return True
     return False
 
-
-class GpsReset:
-    """The lock-out rule of the module docstring for a Python loop."""
-
-    def __init__(self, reset_s):
-        self.reset_s = float(reset_s)
-        self.state = new_state()
-
-    def accepted(self):
-        accepted(self.state)
-
-    def rejected(self, t):
-        """Note a rejected fix at ``t`` (s); True when it resets the filter."""
-        return rejected(self.state, float(t), self.reset_s)
-
-    @property
-    def count(self):
-        return int(self.state[RESETS])

@@ -133,7 +133,7 @@ def run_steps(f, times, pending, gates, gps, reset_s, gstate, out, k0=0, tol=0.0
     return 0, len(times)
 
 
-class KinematicFilter:
+class KinematicFilter(Steps):
     """Base of the GPS + baro filters: the fusion loop (see the module docstring)."""
 
     #: set True before ``run`` to keep each step's F, Q and full x, P for an RTS smoother
@@ -186,9 +186,6 @@ class KinematicFilter:
         self.predict(F, Q)
         if self._Fs is not None:
             self._Fs[k], self._Qs[k] = F, Q
-
-    def begin_step(self, k):
-        pass
 
     def measure(self, j, i, k):
         z, H, R = measurement(self._streams, j, i, self._vel_t, self.position(), self._models)

@@ -177,8 +177,6 @@ def _join_truth(lf, truth, simulated):
 
 
 def _errors(lf):
-    wrap = wrap_pi
-
     return lf.with_columns(
         (pl.col("pos_n") - pl.col("true_pos_n")).alias("e_n"),
         (pl.col("pos_e") - pl.col("true_pos_e")).alias("e_e"),
@@ -186,9 +184,9 @@ def _errors(lf):
         (pl.col("vel_n") - pl.col("true_vel_n")).alias("ev_n"),
         (pl.col("vel_e") - pl.col("true_vel_e")).alias("ev_e"),
         (pl.col("vel_d") - pl.col("true_vel_d")).alias("ev_d"),
-        wrap(pl.col("roll") - pl.col("true_roll")).alias("e_roll"),
-        wrap(pl.col("pitch") - pl.col("true_pitch")).alias("e_pitch"),
-        wrap(pl.col("yaw") - pl.col("true_yaw")).alias("e_yaw"),
+        wrap_pi(pl.col("roll") - pl.col("true_roll")).alias("e_roll"),
+        wrap_pi(pl.col("pitch") - pl.col("true_pitch")).alias("e_pitch"),
+        wrap_pi(pl.col("yaw") - pl.col("true_yaw")).alias("e_yaw"),
     ).with_columns((pl.col("e_n") ** 2 + pl.col("e_e") ** 2).sqrt().alias("e_h"))
 
 

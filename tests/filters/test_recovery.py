@@ -18,7 +18,9 @@ from uavfusion.datasets.store import Store
 from uavfusion.filters.base import Streams
 from uavfusion.filters.kf import KF, KfConfig
 from uavfusion.filters.kinematic import local_level_output, reset_to_fix
-from uavfusion.filters.lockout import GpsReset
+from uavfusion.filters.lockout import RESETS, new_state
+from uavfusion.filters.lockout import accepted as lock_accepted
+from uavfusion.filters.lockout import rejected as lock_rejected
 from uavfusion.filters.model import assumed_from_params
 from uavfusion.filters.pf import PF, PfConfig
 from uavfusion.pipeline.fusion import filter_registry, run_fusion
@@ -146,23 +148,23 @@ def test_kinematic_filters_never_reset_with_gps_reset_s_zero(cls, cfg_cls, turn)
 
 
 def test_gps_reset_clock_starts_at_the_first_rejection():
-    r = GpsReset(5.0)
-    assert not r.rejected(100.0)  # the first fix after an outage is only gated
-    assert not r.rejected(104.0)
-    assert r.rejected(105.2) and r.count == 1
-    assert not r.rejected(105.4)  # the clock starts again
-    r.accepted()
-    assert not r.rejected(200.0)
-    assert not GpsReset(0.0).rejected(0.0)
-    never = GpsReset(0.0)
-    never.rejected(0.0)
-    assert not never.rejected(1e6)
+    r = new_state()
+    assert not lock_rejected(r, 100.0, 5.0)  # the first fix after an outage is only gated
+    assert not lock_rejected(r, 104.0, 5.0)
+    assert lock_rejected(r, 105.2, 5.0) and r[RESETS] == 1
+    assert not lock_rejected(r, 105.4, 5.0)  # the clock starts again
+    lock_accepted(r)
+    assert not lock_rejected(r, 200.0, 5.0)
+    assert not lock_rejected(new_state(), 0.0, 0.0)
+    never = new_state()
+    lock_rejected(never, 0.0, 0.0)
+    assert not lock_rejected(never, 1e6, 0.0)
     # one fix rejected before an outage and the first after it: no run of rejections yet
     # (the gap is longer than reset_s), only gated
-    gap = GpsReset(5.0)
-    assert not gap.rejected(100.0)
-    assert not gap.rejected(200.0)
-    assert not gap.rejected(204.0) and gap.rejected(205.2)
+    gap = new_state()
+    assert not lock_rejected(gap, 100.0, 5.0)
+    assert not lock_rejected(gap, 200.0, 5.0)
+    assert not lock_rejected(gap, 204.0, 5.0) and lock_rejected(gap, 205.2, 5.0)
 
 
 def test_reset_covariance_is_a_fresh_start_from_the_fix():
