@@ -17,6 +17,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from uavfusion.filters import gpsins  # noqa: F401  (registers the aiding sensors)
+from uavfusion.filters.aiding import REGISTRY as AIDS
 from uavfusion.frames import UavfusionError
 from uavfusion.frames.config import (
     build,
@@ -29,14 +31,13 @@ from uavfusion.frames.config import (
 )
 
 REGISTRY = {}
-#: the aiding sensors the filters fuse, in the order every table, recording and report lists
-#: them; with the IMU, what a filter may take (``FUSABLE``); with the sensors measured but
-#: not fused yet, every sensor a generation or a log import knows (``SENSORS``)
-AIDING = ("gps", "baro", "mag")
+#: the aiding sensors the filters fuse (:mod:`uavfusion.filters.aiding`), in the order every
+#: table, recording and report lists them; with the IMU, what a filter may take
+#: (``FUSABLE``)
+AIDING = tuple(AIDS)
 #: each aiding measurement's dimension: the degrees of freedom of its NIS
-AIDING_DOF = {"gps": 6, "baro": 1, "mag": 1}
+AIDING_DOF = {s: a.dim for s, a in AIDS.items()}
 FUSABLE = ("imu", *AIDING)
-SENSORS = (*FUSABLE, "airspeed")
 
 
 def register(type_name, config_cls):
@@ -101,21 +102,37 @@ def filter_from_table(table, source="<filter>", where="[filter]"):
 class Streams:
     """What a filter sees, each stream sorted by time.
 
-    ``imu``: ``t`` (n,), ``acc`` (n, 3), ``gyr`` (n, 3).  ``gps``: ``t``, ``pos`` (m, 3) NED
-    of the origin tangent plane, ``llh`` (m, 3) lat/lon (rad) and height, ``vel`` (m, 3).
-    ``baro``: ``t``, ``alt`` (m,).  ``mag``: ``t``, ``mag`` (m, 3) tesla.  Absent sensors are
-    ``None``.  ``origin``: (lat, lon, h) of the NED origin; ``flat``: flat-Earth navigation.
+    ``imu``: ``t`` (n,), ``acc`` (n, 3), ``gyr`` (n, 3).  ``aiding``: sensor name -> its
+    stream (:attr:`uavfusion.filters.aiding.Aiding.stream`; None when absent): ``gps``:
+    ``t``, ``pos`` (m, 3) NED of the origin tangent plane, ``llh`` (m, 3) lat/lon (rad) and
+    height, ``vel`` (m, 3); ``baro``: ``t``, ``alt`` (m,); ``mag``: ``t``, ``mag`` (m, 3)
+    tesla.  ``origin``: (lat, lon, h) of the NED origin; ``flat``: flat-Earth navigation.
     """
 
     imu: dict | None
-    gps: dict | None
-    baro: dict | None
-    mag: dict | None
+    aiding: dict
     origin: tuple
     flat: bool
     g_flat: float = 9.80665
     mag_field_n: np.ndarray | None = None
     step_times: np.ndarray | None = None  #: filter step times when there is no IMU
+
+    def of(self, name):
+        """The stream of sensor ``name`` with at least one sample, else None."""
+        s = self.aiding.get(name)
+        return s if s is not None and len(s["t"]) else None
+
+    @property
+    def gps(self):
+        return self.aiding.get("gps")
+
+    @property
+    def baro(self):
+        return self.aiding.get("baro")
+
+    @property
+    def mag(self):
+        return self.aiding.get("mag")
 
 
 @dataclass

@@ -45,6 +45,8 @@ import numpy as np
 from numba import njit
 
 from uavfusion.filters import lockout
+from uavfusion.filters.aiding import REGISTRY as AIDS
+from uavfusion.filters.aiding import innovation_columns
 from uavfusion.filters.alignment import initial_state, leveling_jacobian
 from uavfusion.filters.base import (
     AIDING,
@@ -950,6 +952,11 @@ class EKF:
     #: ``Output.extras["smoother"]`` (:mod:`uavfusion.filters.smoother`)
     record_smoother = False
     smoothable = True
+    #: the same filter on the Python loop (:class:`uavfusion.filters.ekf_loop.EkfOnLoop`,
+    #: which sets itself here when imported, as the pipeline does): it runs a flight with an
+    #: aiding sensor the compiled kernel has no code for
+    on_loop = None
+    runs_on_loop = False
 
     def __init__(self, config, assumed, rng=None):
         self.config = config
@@ -967,10 +974,21 @@ class EKF:
         self._srec = [] if self.record_smoother else None
         if self.record_smoother:
             on_chunk = None  # one chunk a segment: the records' step indices are its own
+        loop_only = loop_only_sensors(streams, cfg)
+        if loop_only and not self.runs_on_loop:
+            # a sensor the kernel has no code for: the same steps on the Python loop
+            if EKF.on_loop is None or self.record_smoother:
+                raise UavfusionError(
+                    f"filter {cfg.filter_id}: the compiled EKF does not fuse "
+                    f"{', '.join(loop_only)}" + ("; the RTS smoother needs it, leave them out "
+                                                 "of `sensors`" if self.record_smoother else
+                                                 "; import uavfusion.filters.ekf_loop"))
+            return EKF.on_loop(cfg, self.assumed).run(streams, on_chunk, chunk_s)
+        run_segment = self._segment
 
         def segment(sub, x, P, init, k0, b0, rec, gstate):
-            return self._segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
-                                 on_chunk, chunk_s)
+            return run_segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
+                               on_chunk, chunk_s)
         out = run_segments(streams, cfg, self.assumed, par, segment)
         if self._srec is not None:
             out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
@@ -1087,25 +1105,33 @@ def run_segments(streams, cfg, assumed, par, segment):
 
 def aiding_streams(sub, cfg, t0, t_fix0, t_baro0=np.nan):
     """The aiding measurements a segment starting at ``t0`` fuses, as contiguous arrays:
-    ``{name: (t, values, values2)}`` for gps (position: NED on a flat Earth, else lat/lon/h;
-    velocity), baro (height) and mag (field), empty when not fused; the fix that initialized
-    the state (at ``t_fix0``) is left out."""
-    empty1, empty3 = np.zeros(0), np.zeros((0, 3))
+    ``{name: (t, values, values2)}`` for every aiding sensor
+    (:attr:`uavfusion.filters.aiding.Aiding.values`: for the GPS the position, NED on a flat
+    Earth else lat/lon/h, and the velocity; the baro's height; the magnetometer's field),
+    empty when not fused; the fix that initialized the state (at ``t_fix0``) and the baro
+    sample that set the baro bias (at ``t_baro0``) are left out."""
     out = {}
-    for name, key, key2 in (("gps", "pos" if sub.flat else "llh", "vel"), ("baro", "alt", None),
-                            ("mag", "mag", None)):
-        s = getattr(sub, name)
-        if s is None or name not in cfg.sensors or len(s["t"]) == 0:
-            out[name] = (empty1, empty1 if name == "baro" else empty3, empty3)
+    for name, a in AIDS.items():
+        s = sub.of(name)
+        if s is None or name not in cfg.sensors:
+            out[name] = (np.zeros(0), np.zeros((0, *a.value_shape)), np.zeros((0, 3)))
             continue
         m = s["t"] >= t0 - 1e-9
         if name == "gps" and np.isfinite(t_fix0):
-            m = s["t"] > t_fix0 + 1e-9  # the fix that initialized the state is not fused
+            m = s["t"] > t_fix0 + 1e-9
         if name == "baro" and np.isfinite(t_baro0):
-            m = s["t"] > t_baro0 + 1e-9  # nor the sample that set the baro bias
-        out[name] = (np.ascontiguousarray(s["t"][m]), np.ascontiguousarray(s[key][m]),
-                     np.ascontiguousarray(s[key2][m]) if key2 else empty3)
+            m = s["t"] > t_baro0 + 1e-9
+        v, v2 = a.values(s, sub.flat)
+        out[name] = (np.ascontiguousarray(s["t"][m]), np.ascontiguousarray(v[m]),
+                     np.ascontiguousarray(v2[m]) if len(v2) else np.zeros((0, 3)))
     return out
+
+
+def loop_only_sensors(streams, cfg):
+    """The aiding sensors of ``cfg`` with samples in ``streams`` that the compiled kernel
+    has no code for (the EKF then runs on the Python loop, :mod:`uavfusion.filters.ekf_loop`)."""
+    return [s for s in cfg.sensors if s in AIDS and not AIDS[s].kernel and
+            streams.of(s) is not None]
 
 
 def levelling_times(rec, t):
@@ -1192,9 +1218,10 @@ class Records:
         self.x = np.empty((n, NX))
         self.P = np.empty((n, 9, 9))
         self.d = np.empty((n, NS))
-        self.nis = np.full((n, 3), np.nan)
-        self.rej = np.zeros((n, 3), bool)
-        self.inn = np.full((n, 8), np.nan)
+        self.inn_at, width = innovation_columns(AIDING)
+        self.nis = np.full((n, len(AIDING)), np.nan)
+        self.rej = np.zeros((n, len(AIDING)), bool)
+        self.inn = np.full((n, width), np.nan)
         self.reset = np.zeros(n, bool)
         self.segment = np.full(n, -1, np.int64)
         self.gps_flight = True  #: the run fuses GPS (else it levels against gravity)
@@ -1241,13 +1268,11 @@ def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
     biases["mag_heading_bias"] = (X[:, XMB], sd(IMB))
     out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
                  diverged=diverged)
+    at, _ = innovation_columns(AIDING)
     for j, s in enumerate(AIDING):
-        if s in cfg.sensors and getattr(streams, s) is not None:
+        if s in cfg.sensors and streams.aiding.get(s) is not None:
             out.nis[s] = nis[:, j]
             out.rejected[s] = rej[:, j]
-    names = ["gps_innov_pos_n", "gps_innov_pos_e", "gps_innov_pos_d", "gps_innov_vel_n",
-             "gps_innov_vel_e", "gps_innov_vel_d", "baro_innov", "mag_innov"]
-    for j, nm in enumerate(names):
-        if nm.split("_")[0] in out.nis:
-            out.innovations[nm] = inn[:, j]
+            for c, nm in enumerate(AIDS[s].innovations):
+                out.innovations[nm] = inn[:, at[j] + c]
     return out

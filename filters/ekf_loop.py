@@ -22,10 +22,12 @@ class EkfOnLoop(K.EKF):
     """The EKF (same config, model and output) run on the shared Python loop."""
 
     smoothable = False  #: it keeps no smoother records
+    runs_on_loop = True
 
     def _segment(self, sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate, on_chunk,
                  chunk_s):
-        status, k = _EkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec).run(gates, gstate)
+        status, k = _EkfSteps(sub, cfg, par, opts, self.assumed, x, P, init, k0, b0, rec).run(
+            gates, gstate)
         return (status, k0 + k) if status else (0, b0)
 
 
@@ -33,8 +35,8 @@ class _EkfSteps(InsSteps):
     """The EKF's predict and update (:class:`~uavfusion.filters.loop.Steps`) over the IMU
     samples ``k0:b0`` of one segment; ``x`` (NX,) and ``P`` (NS, NS) are updated in place."""
 
-    def __init__(self, sub, cfg, par, opts, x, P, init, k0, b0, rec):
-        super().__init__(sub, cfg, par, opts, x, init, k0, b0, rec)
+    def __init__(self, sub, cfg, par, opts, assumed, x, P, init, k0, b0, rec):
+        super().__init__(sub, cfg, par, opts, assumed, x, init, k0, b0, rec)
         self.P = P
         self.F, self.A = np.zeros((K.ND, K.NS)), np.empty((K.ND, K.NS))
         self.qd, self.pws = np.zeros(K.NS), np.empty(K.PWS)
@@ -104,3 +106,6 @@ class _EkfSteps(InsSteps):
         d = np.diagonal(P)
         ok = bool(np.all(np.isfinite(x)) and np.all(np.isfinite(d)) and np.all(d > 0.0))
         return ok and (k % 100 != 0 or K._is_pd(P))
+
+
+K.EKF.on_loop = EkfOnLoop

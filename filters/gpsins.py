@@ -28,6 +28,7 @@ white noise to add to R).
 import numpy as np
 from numba import njit
 
+from uavfusion.filters.aiding import Aiding, register
 from uavfusion.filters.ins import quat_to_dcm, radii_h
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import wrap_angle
@@ -179,3 +180,49 @@ def level_variance(f_b, g, sigma):
     ``g tan phi``); a maneuver shows in the specific force's magnitude."""
     m2 = f_b[0] ** 2 + f_b[1] ** 2 + f_b[2] ** 2
     return sigma * sigma + max(m2 - g * g, 0.0)
+
+
+# ---- the aiding sensors, declared once (filters.aiding) ----------------------------------
+
+_E3 = np.zeros((0, 3))
+
+
+def _stack(tab, cols):
+    return np.column_stack([tab[c] for c in cols])
+
+
+def _measure_gps(st, v, v2, late, z, H):
+    gps_fix(st.x, v, v2, st.flat, late, st.gps_acc_n(), z, H)
+
+
+def _measure_baro(st, v, v2, late, z, H):
+    baro_height(st.x, v, st.flat, st.origin_h, late, z, H)
+
+
+def _measure_mag(st, v, v2, late, z, H):
+    h_tilt = np.empty(2)
+    mag_heading(st.x, v, st.dec, st.tan_incl, late, st.heading_rate(), z, H, h_tilt)
+    H[0, IA], H[0, IA + 1] = h_tilt  # the exact row, the tilt considered (Schmidt)
+    return IA, IA + 2
+
+
+register(Aiding(
+    name="gps", dim=6, kernel=True, value_shape=(3,),
+    columns=("lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d"),
+    innovations=("gps_innov_pos_n", "gps_innov_pos_e", "gps_innov_pos_d", "gps_innov_vel_n",
+                 "gps_innov_vel_e", "gps_innov_vel_d"),
+    stream=lambda tab: dict(
+        t=tab["t"], pos=_stack(tab, ("pos_n", "pos_e", "pos_d")),
+        llh=np.column_stack([np.radians(tab["lat"]), np.radians(tab["lon"]), tab["alt"]]),
+        vel=_stack(tab, ("vel_n", "vel_e", "vel_d"))),
+    values=lambda s, flat: (s["pos"] if flat else s["llh"], s["vel"]),
+    measure=_measure_gps))
+register(Aiding(
+    name="baro", dim=1, kernel=True, value_shape=(), columns=("alt",), innovations=("baro_innov",),
+    stream=lambda tab: dict(t=tab["t"], alt=tab["alt"]),
+    values=lambda s, flat: (s["alt"], _E3), measure=_measure_baro))
+register(Aiding(
+    name="mag", dim=1, kernel=True, value_shape=(3,), columns=("mag_x", "mag_y", "mag_z"),
+    innovations=("mag_innov",),
+    stream=lambda tab: dict(t=tab["t"], mag=_stack(tab, ("mag_x", "mag_y", "mag_z"))),
+    values=lambda s, flat: (s["mag"], _E3), measure=_measure_mag))

@@ -32,9 +32,11 @@ filter can be studied.  Conversions from the sensor parameters:
   of validity, the stamp less the latency (``pipeline.fusion.load_streams``).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from uavfusion.filters.aiding import REGISTRY
 
 
 @dataclass(frozen=True)
@@ -70,14 +72,26 @@ class AssumedModel:
     gps_latency: float = 0.0  #: s
     baro_latency: float = 0.0  #: s
     mag_latency: float = 0.0  #: s
+    #: sensor -> what the filter assumes of an aiding sensor without fields of its own
+    #: (:attr:`uavfusion.filters.aiding.Aiding.assume`: ``latency`` and its noise)
+    aiding: dict = field(default_factory=dict)
+
+    def latency(self, name):
+        """The latency (s) of sensor ``name``: its stamps less its times of validity."""
+        if name in self.aiding:
+            return float(self.aiding[name].get("latency", 0.0))
+        return float(getattr(self, f"{name}_latency", 0.0))
 
 
-def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
+def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None, others=None):
     """The default assumed model for params dataclasses of the generation (any may be None).
 
     Parameters
     ----------
     imu, gps, baro, mag : params dataclass or None
+    others : dict, optional
+        Sensor name -> params dataclass or None, for the aiding sensors without fields of
+        their own (``Aiding.assume`` makes their entry of ``aiding``).
     dense_dt : float
         Sample interval of the dense IMU generation (s).
     imu_dt : float, optional
@@ -147,6 +161,8 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None):
         kw.update(mag_heading_sigma=np.radians(2.0), mag_heading_bias_init=np.radians(3.0))
     for name, p in (("imu", imu), ("gps", gps), ("baro", baro), ("mag", mag)):
         kw[f"{name}_latency"] = float(p.latency_s) if p is not None else 0.0
+    kw["aiding"] = {n: REGISTRY[n].assume(p) for n, p in (others or {}).items()
+                    if n in REGISTRY and REGISTRY[n].assume is not None}
     return AssumedModel(**kw)
 
 

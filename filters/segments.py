@@ -78,5 +78,5 @@ def window(streams, t_lo, t_hi):
         return {k: (v[m] if isinstance(v, np.ndarray) and v.shape[:1] == m.shape else v)
                 for k, v in s.items()}
 
-    return dataclasses.replace(streams, imu=cut(streams.imu), gps=cut(streams.gps),
-                               baro=cut(streams.baro), mag=cut(streams.mag))
+    return dataclasses.replace(streams, imu=cut(streams.imu),
+                               aiding={k: cut(v) for k, v in streams.aiding.items()})

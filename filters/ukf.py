@@ -257,7 +257,7 @@ class UKF:
     def _segment(self, sub, cfg, par, opts, x, P, init, k0, b0, rec, gstate):
         """The UKF over the IMU steps ``k0:b0`` of one segment (see ``filters.ekf``) on the
         shared loop (:func:`~uavfusion.filters.loop.run_steps`)."""
-        steps = _UkfSteps(sub, cfg, par, opts, x, P, init, k0, b0, rec, self._srec)
+        steps = _UkfSteps(sub, cfg, par, opts, self.assumed, x, P, init, k0, b0, rec, self._srec)
         gates = aiding_gates(cfg.gate_prob)
         status, k = steps.run(gates, gstate)
         if status:
@@ -274,8 +274,8 @@ class _UkfSteps(InsSteps):
     :mod:`uavfusion.filters.gpsins` models, linear in the error state, so a sigma point's
     predicted measurement is ``H`` times it; each update is folded into the nominal."""
 
-    def __init__(self, sub, cfg, par, opts, x, P, init, k0, b0, rec, srecs):
-        super().__init__(sub, cfg, par, opts, x, init, k0, b0, rec)
+    def __init__(self, sub, cfg, par, opts, assumed, x, P, init, k0, b0, rec, srecs):
+        super().__init__(sub, cfg, par, opts, assumed, x, init, k0, b0, rec)
         self.scale = cfg.alpha**2 * (K.NS + cfg.kappa)  # lambda + n
         self.ukf = UnscentedError(clamp_yaw(P, self.scale), cfg.alpha, cfg.beta, cfg.kappa)
         t, self.g = self.t, sub.g_flat

@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
+from uavfusion.filters.base import AIDING
 from uavfusion.filters.ekf import cholesky
 from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast, wrap_pi
 
@@ -20,7 +21,7 @@ ERROR_COLUMNS = ("err_pos_n", "err_pos_e", "err_pos_d", "err_vel_n", "err_vel_e"
                  "err_roll", "err_pitch", "err_yaw")
 #: the columns every evaluation scans (stored plain-encoded: datasets.store.write_table)
 EVALUATED_COLUMNS = ("t", *ERROR_COLUMNS, "pos_n_std", "pos_e_std", "pos_d_std", "pos_ne_cov",
-                     "nees", "gps_nis", "baro_nis", "mag_nis")
+                     "nees", *(f"{s}_nis" for s in AIDING))
 #: an imported log's steps farther than this from a reference sample have no error (s)
 REFERENCE_TOLERANCE_S = 0.25
 

@@ -27,6 +27,7 @@ from uavfusion.datasets.store import (
     write_table,
 )
 from uavfusion.filters import base
+from uavfusion.filters.aiding import REGISTRY as AIDS
 from uavfusion.filters.model import assumed_from_params, maneuver_psd
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
@@ -45,9 +46,13 @@ from uavfusion.pipeline.seeds import rng_for
 from uavfusion.sensors.config import MODELS, Selection
 from uavfusion.sensors.gps import geodetic as gps_geodetic
 
-#: what a filter sees by default (issue: consumer IMU at 100 Hz, GPS 5 Hz, baro 10 Hz)
-DEFAULT_SELECTION = {"imu": Selection(rate_hz=100.0), "gps": Selection(rate_hz=5.0),
-                     "baro": Selection(rate_hz=10.0), "mag": Selection(rate_hz=10.0)}
+#: what a filter sees by default: each sensor model's rate (IMU 100 Hz, GPS 5 Hz, baro and
+#: magnetometer 10 Hz)
+DEFAULT_SELECTION = {n: Selection(rate_hz=m.rate_hz) for n, m in MODELS.items()
+                     if m.rate_hz is not None}
+#: the sensors whose default selection every run id hashes (those of the first store
+#: format: stored runs keep their ids); another sensor's enters the id of a run fusing it
+ID_SELECTION_SENSORS = ("imu", "gps", "baro", "mag")
 
 
 #: an imported log's IMU faster than 1.5 times this (Hz) is averaged down to it (the
@@ -77,7 +82,7 @@ def default_filter(store, traj_id, seed=0):
 
 def _import_filters():
     # importing registers them
-    from uavfusion.filters import ekf, kf, pf, ukf  # noqa: F401
+    from uavfusion.filters import ekf, ekf_loop, kf, pf, ukf  # noqa: F401
 
 
 def filter_registry():
@@ -281,22 +286,18 @@ def _truth_columns(path, columns):
 def _sensor_params(meta, name):
     """The true params dataclass a generation was made with (from its metadata)."""
     cfg = tomllib.loads(meta["config"])
-    return build(MODELS[name][0], cfg["params"], where=f"[{name}]", source="metadata")
+    return build(MODELS[name].params, cfg["params"], where=f"[{name}]", source="metadata")
 
 
 #: the columns of each generation a fusion run reads (None: all; the IMU's true biases go
 #: to the estimates table's ``true_*`` columns)
-STREAM_COLUMNS = {"imu": None,
-                  "gps": ["t", "lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e",
-                          "vel_d"],
-                  "baro": ["t", "alt"], "mag": ["t", "mag_x", "mag_y", "mag_z"]}
+STREAM_COLUMNS = {"imu": None, **{s: ["t", *a.columns] for s, a in AIDS.items()}}
 
 
 def load_streams(store, traj, seed, sensors, selection=None):
     """Selected measurement streams of one seed and the generation's true params.  An
     imported log's streams are taken whole unless a selection asks otherwise."""
-    default = {k: Selection() for k in DEFAULT_SELECTION} if traj.is_log \
-        else DEFAULT_SELECTION
+    default = {k: Selection() for k in MODELS} if traj.is_log else DEFAULT_SELECTION
     selection = {**default, **(selection or {})}
     have = store.sensors(traj.traj_id, seed)
     if not have:
@@ -324,7 +325,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
             dense_dt = float(np.median(np.diff(cols["t"])))
         from uavfusion.sensors.select import select
 
-        sel = selection[name]
+        sel = selection.get(name, Selection())
         if name == "imu" and traj.is_log and sel.rate_hz is None and len(cols["t"]) > 2 and \
                 np.median(np.diff(cols["t"])) < 1.0 / (1.5 * LOG_IMU_RATE_HZ):
             # a fast logged IMU is integrated down to the rate EKF2 predicts at
@@ -344,7 +345,8 @@ def load_streams(store, traj, seed, sensors, selection=None):
     imu_dt = (float(np.median(tables["imu"]["interval_s"])) if tables["imu"] is not None
               and len(tables["imu"]["t"]) else dense_dt)
     assumed = assumed_from_params(params["imu"], params["gps"], params["baro"], params["mag"],
-                                  dense_dt, imu_dt)
+                                  dense_dt, imu_dt, others={s: params[s] for s in base.AIDING
+                                                            if tables[s] is not None})
     if traj.is_log and tables["gps"] is not None:  # the log's own maneuvers, for the KF / PF
         g = tables["gps"]
         assumed = dataclasses.replace(assumed, maneuver_psd=maneuver_psd(
@@ -352,7 +354,7 @@ def load_streams(store, traj, seed, sensors, selection=None):
     for name in base.FUSABLE:
         # every measurement is fused at its time of validity, the stamp less the sensor's
         # latency: offline, what a delayed-horizon filter (PX4's EKF2) fuses at its horizon
-        lag = getattr(assumed, f"{name}_latency")
+        lag = assumed.latency(name)
         if tables[name] is not None and lag:
             tables[name] = {**tables[name], "t": np.asarray(tables[name]["t"]) - lag}
     imu = tables["imu"]
@@ -367,14 +369,8 @@ def load_streams(store, traj, seed, sensors, selection=None):
             t=imu["t"], acc=np.column_stack([imu[f"acc_{a}"] for a in "xyz"]),
             gyr=np.column_stack([imu[f"gyr_{a}"] for a in "xyz"]),
             interval_mean=integrated),
-        gps=None if gps is None else dict(
-            t=gps["t"], pos=np.column_stack([gps["pos_n"], gps["pos_e"], gps["pos_d"]]),
-            llh=np.column_stack([np.radians(gps["lat"]), np.radians(gps["lon"]), gps["alt"]]),
-            vel=np.column_stack([gps["vel_n"], gps["vel_e"], gps["vel_d"]])),
-        baro=None if tables["baro"] is None else dict(t=tables["baro"]["t"],
-                                                      alt=tables["baro"]["alt"]),
-        mag=None if tables["mag"] is None else dict(
-            t=tables["mag"]["t"], mag=np.column_stack([tables["mag"][f"mag_{a}"] for a in "xyz"])),
+        aiding={s: None if tables[s] is None else AIDS[s].stream(tables[s])
+                for s in base.AIDING},
         origin=traj.origin, flat=traj.flat,
         g_flat=float(E.gravity(traj.origin[0], traj.origin[2])),
         mag_field_n=None if params["mag"] is None else params["mag"].field_n())
@@ -507,11 +503,18 @@ def generation_metadata(store, traj_id, seed):
             for s in store.sensors(traj_id, seed)}
 
 
-def selection_toml(selection):
-    """Canonical TOML of what the filter sees (the default selection merged in)."""
+def run_selection(selection, sensors):
+    """What a run fusing ``sensors`` is fed: ``selection`` over the default selection of
+    :data:`ID_SELECTION_SENSORS` and of ``sensors``."""
+    return {**{k: v for k, v in DEFAULT_SELECTION.items()
+               if k in ID_SELECTION_SENSORS or k in sensors}, **(selection or {})}
+
+
+def selection_toml(selection, sensors=()):
+    """Canonical TOML of what the filter sees (:func:`run_selection`)."""
     from uavfusion.frames.config import dump_toml, to_dict
 
-    sel = {**DEFAULT_SELECTION, **(selection or {})}
+    sel = run_selection(selection, sensors)
     return dump_toml({k: to_dict(v) for k, v in sorted(sel.items())})
 
 
@@ -521,7 +524,7 @@ def run_id(cfg, selection, output_rate_hz=None):
     outages, or stored at another rate, is stored apart."""
     from uavfusion.frames.config import content_hash
 
-    text = cfg.to_toml() + selection_toml(selection)
+    text = cfg.to_toml() + selection_toml(selection, cfg.sensors)
     if output_rate_hz is not None:
         text += f"{OUTPUT_RATE_KEY} = {float(output_rate_hz)!r}\n"
     return f"{cfg.name or cfg.type}-{content_hash(text)}"
@@ -607,7 +610,7 @@ def _write_estimates(store, traj, seed, cfg, filter_id, selection, rate, out, st
     gen_steps = gens.get("imu", {}).get("fixed_point")
     meta = {"kind": "estimates", "trajectory": traj.traj_id, "seed": seed,
             "filter": filter_id, "filter_type": cfg.type, "filter_name": cfg.name or cfg.type,
-            "config": cfg.to_toml(), "selection_toml": selection_toml(selection),
+            "config": cfg.to_toml(), "selection_toml": selection_toml(selection, cfg.sensors),
             "diverged": out.diverged or "", "nees_dof": dof, "notes": out.notes,
             "scored": traj.truth is not None,
             "reference": traj.is_reference,
@@ -615,8 +618,8 @@ def _write_estimates(store, traj, seed, cfg, filter_id, selection, rate, out, st
             "store_format": ESTIMATES_FORMAT, "output_rate_hz": rate,
             "origin": [float(np.degrees(traj.origin[0])), float(np.degrees(traj.origin[1])),
                        float(traj.origin[2])],
-            "selection": {k: v.rate_hz for k, v in {**DEFAULT_SELECTION,
-                                                    **(selection or {})}.items()},
+            "selection": {k: v.rate_hz for k, v in run_selection(selection,
+                                                                 cfg.sensors).items()},
             **extra}
     path = store.estimates_path(traj.traj_id, seed, filter_id)
     stored = {k: v for k, v in stored.items() if k not in NOT_STORED}

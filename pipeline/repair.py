@@ -190,7 +190,7 @@ def sensor_spec(store, traj_id, seed, sensor):
             f"no other seed holds a `{sensor}` generation to take its config from")
     meta = configs[want] if want is not None else next(iter(configs.values()))
     cfg = tomllib.loads(meta["config"])
-    params = build(MODELS[sensor][0], cfg["params"], where=f"[{sensor}]", source="metadata")
+    params = build(MODELS[sensor].params, cfg["params"], where=f"[{sensor}]", source="metadata")
     from uavfusion.sensors.faults import fault_from_table
 
     flts = tuple(fault_from_table(sensor, f, where=f"[[{sensor}.fault]] {i}", source="metadata")

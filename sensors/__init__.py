@@ -11,3 +11,21 @@ every ``dt`` gives a standard deviation ``N / sqrt(dt)`` and the Allan deviation
 white noise at tau = 1 s equals ``N``; a one-sided root PSD is ``sqrt(2) N`` (the IMU takes
 either, ``noise_density_convention``).
 """
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+
+class SensorModel(NamedTuple):
+    """What a sensor module declares as its ``MODEL`` (found by ``sensors.config``).
+
+    ``params``: its frozen params dataclass; ``simulate``: ``(truth, params, rng) ->
+    table``; ``presets``: name -> params values; ``rate_hz``: the rate a filter sees by
+    default (None: every dense sample); ``order``: its place in the lists of sensors (the
+    built-in ones first)."""
+
+    params: type
+    simulate: Callable
+    presets: dict = {}
+    rate_hz: float | None = None
+    order: int = 100

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uavfusion.frames.config import non_negative
-from uavfusion.sensors import noise
+from uavfusion.sensors import SensorModel, noise
 from uavfusion.sensors.baro import L0, R_AIR, T0, isa_pressure
 
 RHO0 = 1.225  # kg/m^3, ISA sea level
@@ -62,3 +62,6 @@ def simulate(truth, params, rng):
     rho_conv = rho if params.true_airspeed else RHO0
     return {"t": t, "airspeed": np.sqrt(2.0 * np.maximum(qm, 0.0) / rho_conv),
             "diff_pressure": qm, "bias": np.full(n, bias), "airspeed_true": u}
+
+
+MODEL = SensorModel(AirspeedParams, simulate, {}, rate_hz=None, order=4)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavfusion.frames.config import non_negative, positive
-from uavfusion.sensors import noise
+from uavfusion.sensors import SensorModel, noise
 
 P0, T0, L0, G0, R_AIR = 101325.0, 288.15, 0.0065, 9.80665, 287.05287
 
@@ -57,3 +57,6 @@ def simulate(truth, params, rng):
     biased = noisy + bias
     return {"t": t, "alt": noise.quantize(biased, params.quantization_m),
             "pressure": isa_pressure(biased), "bias": bias}
+
+
+MODEL = SensorModel(BaroParams, simulate, {}, rate_hz=10.0, order=2)

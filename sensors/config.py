@@ -30,15 +30,27 @@ from uavfusion.frames.config import (
     suggest,
     to_dict,
 )
-from uavfusion.sensors import airspeed, baro, faults, gps, imu, mag
+from uavfusion.sensors import faults
 
-MODELS = {
-    "imu": (imu.ImuParams, imu.simulate, imu.PRESETS),
-    "gps": (gps.GpsParams, gps.simulate, {}),
-    "baro": (baro.BaroParams, baro.simulate, {}),
-    "mag": (mag.MagParams, mag.simulate, {}),
-    "airspeed": (airspeed.AirspeedParams, airspeed.simulate, {}),
-}
+
+def _discover():
+    """Every sensor module's ``MODEL`` (:class:`uavfusion.sensors.SensorModel`), by name (the
+    module's), in their ``order``."""
+    import importlib
+    import pkgutil
+
+    import uavfusion.sensors as pkg
+
+    found = {}
+    for m in pkgutil.iter_modules(pkg.__path__):
+        model = getattr(importlib.import_module(f"{pkg.__name__}.{m.name}"), "MODEL", None)
+        if model is not None:
+            found[m.name] = model
+    return dict(sorted(found.items(), key=lambda kv: (kv[1].order, kv[0])))
+
+
+#: name -> (params class, simulate, presets, default rate, order) of every sensor module
+MODELS = _discover()
 #: sensors a generation has unless a sensors file says otherwise
 DEFAULT_SENSORS = ("imu", "gps", "baro", "mag")
 DEFAULT_PRESET = {"imu": "consumer"}
@@ -94,7 +106,7 @@ class SensorSpec:
         return content_hash(self.model_toml(), 12)
 
     def simulate(self, truth, rng):
-        return MODELS[self.name][1](truth, self.params, rng)
+        return MODELS[self.name].simulate(truth, self.params, rng)
 
 
 @dataclass(frozen=True)
@@ -129,7 +141,7 @@ def sensor_from_table(name, table, source, where=None):
                              f"(one of {', '.join(MODELS)})")
     if not isinstance(table, dict):
         raise UavfusionError(f"{where} of {source} must be a table")
-    cls, _, presets = MODELS[name]
+    cls, presets = MODELS[name].params, MODELS[name].presets
     model_keys = {f.name for f in fields(cls)}
     allowed = model_keys | SELECT_KEYS | {"preset", "fault"}
     for key in table:

@@ -13,7 +13,7 @@ import numpy as np
 
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import non_negative, positive
-from uavfusion.sensors import noise
+from uavfusion.sensors import SensorModel, noise
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -75,3 +75,6 @@ def geodetic(t, truth, latency_s, pos):
     tr = np.column_stack([np.interp(np.asarray(t, float) - latency_s, truth["t"], truth[c])
                           for c in cols])
     return _geodetic(tr[:, 3:6], np.asarray(pos, float) - tr[:, 0:3])
+
+
+MODEL = SensorModel(GpsParams, simulate, {}, rate_hz=5.0, order=1)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from uavfusion.frames.config import non_negative, positive, require
-from uavfusion.sensors import noise
+from uavfusion.sensors import SensorModel, noise
 
 DEG = np.pi / 180.0
 G0 = 9.80665
@@ -241,3 +241,6 @@ def simulate(truth, params, rng):
     out.update({f"acc_bias_{a}": b_a[:, i] for i, a in enumerate("xyz")})
     out.update({f"gyr_bias_{a}": b_g[:, i] for i, a in enumerate("xyz")})
     return out
+
+
+MODEL = SensorModel(ImuParams, simulate, PRESETS, rate_hz=100.0, order=0)

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uavfusion.frames.config import non_negative, require
-from uavfusion.sensors import noise
+from uavfusion.sensors import SensorModel, noise
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -57,3 +57,6 @@ def simulate(truth, params, rng):
     out.update({f"mag_{a}": m[:, i] for i, a in enumerate("xyz")})
     out.update({f"mag_bias_{a}": np.full(n, hard[i]) for i, a in enumerate("xyz")})
     return out
+
+
+MODEL = SensorModel(MagParams, simulate, {}, rate_hz=10.0, order=3)

@@ -96,8 +96,17 @@ def test_no_package_imports_upward_or_sideways():
 
 
 def test_the_sensor_list_is_declared_once_and_every_part_knows_it():
-    # filters.base.SENSORS is the list (FUSABLE: those a filter fuses); the generation's
-    # models (sensors.config.MODELS) cover exactly those, in the same order
-    from uavfusion.filters.base import SENSORS
+    # the sensor modules declare the generation's sensors (sensors.config.MODELS, found by
+    # their MODEL), the aiding registry the fused ones (filters.aiding); every fused sensor
+    # is generated, and the tables a filter run reads and fills follow the registry
+    from uavfusion.filters.aiding import REGISTRY, innovation_columns
+    from uavfusion.filters.base import AIDING, AIDING_DOF, FUSABLE
+    from uavfusion.filters.ekf import Records
+    from uavfusion.pipeline.fusion import STREAM_COLUMNS
     from uavfusion.sensors.config import MODELS
-    assert tuple(MODELS) == SENSORS
+    assert list(MODELS)[:4] == ["imu", "gps", "baro", "mag"]
+    assert AIDING == tuple(REGISTRY) and set(FUSABLE) <= set(MODELS)
+    assert set(STREAM_COLUMNS) == set(FUSABLE)
+    rec = Records({"t": [0.0, 1.0]})
+    assert rec.nis.shape[1] == len(AIDING) == len(AIDING_DOF)
+    assert rec.inn.shape[1] == innovation_columns(AIDING)[1] == sum(AIDING_DOF.values())

@@ -125,9 +125,9 @@ def _point_sampled_streams(rate_hz, seed):
     b = np.arange(0, len(t), 10)
     streams = Streams(
         imu=dict(t=ts, acc=acc, gyr=gyr, interval_mean=False),
-        gps=dict(t=t[g], pos=pos, llh=pos, vel=vel),
-        baro=dict(t=t[b], alt=500.0 - truth["pos_d"][b] + rng.normal(0, 0.5, len(b))),
-        mag=None, origin=(np.radians(40.4), np.radians(-3.6), 500.0), flat=True)
+        aiding=dict(gps=dict(t=t[g], pos=pos, llh=pos, vel=vel),
+                    baro=dict(t=t[b], alt=500.0 - truth["pos_d"][b] + rng.normal(0, 0.5, len(b)))),
+        origin=(np.radians(40.4), np.radians(-3.6), 500.0), flat=True)
     return streams, truth
 
 

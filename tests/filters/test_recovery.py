@@ -222,7 +222,7 @@ def _exact_gps_streams(truth, spec, rate_hz=5.0, flat=False):
            "vel": np.column_stack([truth[c][j] for c in ("vel_n", "vel_e", "vel_d")])}
     s = spec.start
     origin = (np.radians(s.lat_deg), np.radians(s.lon_deg), float(s.alt_m))
-    return Streams(imu=None, gps=gps, baro=None, mag=None, origin=origin, flat=flat), j
+    return Streams(imu=None, aiding=dict(gps=gps), origin=origin, flat=flat), j
 
 
 def _exact_assumed():
