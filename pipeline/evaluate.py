@@ -319,7 +319,7 @@ def per_run(parts, ev):
 
 #: the columns of a run the streaming evaluation reads (those its files have)
 _READ = ("t", *_STORED, "pos_n_std", "pos_e_std", "pos_d_std", "pos_ne_cov", "nees",
-         "gps_nis", "baro_nis", "mag_nis", "gps_reset")
+         *(f"{s}_nis" for s in DOFS), "gps_reset")
 
 
 def stream_runs(files, ev, *, is_log=False, batch_runs=64, batch_rows=1_000_000, levels=None):
@@ -1047,7 +1047,7 @@ def format_table(summary):
             if f"anis_{s}" in c:
                 ci = c.get(f"nis_{s}_mean_ci95")
                 frac = c.get(f"nis_{s}_epoch_fraction")
-                nis.append(f"  {c['filter']:12} {s:5} {_num(c[f'anis_{s}']):6.2f} (dof "
+                nis.append(f"  {c['filter']:12} {s:11} {_num(c[f'anis_{s}']):6.2f} (dof "
                            f"{DOFS[s]}) " + (f"[{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "-")
                            + f"  in band {'-' if frac is None else f'{frac:.2f}'}  "
                            f"{c.get(f'nis_{s}_verdict', '-')}")
