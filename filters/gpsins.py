@@ -182,6 +182,35 @@ def level_variance(f_b, g, sigma):
     return sigma * sigma + max(m2 - g * g, 0.0)
 
 
+@njit(cache=True)
+def range_to_ground(x, r, flat, origin_h, ground_h, late, y, H):
+    """Innovation ``y`` (1,) and row ``H`` (1, NS) of a downward rangefinder's range ``r``
+    (m) along the body z axis to level ground at ``ground_h`` (m above the ellipsoid).
+
+    The range is the height above the ground over the cosine of the tilt,
+    ``r = (h - ground_h) / c`` with ``c = C_nb[2, 2]`` the body z axis's down component
+    (the height as :func:`baro_height` has it, moved back by ``late``).  A tilt error
+    ``dtheta`` changes ``c`` by ``dtheta_N u_E - dtheta_E u_N`` (``u = C_nb[:, 2]``)."""
+    C = np.empty((3, 3))
+    quat_to_dcm(x[6:10], C)
+    c = max(C[2, 2], 1e-3)
+    if flat:
+        hh = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2.0 * _A)
+    else:
+        hh = x[2]
+    a = hh + late * x[5] - ground_h
+    y[0] = r - a / c
+    for j in range(NS):
+        H[0, j] = 0.0
+    H[0, IP + 2] = 1.0 / c
+    H[0, IV + 2] = -late / c
+    if flat:
+        H[0, IP] = -x[0] / (_A * c)
+        H[0, IP + 1] = -x[1] / (_A * c)
+    H[0, IA] = a / (c * c) * C[1, 2]
+    H[0, IA + 1] = -a / (c * c) * C[0, 2]
+
+
 # ---- the aiding sensors, declared once (filters.aiding) ----------------------------------
 
 _E3 = np.zeros((0, 3))
@@ -206,6 +235,11 @@ def _measure_mag(st, v, v2, late, z, H):
     return IA, IA + 2
 
 
+def _measure_range(st, v, v2, late, z, H):
+    range_to_ground(st.x, v, st.flat, st.origin_h, st.assumed.aiding["rangefinder"]["ground"],
+                    late, z, H)
+
+
 register(Aiding(
     name="gps", dim=6, kernel=True, value_shape=(3,),
     columns=("lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d"),
@@ -226,3 +260,25 @@ register(Aiding(
     innovations=("mag_innov",),
     stream=lambda tab: dict(t=tab["t"], mag=_stack(tab, ("mag_x", "mag_y", "mag_z"))),
     values=lambda s, flat: (s["mag"], _E3), measure=_measure_mag))
+
+
+def _range_stream(tab):
+    r = np.asarray(tab["range"], float)
+    ok = np.isfinite(r)  # no return: out of range
+    return dict(t=np.asarray(tab["t"], float)[ok], range=r[ok])
+
+
+def _range_assumed(p):
+    if p is None:
+        return {"sigma": 0.05, "ground": 0.0, "latency": 0.0}
+    q = p.quantization_m
+    return {"sigma": float(np.sqrt(p.noise_sigma_m**2 + q**2 / 12)),
+            "ground": float(p.ground_alt_m), "latency": float(p.latency_s)}
+
+
+register(Aiding(
+    name="rangefinder", dim=1, value_shape=(), columns=("range",),
+    innovations=("rangefinder_innov",),
+    stream=_range_stream, values=lambda s, flat: (s["range"], _E3), measure=_measure_range,
+    assume=_range_assumed,
+    noise=lambda a, scale_r: np.array([[max(a["sigma"], 1e-3) ** 2 * scale_r]])))

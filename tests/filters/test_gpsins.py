@@ -106,6 +106,29 @@ def test_baro_height_h_is_the_jacobian_of_its_innovation(flat):
 
 
 @pytest.mark.parametrize("flat", [True, False])
+def test_rangefinder_h_is_the_jacobian_of_its_innovation(flat):
+    # banked 0.4 rad and pitched 0.35 rad: the range is the height over cos(tilt), and a
+    # tilt error changes it by the height times the tilt's slope
+    x = true_state(flat)
+    origin_h, ground = 610.0, 580.0 if flat else 560.0
+    h = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2 * 6378137.0) if flat else x[2]
+    c = Rotation.from_quat(x[6:10]).as_matrix()[2, 2]
+    r = (h + LATE * x[5] - ground) / c
+    H = np.zeros((1, K.NS))
+
+    def y(xe):
+        out = np.zeros(1)
+        G.range_to_ground(xe, r, flat, origin_h, ground, LATE, out, H)
+        return out
+
+    assert abs(y(x)[0]) < 1e-9
+    J = numerical(y, x, flat, 1)
+    y(x)
+    assert np.allclose(H, J, atol=1e-5), (H[0, :9], J[0, :9])
+    assert H[0, K.IP + 2] == pytest.approx(1.0 / c) and abs(H[0, K.IA]) > 1.0
+
+
+@pytest.mark.parametrize("flat", [True, False])
 def test_magnetometer_heading_h_plus_tilt_terms_is_the_exact_jacobian(flat):
     x = true_state(flat)
     incl, dec = np.radians(54.0), np.radians(4.0)
