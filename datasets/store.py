@@ -131,8 +131,7 @@ def table_from_columns(columns, metadata=None, float32=()):
             a = a.astype(np.float32)
         arrays.append(pa.array(a))
         names.append(name)
-    meta = {f"uavfusion.{k}": (v if isinstance(v, str) else json.dumps(v))
-            for k, v in (metadata or {}).items()}
+    meta = {f"uavfusion.{k}": _encode_value(v) for k, v in (metadata or {}).items()}
     meta["uavfusion.version"] = package_version()
     return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
 
@@ -249,6 +248,19 @@ def write_text(path, text):
 def read_metadata(path):
     """The ``uavfusion.*`` key-value metadata of a Parquet file (JSON values decoded)."""
     return _decode_metadata(_read_schema(path).metadata)
+
+
+def _encode_value(v):
+    """A metadata value as text: JSON, except a string that is no JSON text stays as it is
+    (readable in any Parquet tool); one that is (a hash of digits only, ``"true"``) is
+    quoted, so it reads back as the string (:func:`_decode_metadata`)."""
+    if not isinstance(v, str):
+        return json.dumps(v)
+    try:
+        json.loads(v)
+    except ValueError:
+        return v
+    return json.dumps(v)
 
 
 def _decode_metadata(meta):

@@ -245,3 +245,18 @@ def test_repair_json_lists_what_was_done_and_what_was_not(generated, tmp_path, c
     assert out["checked_files"] == 6 and out["not_repaired"] == [] and out["problems"] == []
     assert len(out["repaired"]) == 1 and out["repaired"][0].startswith(f"regenerated {bad}")
     assert _column_bytes(bad) == original != _column_bytes(good)  # its own seed's noise
+
+
+def test_metadata_strings_read_back_as_the_strings_written(tmp_path):
+    # a hash of digits only once read back as an int, so a stored run never matched the
+    # code that wrote it and every resume re-ran it
+    from uavfusion.datasets.store import table_from_columns
+
+    values = {"code": "690118461179", "flag": "true", "none": "null", "text": "a = 1\nb",
+              "number": 3, "list": [1, "2"], "dict": {"a": 0.5}}
+    p = tmp_path / "m.parquet"
+    pq.write_table(table_from_columns({"t": [0.0, 1.0]}, metadata=values), p)
+    meta = read_metadata(p)
+    assert {k: meta[k] for k in values} == values
+    raw = pq.read_schema(p).metadata
+    assert raw[b"uavfusion.text"] == b"a = 1\nb"  # readable text in any Parquet tool

@@ -357,6 +357,7 @@ def test_runs_made_by_other_code_are_stale(small, tmp_path):
 
     import pyarrow.parquet as pq
 
+    from uavfusion.datasets.store import read_metadata
     from uavfusion.pipeline.fusion import code_key
     from uavfusion.pipeline.montecarlo import plan
 
@@ -368,7 +369,7 @@ def test_runs_made_by_other_code_are_stale(small, tmp_path):
     job = jobs[0]
     f = other.estimates_path(report.traj_id, job.seed, job.filter_id)
     t = pq.read_table(f)
-    assert t.schema.metadata[b"uavfusion.code"].decode() == code_key()
+    assert read_metadata(f)["code"] == code_key()
     meta = {**t.schema.metadata, b"uavfusion.code": b"0123456789ab"}
     pq.write_table(t.replace_schema_metadata(meta), f)
     _, todo = plan(exp, other, report.traj_id)
