@@ -4,6 +4,8 @@ the fixed-point storage of the generations' noisy columns."""
 import numpy as np
 from numba import njit
 
+from uavfusion.sensors.config import MODELS
+
 TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z", "q_w",
          "roll", "pitch", "yaw", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z",
          "lat", "lon", "alt"]
@@ -11,15 +13,10 @@ TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y"
 #: the wind model (older stores lack them: optional)
 WIND = ["wind_n", "wind_e", "wind_d", "vel_air_n", "vel_air_e", "vel_air_d"]
 FORCES = ["t", "F_x", "F_y", "F_z", "M_x", "M_y", "M_z"]
-SENSORS = {
-    # the true error terms (acc_bias_*, gyr_bias_*, err_*, bias) are there where the model
-    # has them: simulated generations, not imported logs
-    "imu": ["t", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"],
-    "gps": ["t", "lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
-            "eph", "epv"],
-    "baro": ["t", "alt"],
-    "mag": ["t", "mag_x", "mag_y", "mag_z"],
-}
+#: the columns every measurement table of a sensor has (its sensor module's ``MODEL``; the
+#: true error terms, acc_bias_*, gyr_bias_*, err_*, bias, are there where the model has
+#: them: simulated generations, not imported logs)
+SENSORS = {n: list(m.columns) for n, m in MODELS.items()}
 
 
 def expected_columns(kind, sensor=None, fmt=1):
@@ -47,19 +44,9 @@ MEASUREMENTS_FORMAT = 2
 #: stays float); ``("of", param, factor, fallback)``, ``factor`` times a parameter (the
 #: fallback where it is 0).  GPS and baro steps are 1e-4 of the default models' noise or
 #: finer (2.5 m and 0.1 m/s, 0.2 m, 0.3 uT); the true biases' a hundredth of the IMU's
-#: bias stability (DESIGN.md, Throughput and store size).
-FIXED_POINT = {
-    "imu": {**{f"acc_{a}": ("exact", "accel_resolution", None) for a in "xyz"},
-            **{f"gyr_{a}": ("exact", "gyro_resolution", None) for a in "xyz"},
-            **{f"acc_bias_{a}": ("of", "accel_bias_instability", 1e-2, 1e-5) for a in "xyz"},
-            **{f"gyr_bias_{a}": ("of", "gyro_bias_instability", 1e-2, 1e-7) for a in "xyz"}},
-    "gps": {"pos_n": 1e-4, "pos_e": 1e-4, "pos_d": 1e-4,  # m
-            # m/s: float32's resolution at 8-16 m/s (the filters' velocity updates are
-            # sensitive: 1e-4 moved the racetrack EKF's RMSE by 1.5e-4, this by 6e-6)
-            "vel_n": 1e-6, "vel_e": 1e-6, "vel_d": 1e-6},
-    "baro": {"alt": ("exact", "quantization_m", 1e-4), "bias": 1e-4, "pressure": 1e-3},
-    "mag": {f"mag_{a}": 1e-10 for a in "xyz"},  # T: 1e-4 uT, the noise is 0.3 uT
-}
+#: bias stability (DESIGN.md, Throughput and store size).  Each sensor module declares its
+#: rules (``MODEL.fixed_point``).
+FIXED_POINT = {n: m.fixed_point for n, m in MODELS.items() if m.fixed_point}
 #: columns a format-2 generation leaves out (derivable from the others and the truth: the
 #: GPS's ``lat, lon, alt`` by ``sensors.gps.geodetic``, ``err_*`` as ``pos_*`` less the
 #: truth ``latency_s`` earlier)

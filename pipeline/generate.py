@@ -23,17 +23,12 @@ from uavfusion.frames import UavfusionError
 from uavfusion.pipeline.progress import Bar
 from uavfusion.pipeline.seeds import rng_for, stable_hash32  # noqa: F401 (their old home)
 from uavfusion.pipeline.truth.simulate import load_truth
+from uavfusion.sensors.config import MODELS
 
 #: columns stored as float32 (their noise is far above float32's resolution) unless stored
 #: in fixed point (datasets.schema.FIXED_POINT); the rest, time and geodetic coordinates,
 #: stay float64
-FLOAT32 = {
-    "imu": {f"{q}_{a}" for q in ("acc", "gyr", "acc_bias", "gyr_bias") for a in "xyz"},
-    "gps": {"pos_n", "pos_e", "pos_d", "alt", "vel_n", "vel_e", "vel_d", "eph", "epv",
-            "err_n", "err_e", "err_d"},
-    "baro": {"pressure", "bias"},
-    "mag": {f"{q}_{a}" for q in ("mag", "mag_bias") for a in "xyz"},
-}
+FLOAT32 = {n: m.float32 for n, m in MODELS.items()}
 
 
 def generate_seed(truth, traj_id, seed, config, sensors=None, realized=None):

@@ -431,5 +431,14 @@ def record_dataset(store, traj_id, seed=None, path=None):
             m = read_columns(store.measurement_path(traj_id, seed, "mag"))
             for a in "xyz":
                 rec.scalars(f"mag/{a}", m["t"], m[f"mag_{a}"])
+        from uavfusion.sensors.config import MODELS
+
+        for s in names:  # any other sensor: its measurement columns as scalars
+            if s in ("baro", "imu", "gps", "mag") or s not in MODELS:
+                continue
+            m = read_columns(store.measurement_path(traj_id, seed, s))
+            for c in MODELS[s].columns[1:]:
+                if c in m:
+                    rec.scalars(f"{s}/{c}", m["t"], m[c])
     rec.close()
     return p

@@ -22,10 +22,17 @@ class SensorModel(NamedTuple):
     ``params``: its frozen params dataclass; ``simulate``: ``(truth, params, rng) ->
     table``; ``presets``: name -> params values; ``rate_hz``: the rate a filter sees by
     default (None: every dense sample); ``order``: its place in the lists of sensors (the
-    built-in ones first)."""
+    built-in ones first).  How its tables are stored (``datasets.schema``): ``columns``,
+    those every table of it has (a log's too; the true error terms are extra);
+    ``float32``, those stored as float32 (noise far above float32's resolution);
+    ``fixed_point``, ``{column: rule}`` of those stored as integer counts of a step
+    (:data:`uavfusion.datasets.schema.FIXED_POINT` says the rules)."""
 
     params: type
     simulate: Callable
     presets: dict = {}
     rate_hz: float | None = None
     order: int = 100
+    columns: tuple = ("t",)
+    float32: frozenset = frozenset()
+    fixed_point: dict = {}

@@ -64,4 +64,6 @@ def simulate(truth, params, rng):
             "diff_pressure": qm, "bias": np.full(n, bias), "airspeed_true": u}
 
 
-MODEL = SensorModel(AirspeedParams, simulate, {}, rate_hz=None, order=4)
+MODEL = SensorModel(AirspeedParams, simulate, {}, rate_hz=None, order=4,
+                    columns=("t", "airspeed"),
+                    float32=frozenset({"airspeed", "diff_pressure", "bias", "airspeed_true"}))

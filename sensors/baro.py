@@ -59,4 +59,7 @@ def simulate(truth, params, rng):
             "pressure": isa_pressure(biased), "bias": bias}
 
 
-MODEL = SensorModel(BaroParams, simulate, {}, rate_hz=10.0, order=2)
+MODEL = SensorModel(
+    BaroParams, simulate, {}, rate_hz=10.0, order=2,
+    columns=("t", "alt"), float32=frozenset({"pressure", "bias"}),
+    fixed_point={"alt": ("exact", "quantization_m", 1e-4), "bias": 1e-4, "pressure": 1e-3})

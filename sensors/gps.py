@@ -77,4 +77,13 @@ def geodetic(t, truth, latency_s, pos):
     return _geodetic(tr[:, 3:6], np.asarray(pos, float) - tr[:, 0:3])
 
 
-MODEL = SensorModel(GpsParams, simulate, {}, rate_hz=5.0, order=1)
+MODEL = SensorModel(
+    GpsParams, simulate, {}, rate_hz=5.0, order=1,
+    columns=("t", "lat", "lon", "alt", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d",
+             "eph", "epv"),
+    float32=frozenset({"pos_n", "pos_e", "pos_d", "alt", "vel_n", "vel_e", "vel_d", "eph", "epv",
+                       "err_n", "err_e", "err_d"}),
+    # m/s: float32's resolution at 8-16 m/s (the filters' velocity updates are sensitive:
+    # 1e-4 moved the racetrack EKF's RMSE by 1.5e-4, this by 6e-6)
+    fixed_point={"pos_n": 1e-4, "pos_e": 1e-4, "pos_d": 1e-4,
+                 "vel_n": 1e-6, "vel_e": 1e-6, "vel_d": 1e-6})

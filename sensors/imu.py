@@ -243,4 +243,12 @@ def simulate(truth, params, rng):
     return out
 
 
-MODEL = SensorModel(ImuParams, simulate, PRESETS, rate_hz=100.0, order=0)
+MODEL = SensorModel(
+    ImuParams, simulate, PRESETS, rate_hz=100.0, order=0,
+    columns=("t", "acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"),
+    float32=frozenset(f"{q}_{a}" for q in ("acc", "gyr", "acc_bias", "gyr_bias") for a in "xyz"),
+    fixed_point={
+        **{f"acc_{a}": ("exact", "accel_resolution", None) for a in "xyz"},
+        **{f"gyr_{a}": ("exact", "gyro_resolution", None) for a in "xyz"},
+        **{f"acc_bias_{a}": ("of", "accel_bias_instability", 1e-2, 1e-5) for a in "xyz"},
+        **{f"gyr_bias_{a}": ("of", "gyro_bias_instability", 1e-2, 1e-7) for a in "xyz"}})

@@ -59,4 +59,8 @@ def simulate(truth, params, rng):
     return out
 
 
-MODEL = SensorModel(MagParams, simulate, {}, rate_hz=10.0, order=3)
+MODEL = SensorModel(
+    MagParams, simulate, {}, rate_hz=10.0, order=3,
+    columns=("t", "mag_x", "mag_y", "mag_z"),
+    float32=frozenset(f"{q}_{a}" for q in ("mag", "mag_bias") for a in "xyz"),
+    fixed_point={f"mag_{a}": 1e-10 for a in "xyz"})  # T: 1e-4 uT, the noise is 0.3 uT

@@ -70,4 +70,5 @@ def simulate(truth, params, rng):
             "agl": np.asarray(truth["alt"], float) - params.ground_alt_m}
 
 
-MODEL = SensorModel(RangefinderParams, simulate, {}, rate_hz=20.0, order=5)
+MODEL = SensorModel(RangefinderParams, simulate, {}, rate_hz=20.0, order=5,
+                    columns=("t", "range"), float32=frozenset({"range", "agl"}))

@@ -65,3 +65,28 @@ def test_the_smoother_refuses_a_sensor_the_kernel_does_not_fuse(approach):
     store, traj = approach
     with pytest.raises(UavfusionError, match="does not fuse rangefinder"):
         run_fusion(store, traj, 0, {"type": "ekf", "sensors": WITH}, write=False, smooth=True)
+
+
+def test_recordings_show_the_rangefinder(approach, tmp_path):
+    import collections
+
+    from rerun.chunk import RrdReader
+
+    from uavfusion.pipeline.recording import make_recorder, record_dataset
+
+    store, traj = approach
+
+    def rows(path):
+        n = collections.Counter()
+        for ch in RrdReader(str(path)).stream():
+            if not ch.is_static:
+                n[ch.entity_path] += ch.num_rows
+        return n
+
+    record_dataset(store, traj, 0, path=tmp_path / "d.rrd")
+    truth_rows = len(load_trajectory(store, traj).truth["t"])
+    assert rows(tmp_path / "d.rrd")["/rangefinder/range"] == truth_rows  # dense, NaN gaps
+    res = run_fusion(store, traj, 0, {"type": "ekf", "sensors": WITH}, write=False,
+                     recorder=make_recorder(store, path=tmp_path / "f.rrd"))
+    assert rows(tmp_path / "f.rrd")["/nis/rangefinder"] == np.sum(
+        np.isfinite(res.columns["rangefinder_nis"])) > 300
