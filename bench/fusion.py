@@ -74,7 +74,7 @@ def main():
             out["filters"]["ekf"]["us_per_imu_step"] / out["filterpy_ekf_38_states_us_per_step"],
             3)
         out["targets_us"] = {"ekf": 50, "ukf": 250, "pf": 400}
-        out["reference"] = "pyins INS/GNSS ~2100 us a step; filterpy EKF 15 states 84-116 us"
+        out["reference"] = "pyins INS/GNSS ~2100 us a step (as published)"
         out["seeds"] = args.seeds
     print(json.dumps(out, indent=2))
 

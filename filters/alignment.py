@@ -10,9 +10,10 @@ should put in P0.
 
 import numpy as np
 
+from uavfusion.filters.gpsins import field_angles, levelled_heading
+from uavfusion.filters.ins import radii_h
 from uavfusion.frames import UavfusionError
-from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import quat_from_euler_zyx
+from uavfusion.frames.attitude import quat_from_euler_zyx, wrap_pi
 
 
 def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0, wind_sigma=0.0):
@@ -41,9 +42,8 @@ def initial_state(streams, assumed, use_mag, no_gps_sigma_h=100.0, wind_sigma=0.
         vel = gps["vel"][j].copy()
         pos = gps["pos"][j] + vel * late
         llh = gps["llh"][j].copy()
-        rn, re = E.radii(llh[0])
-        llh += late * np.array([vel[0] / (rn + llh[2]),
-                                vel[1] / ((re + llh[2]) * np.cos(llh[0])), -vel[2]])
+        rn, re = radii_h(llh[0], llh[2])
+        llh += late * np.array([vel[0] / rn, vel[1] / (re * np.cos(llh[0])), -vel[2]])
     else:
         if gps is not None and len(gps["t"]):
             raise UavfusionError("cannot initialize the filter: no GPS fix after its start")
@@ -104,12 +104,9 @@ def heading(streams, t0, roll, pitch, vel, assumed, use_mag, wind_sigma=0.0):
         mt = streams.mag["t"]
         a = min(int(np.searchsorted(mt, t0 - 1e-9)), len(mt) - 1)
         m = streams.mag["mag"][a:max(a + 1, int(np.searchsorted(mt, t0 + 0.5)))].mean(0)
-        cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-        mx = cp * m[0] + sp * sr * m[1] + sp * cr * m[2]
-        my = cr * m[1] - sr * m[2]
-        dec = np.arctan2(streams.mag_field_n[1], streams.mag_field_n[0])
-        return float(dec - np.arctan2(my, mx)), float(np.hypot(assumed.mag_heading_bias_init,
-                                                              np.radians(2.0)))
+        dec, _ = field_angles(streams.mag_field_n)
+        psi = levelled_heading(quat_from_euler_zyx(roll, pitch, 0.0), m, dec)
+        return float(psi), float(np.hypot(assumed.mag_heading_bias_init, np.radians(2.0)))
     if speed > 3.0:  # course: heading if there is no sideslip
         crab = np.arctan2(wind_sigma, speed)
         return float(np.arctan2(vel[1], vel[0])), float(np.sqrt(
@@ -144,11 +141,11 @@ def level_in_motion(f_b, f_n, yaw):
     r_, phi = np.hypot(w[0], w[2]), np.arctan2(w[2], w[0])
     p0 = level(f_b)[1]
     cands = [s_ * np.arccos(np.clip(u[0] / r_, -1.0, 1.0)) - phi for s_ in (1.0, -1.0)]
-    pitch = min(cands, key=lambda p: abs(np.angle(np.exp(1j * (p - p0)))))
+    pitch = min(cands, key=lambda p: abs(wrap_pi(p - p0)))
     cp, sp = np.cos(pitch), np.sin(pitch)
     v = np.array([cp * w[0] - sp * w[2], w[1], sp * w[0] + cp * w[2]])  # Ry(-p) w
     roll = np.arctan2(v[2], v[1]) - np.arctan2(u[2], u[1])
-    return float(np.angle(np.exp(1j * roll))), float(np.angle(np.exp(1j * pitch)))
+    return float(wrap_pi(roll)), float(wrap_pi(pitch))
 
 
 def level(f):

@@ -68,6 +68,8 @@ class FilterConfig:
         for s in self.sensors:
             require(s in FUSABLE, "sensors", f"unknown sensor `{s}`"
                     f"{suggest(str(s), FUSABLE)} (filters fuse {', '.join(FUSABLE)})")
+            require(s in self.fusable, "sensors", f"a `{self.type}` filter does not fuse `{s}` "
+                    f"(it fuses {', '.join(self.fusable)})")
         require(0.5 < self.gate_prob <= 1.0, "gate_prob", "must be in (0.5, 1]")
         positive(self.process_noise_scale, "process_noise_scale")
         positive(self.measurement_noise_scale, "measurement_noise_scale")

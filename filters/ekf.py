@@ -3,9 +3,9 @@
 Plain numpy compiled with numba rather than filterpy's ``ExtendedKalmanFilter``: the INS
 nominal state (quaternion, lat/lon/h) is not a vector filterpy can add a correction to, the
 error state has to be reset after every update, and the structured kernels below use the
-sparsity of F and H (a step ~4.5 us here, where a bare filterpy EKF loop of 38 states with
-its dense products costs 15-20 us).  The equations follow filterpy's names (x, P, F, Q, H,
-R, K, y, S).
+sparsity of F and H (a step costs a third of a bare filterpy EKF loop of 38 states with
+its dense products; ``bench/fusion.py`` measures both).  The equations follow filterpy's
+names (x, P, F, Q, H, R, K, y, S).
 
 Error state (38), every entry "estimate minus truth":
 
@@ -67,6 +67,7 @@ from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-expor
     ISA,
     ISG,
     IV,
+    NIMU,
     NS,
     NX,
     XBA,
@@ -77,14 +78,16 @@ from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-expor
     XMA,
     XMB,
     baro_height,
+    ellipsoid_height,
     field_angles,
     gps_fix,
     level_from_gravity,
     level_variance,
     mag_heading,
 )
-from uavfusion.filters.ins import (
+from uavfusion.filters.ins import (  # noqa: F401  (cholesky re-exported)
     WS,
+    cholesky,
     gravity,
     ins_step,
     nav_rates,
@@ -92,7 +95,7 @@ from uavfusion.filters.ins import (
     radii_h,
     rotvec_mul_quat,
 )
-from uavfusion.filters.model import sampling_variance
+from uavfusion.filters.model import noise_sigmas, sampling_variance
 from uavfusion.filters.segments import imu_segments, window
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
@@ -108,7 +111,7 @@ from uavfusion.frames.config import non_negative, positive
 
 
 @njit(cache=True)
-def _correct(x, dx, flat):
+def correct_nominal(x, dx, flat):
     """Fold the estimated error dx into the nominal x (estimate minus truth: subtract)."""
     if flat:
         x[0] -= dx[0]
@@ -127,7 +130,7 @@ def _correct(x, dx, flat):
     n = np.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     for i in range(4):
         x[6 + i] = q[i] / n
-    for i in range(24):
+    for i in range(NIMU):
         x[XBA + i] -= dx[IBA + i]
     x[XBB] -= dx[IBB]
     for i in range(3):
@@ -137,7 +140,7 @@ def _correct(x, dx, flat):
 
 @njit(cache=True)
 def correction_rotation(dth):
-    """``exp(-[dth x])`` (3, 3): the rotation :func:`_correct` turns the nominal attitude by
+    """``exp(-[dth x])`` (3, 3): the rotation :func:`correct_nominal` turns the nominal attitude by
     for the attitude error ``dth`` (3,) (Rodrigues)."""
     a = np.sqrt(dth[0] ** 2 + dth[1] ** 2 + dth[2] ** 2)
     if a == 0.0:
@@ -273,26 +276,6 @@ def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
     for i in range(3):
         x[XGE + i] *= ea  # the estimate of a Gauss-Markov error decays too
     return f1, w1
-
-
-@njit(cache=True)
-def cholesky(A, L):
-    """The lower Cholesky factor of a symmetric A (n, n) into L (zeros above the diagonal
-    on entry); returns False, L unfinished, when A is not positive definite."""
-    n = A.shape[0]
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return False
-        L[j, j] = np.sqrt(s)
-        for i in range(j + 1, n):
-            s = A[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            L[i, j] = s / L[j, j]
-    return True
 
 
 @njit(cache=True)
@@ -525,7 +508,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             P[i, j] = P[j, i] = 0.5 * (a + b)
     turn = dx[IA:IA + 3] if consider_hi == 0 else np.zeros(3)
     rotate_attitude_cov(P, turn)  # not after the heading update (rotate_attitude_cov)
-    _correct(x, dx, flat)
+    correct_nominal(x, dx, flat)
     if srec is not None:
         _record_update(srec, y, H, K, Si, turn)
     return nis, True
@@ -546,7 +529,7 @@ def reset_to_gps(x, P, y, R, flat):
     for i in range(3):
         dx[IP + i] = -y[i]
         dx[IV + i] = -y[3 + i]
-    _correct(x, dx, flat)
+    correct_nominal(x, dx, flat)
     for i in range(3):
         for j in range(NS):
             P[IV + i, j] = P[j, IV + i] = 0.0
@@ -660,9 +643,6 @@ def aiding_noise(par, scale_r):
 
 #: the scalars of :func:`ekf_run`, packed in one float array
 (O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
-#: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
-#: started being rejected (NaN while they are accepted) and the number of resets
-
 
 @njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
@@ -845,18 +825,21 @@ class EkfConfig(FilterConfig):
         positive(self.no_gps_accel_sigma_mps2, "no_gps_accel_sigma_mps2")
 
 
-def _params(assumed, cfg):
+def ins_params(assumed, cfg):
+    """The parameter vector (N_PAR,) of the INS kernels (process noise, R, Gauss-Markov
+    constants: the ``Q_*``, ``R_*`` indices) from the assumed model and the config's
+    scales."""
     par = np.zeros(N_PAR)
     par[Q_G], par[Q_A] = assumed.gyro_sigma, assumed.accel_sigma
     par[Q_BG] = assumed.gyro_bias_psd * cfg.gyro_bias_noise_scale
     par[Q_BA] = assumed.accel_bias_psd * cfg.accel_bias_noise_scale
-    par[R_GWH], par[R_GWV] = max(assumed.gps_pos_white_h, 1e-3), max(assumed.gps_pos_white_v,
-                                                                      1e-3)
+    sig = noise_sigmas(assumed)
+    par[R_GWH], par[R_GWV] = sig["gps_h"], sig["gps_v"]
     par[GM_H], par[GM_V], par[TAU_G] = assumed.gps_gm_h, assumed.gps_gm_v, assumed.gps_tau
-    par[R_GV] = max(assumed.gps_vel_sigma, 1e-3)
-    par[R_B] = max(assumed.baro_sigma, 1e-3)
+    par[R_GV] = sig["gps_vel"]
+    par[R_B] = sig["baro"]
     par[Q_BB] = assumed.baro_bias_psd
-    par[R_M] = max(assumed.mag_heading_sigma, 1e-4)
+    par[R_M] = sig["mag"]
     par[Q_MB] = assumed.mag_heading_bias_per_rad
     return par
 
@@ -918,7 +901,7 @@ def initial_filter_state(streams, assumed, cfg):
         P[IA:IA + 3, IA:IA + 3] = AP @ A.T + eps
     P[IBB, IBB] = max(assumed.baro_bias_init, 1e-3) ** 2
     P[IMB, IMB] = max(assumed.mag_heading_bias_init, 1e-4) ** 2
-    r_b = max(assumed.baro_sigma, 1e-3) ** 2 * cfg.measurement_noise_scale
+    r_b = noise_sigmas(assumed)["baro"] ** 2 * cfg.measurement_noise_scale
     init["baro_t"] = np.nan
     if init["height_from_baro"]:
         # no GPS: the start height is the baro's, so its error is the baro's, dp_D = db - n
@@ -928,8 +911,7 @@ def initial_filter_state(streams, assumed, cfg):
     elif "baro" in cfg.sensors and streams.baro is not None and len(streams.baro["t"]):
         b = streams.baro
         j = int(np.searchsorted(b["t"], init["t0"] - 1e-9))
-        h0 = streams.origin[2] - x[2] + (x[0] ** 2 + x[1] ** 2) / (2 * E.A) \
-            if streams.flat else x[2]
+        h0 = ellipsoid_height(x, streams.flat, streams.origin[2])
         if j < len(b["t"]) and b["t"][j] <= init["t0"] + 1.0 and prior_contradicted(
                 b["alt"][j] - h0, P[IBB, IBB] + P[IP + 2, IP + 2] + r_b, cfg):
             # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m
@@ -967,7 +949,7 @@ class EKF:
         ``on_chunk``, in chunks of ``chunk_s`` seconds, each handed as an :class:`Output` to
         ``on_chunk`` as soon as it is done (live views)."""
         cfg = self.config
-        par = _params(self.assumed, cfg)
+        par = ins_params(self.assumed, cfg)
         opts = run_options(streams, cfg)
         gates = aiding_gates(cfg.gate_prob)
 
@@ -1246,6 +1228,25 @@ class Records:
         return out
 
 
+def _output_states():
+    out = {}
+    for name, ix, iP in (("acc_bias", XBA, IBA), ("gyr_bias", XBG, IBG),
+                         ("gps_err", XGE, IGE)):
+        for j, a in enumerate("ned" if name == "gps_err" else "xyz"):
+            out[f"{name}_{a}"] = (ix + j, iP + j)
+    for j, a in enumerate("xyz"):
+        out[f"gyr_scale_{a}"] = (XM + 4 * j, ISG + 4 * j)
+        out[f"acc_scale_{a}"] = (XMA + 4 * j, ISA + 4 * j)
+    out["baro_bias"] = (XBB, IBB)
+    out["mag_heading_bias"] = (XMB, IMB)
+    return out
+
+
+#: the sensor-error states an INS run outputs (``Output.biases``): name -> (index in the
+#: nominal state, index in the error state)
+OUTPUT_STATES = _output_states()
+
+
 def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
     """An :class:`Output` from nominal states X (n, 39), P blocks and update records."""
     if streams.flat:
@@ -1256,16 +1257,7 @@ def ins_output(cfg, streams, t, X, P, D, nis, rej, inn, diverged):
     def sd(i):  # the sigma of error state i (only those output: D holds all NS)
         return np.sqrt(D[:, i])
 
-    biases = {}
-    for name, ix, iP in (("acc_bias", XBA, IBA), ("gyr_bias", XBG, IBG),
-                         ("gps_err", XGE, IGE)):
-        for j, a in enumerate("ned" if name == "gps_err" else "xyz"):
-            biases[f"{name}_{a}"] = (X[:, ix + j], sd(iP + j))
-    for j, a in enumerate("xyz"):
-        biases[f"gyr_scale_{a}"] = (X[:, XM + 4 * j], sd(ISG + 4 * j))
-        biases[f"acc_scale_{a}"] = (X[:, XMA + 4 * j], sd(ISA + 4 * j))
-    biases["baro_bias"] = (X[:, XBB], sd(IBB))
-    biases["mag_heading_bias"] = (X[:, XMB], sd(IMB))
+    biases = {name: (X[:, ix], sd(iP)) for name, (ix, iP) in OUTPUT_STATES.items()}
     out = Output(t=t, pos_n=pos, vel_n=X[:, 3:6], q_nb=X[:, 6:10], P=P, biases=biases,
                  diverged=diverged)
     at, _ = innovation_columns(AIDING)

@@ -5,9 +5,11 @@ Python around the same compiled pieces (the strapdown step, F, the covariance pr
 the Joseph update with its gate, the reset to GPS): the loop every filter shares, with the
 EKF's predict and update plugged in.  It computes what the compiled kernel
 :func:`~uavfusion.filters.ekf.ekf_run` computes, in the same order (the tests hold the two
-equal), at about ten times its cost a step; it is the reference the kernel is checked
-against and the place to try a measurement model before it goes into the kernel.  It keeps
-no smoother records and runs a segment in one piece (no live chunks).
+equal), at several times its cost a step (docs/DESIGN.md, Filters); it is the reference
+the kernel is checked against, the EKF of a flight with an aiding sensor the kernel has no
+code for (:attr:`uavfusion.filters.ekf.EKF.on_loop`) and the place to try a measurement
+model before it goes into the kernel.  It keeps no smoother records and runs a segment in
+one piece (no live chunks).
 """
 
 import numpy as np

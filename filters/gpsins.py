@@ -39,8 +39,28 @@ NS = 38
 IP, IV, IA, IBA, IBG, ISG, ISA, IBB, IGE, IMB = 0, 3, 6, 9, 12, 15, 24, 33, 34, 37
 NX = 39
 XBA, XBG, XM, XMA, XBB, XGE, XMB = 10, 13, 16, 25, 34, 35, 38
+#: the IMU error states (b_a, b_g, M_g, M_a), contiguous in both: x[XBA:XBA + NIMU] and
+#: dx[IBA:IBA + NIMU]
+NIMU = IBB - IBA
 
 _A = E.A
+
+
+@njit(cache=True)
+def curvature_drop(n, e):
+    """Height (m) of the origin's tangent plane above the ellipsoid's level surface at the
+    horizontal offset ``(n, e)`` (m): ``(n^2 + e^2) / (2 a)``."""
+    return (n ** 2 + e ** 2) / (2.0 * _A)
+
+
+@njit(cache=True)
+def ellipsoid_height(x, flat, origin_h):
+    """The height (m above the ellipsoid) of the nominal position ``x[0:3]``: on a flat
+    Earth (NED in the origin's tangent plane) ``origin_h - d`` plus the curvature drop,
+    else the geodetic height."""
+    if flat:
+        return origin_h - x[2] + curvature_drop(x[0], x[1])
+    return x[2]
 
 
 @njit(cache=True)
@@ -80,10 +100,7 @@ def baro_height(x, alt, flat, origin_h, late, y, H):
     """Innovation ``y`` (1,) and row ``H`` (1, NS) of a barometric height ``alt`` (m above
     the ellipsoid, bias included).  On a flat Earth the height is measured from the
     ellipsoid, which lies below the origin's tangent plane by ``(n^2 + e^2) / (2 a)``."""
-    if flat:
-        hh = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2.0 * _A)
-    else:
-        hh = x[2]
+    hh = ellipsoid_height(x, flat, origin_h)
     y[0] = alt - (hh + late * x[5]) - x[XBB]
     for c in range(NS):
         H[0, c] = 0.0
@@ -194,11 +211,7 @@ def range_to_ground(x, r, flat, origin_h, ground_h, late, y, H):
     C = np.empty((3, 3))
     quat_to_dcm(x[6:10], C)
     c = max(C[2, 2], 1e-3)
-    if flat:
-        hh = origin_h - x[2] + (x[0] ** 2 + x[1] ** 2) / (2.0 * _A)
-    else:
-        hh = x[2]
-    a = hh + late * x[5] - ground_h
+    a = ellipsoid_height(x, flat, origin_h) + late * x[5] - ground_h
     y[0] = r - a / c
     for j in range(NS):
         H[0, j] = 0.0

@@ -10,6 +10,9 @@ One step from IMU samples ``k`` to ``k+1`` (sampled rates, not increments):
 
 The state vector is ``[p0, p1, p2, v_n, v_e, v_d, q_x, q_y, q_z, q_w]`` with ``p`` =
 ``(lat, lon, h)`` on ``wgs84`` or NED metres on ``flat``.
+
+Also the compiled quaternion pieces every INS filter and the evaluation share (exp, log,
+Hamilton product) and a Cholesky factorization.
 """
 
 import numpy as np
@@ -76,6 +79,17 @@ def rotvec_quat(rx, ry, rz):
     else:
         s, c = np.sin(0.5 * a) / a, np.cos(0.5 * a)
     return s * rx, s * ry, s * rz, c
+
+
+@njit(cache=True)
+def quat_rotvec(qx, qy, qz, qw):
+    """``log(q)``: the rotation vector (rad, three scalars) of a unit scalar-last quaternion,
+    the shorter way round (``q`` and ``-q`` give the same)."""
+    if qw < 0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    s = np.sqrt(qx * qx + qy * qy + qz * qz)
+    f = 2.0 * np.arctan2(s, qw) / s if s > 1e-12 else 2.0
+    return qx * f, qy * f, qz * f
 
 
 @njit(cache=True)
@@ -182,3 +196,23 @@ def strapdown(x0, t, f_b, w_b, flat, g_flat):
         ins_step(out[k], f_b[k], f_b[k + 1], w_b[k], w_b[k + 1], t[k + 1] - t[k], flat,
                  g_flat, out[k + 1])
     return out
+
+
+@njit(cache=True)
+def cholesky(A, L):
+    """The lower Cholesky factor of a symmetric A (n, n) into L (zeros above the diagonal
+    on entry); returns False, L unfinished, when A is not positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    return True

@@ -42,8 +42,8 @@ class InsSteps(Steps):
         self.aid = K.aiding_streams(sub, cfg, t[0], init["gps_t"], init["baro_t"])
         self.level_t, self.i_level = K.levelling_times(rec, t), 0
         # R: the kernel's sensors' from its parameters, the others' from their assumed model
-        self.R = dict(zip(("gps", "baro", "mag"), K.aiding_noise(par, opts[K.O_SR]),
-                          strict=True))
+        self.R = dict(zip((s for s, a in AIDS.items() if a.kernel),
+                          K.aiding_noise(par, opts[K.O_SR]), strict=True))
         for s, a in AIDS.items():
             if not a.kernel and s in assumed.aiding:
                 self.R[s] = a.noise(assumed.aiding[s], opts[K.O_SR])

@@ -4,7 +4,9 @@ the output frame and the GPS lock-out reset.
 Their navigation frame is the origin's tangent plane (NED metres), where GPS position is
 linear.  GPS velocity, which the receiver gives in the local-level NED frame at the
 vehicle, is rotated into the tangent plane; the barometric altitude is corrected for the
-Earth's curvature below the tangent plane, ``h = h0 - d + (n^2 + e^2) / (2 R)``.  The
+Earth's curvature below the tangent plane, ``h = h0 - d + (n^2 + e^2) / (2 R)``
+(:func:`~uavfusion.filters.gpsins.curvature_drop`, at the current estimate; the baro's H is
+the linear model's, without the curvature's slope, below 1e-3 within 6 km).  The
 output keeps the position in the tangent plane (as the truth's ``pos_n``) and rotates the
 velocity, with its covariance, back into the local-level NED frame at the estimated
 position (:func:`local_level_output`), the frame of the truth's ``vel_n``.
@@ -16,6 +18,8 @@ position error (3), baro bias (1).
 import numpy as np
 
 from uavfusion.filters.base import Output, chi2_gate
+from uavfusion.filters.gpsins import curvature_drop
+from uavfusion.filters.model import noise_sigmas
 from uavfusion.frames import earth as E
 
 
@@ -93,12 +97,6 @@ def reset_to_fix(x, P, z, Rg, assumed):
     return x, Pn
 
 
-def curvature_drop(pos):
-    """Height of the ellipsoid above the tangent plane at horizontal offset (m), (n,)."""
-    pos = np.atleast_2d(pos)
-    return (pos[..., 0] ** 2 + pos[..., 1] ** 2) / (2.0 * E.A)
-
-
 def events(streams, sensors, t0, baro0=None):
     """Merged aiding events from ``t0`` (s) on, ``(t, which, index)`` sorted (``which`` 0:
     GPS fix, 1: baro sample), without the first GPS fix and the baro sample ``baro0`` (the
@@ -129,7 +127,7 @@ def measurement(streams, which, i, vel_t, pos, models):
     (Hg, Rg), (Hb, Rb) = models
     if which == 0:
         return np.concatenate([streams.gps["pos"][i], vel_t[i]]), Hg, Rg
-    z = streams.baro["alt"][i] - streams.origin[2] - curvature_drop(pos)[0]
+    z = streams.baro["alt"][i] - streams.origin[2] - curvature_drop(pos[0], pos[1])
     return np.array([z]), Hb, Rb
 
 
@@ -173,9 +171,9 @@ def initial(streams, assumed, cfg):
     P[9, 9] = max(assumed.baro_bias_init, 1e-3) ** 2
     t0 = float(gps["t"][0])
     j = first_baro(streams, cfg, t0)
-    r_b = max(assumed.baro_sigma, 1e-3) ** 2 * cfg.measurement_noise_scale
+    r_b = noise_sigmas(assumed)["baro"] ** 2 * cfg.measurement_noise_scale
     z = None if j is None else (
-        streams.baro["alt"][j] - streams.origin[2] - curvature_drop(x[:3])[0])
+        streams.baro["alt"][j] - streams.origin[2] - curvature_drop(x[0], x[1]))
     if z is not None and (z + x[2]) ** 2 / (P[9, 9] + P[2, 2] + r_b) > chi2_gate(
             cfg.gate_prob, 1):
         # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m below
@@ -207,11 +205,12 @@ def measurement_models(assumed, cfg):
         Hg[i, i] = Hg[i, 6 + i] = 1.0
         Hg[3 + i, 3 + i] = 1.0
     s = cfg.measurement_noise_scale
-    Rg = np.diag([assumed.gps_pos_white_h**2] * 2 + [assumed.gps_pos_white_v**2]
-                 + [assumed.gps_vel_sigma**2] * 3) * s + np.eye(6) * 1e-9
+    sig = noise_sigmas(assumed)
+    Rg = np.diag([sig["gps_h"] ** 2] * 2 + [sig["gps_v"] ** 2] + [sig["gps_vel"] ** 2] * 3) * s \
+        + np.eye(6) * 1e-9
     Hb = np.zeros((1, 10))
     Hb[0, 2], Hb[0, 9] = -1.0, 1.0
-    Rb = np.array([[max(assumed.baro_sigma, 1e-3) ** 2 * s]])
+    Rb = np.array([[sig["baro"] ** 2 * s]])
     return (Hg, Rg), (Hb, Rb)
 
 

@@ -166,6 +166,16 @@ def assumed_from_params(imu, gps, baro, mag, dense_dt, imu_dt=None, others=None)
     return AssumedModel(**kw)
 
 
+def noise_sigmas(assumed):
+    """The white noise sigmas every filter's R takes from the assumed model, floored so R
+    stays invertible: ``gps_h``, ``gps_v`` (m, position), ``gps_vel`` (m/s), ``baro`` (m),
+    ``mag`` (rad, one heading)."""
+    return {"gps_h": max(assumed.gps_pos_white_h, 1e-3), "gps_v": max(assumed.gps_pos_white_v,
+                                                                      1e-3),
+            "gps_vel": max(assumed.gps_vel_sigma, 1e-3), "baro": max(assumed.baro_sigma, 1e-3),
+            "mag": max(assumed.mag_heading_sigma, 1e-4)}
+
+
 #: the window (s) over which :func:`sampling_variance` averages the sample differences
 SAMPLING_WINDOW_S = 1.0
 

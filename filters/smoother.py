@@ -38,6 +38,7 @@ from numba import njit
 from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
+from uavfusion.filters.ins import radii_h
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 
@@ -287,10 +288,7 @@ def _ins_output(out, rec):
     else:
         origin = rec["origin"]
         lat, lon, h = E.ned_to_geodetic(pos, *origin)
-        s2 = np.sin(lat) ** 2
-        e2 = E.F * (2 - E.F)
-        rn = E.A * (1 - e2) / (1 - e2 * s2) ** 1.5 + h
-        re = E.A / np.sqrt(1 - e2 * s2) + h
+        rn, re = radii_h(lat, h)
         lat2 = lat - dp[:, 0] / rn
         lon2 = lon - dp[:, 1] / (re * np.cos(lat))
         pos = E.geodetic_to_ned(lat2, lon2, h + dp[:, 2], *origin)
@@ -300,11 +298,7 @@ def _ins_output(out, rec):
     P9 = Ps[:, :9, :9].copy()
     P9[~done] = out.P[~done]
     biases = dict(out.biases)
-    names = {9: "acc_bias_x", 10: "acc_bias_y", 11: "acc_bias_z", 12: "gyr_bias_x",
-             13: "gyr_bias_y", 14: "gyr_bias_z", K.ISG: "gyr_scale_x", K.ISG + 4: "gyr_scale_y",
-             K.ISG + 8: "gyr_scale_z", K.ISA: "acc_scale_x", K.ISA + 4: "acc_scale_y",
-             K.ISA + 8: "acc_scale_z", K.IBB: "baro_bias", K.IGE: "gps_err_n",
-             K.IGE + 1: "gps_err_e", K.IGE + 2: "gps_err_d", K.IMB: "mag_heading_bias"}
+    names = {iP: name for name, (_, iP) in K.OUTPUT_STATES.items()}
     for r, idx in enumerate(rows):
         name = names.get(int(idx))
         if name in biases:

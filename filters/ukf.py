@@ -30,7 +30,14 @@ from uavfusion.filters.gpsins import (
     level_from_gravity,
     level_variance,
 )
-from uavfusion.filters.ins import gravity, quat_to_dcm, radii_h, rotvec_mul_quat
+from uavfusion.filters.ins import (
+    gravity,
+    hamilton,
+    quat_rotvec,
+    quat_to_dcm,
+    radii_h,
+    rotvec_mul_quat,
+)
 from uavfusion.filters.ins_steps import InsSteps
 from uavfusion.frames.config import positive
 
@@ -50,19 +57,9 @@ def _diff(xe, xt, flat, d):
     for i in range(3):
         d[3 + i] = xe[3 + i] - xt[3 + i]
     # exp(theta) = q_e (x) q_t^-1
-    ex, ey, ez, ew = xe[6], xe[7], xe[8], xe[9]
-    tx, ty, tz, tw = -xt[6], -xt[7], -xt[8], xt[9]
-    qx = ew * tx + ex * tw + ey * tz - ez * ty
-    qy = ew * ty - ex * tz + ey * tw + ez * tx
-    qz = ew * tz + ex * ty - ey * tx + ez * tw
-    qw = ew * tw - ex * tx - ey * ty - ez * tz
-    if qw < 0:
-        qx, qy, qz, qw = -qx, -qy, -qz, -qw
-    s = np.sqrt(qx * qx + qy * qy + qz * qz)
-    a = 2.0 * np.arctan2(s, qw)
-    f = a / s if s > 1e-12 else 2.0
-    d[6], d[7], d[8] = qx * f, qy * f, qz * f
-    for i in range(24):
+    d[6], d[7], d[8] = quat_rotvec(*hamilton(xe[6], xe[7], xe[8], xe[9],
+                                             -xt[6], -xt[7], -xt[8], xt[9]))
+    for i in range(K.NIMU):
         d[K.IBA + i] = xe[K.XBA + i] - xt[K.XBA + i]
     d[K.IBB] = xe[K.XBB] - xt[K.XBB]
     for i in range(3):
@@ -80,7 +77,7 @@ def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
     for i in range(m):
         for j in range(K.NX):  # loops, not slice assignments (see filters.ekf)
             states[i, j] = x[j]
-        K._correct(states[i], S[i], flat)  # the hypothesised truth: x ⊖ error
+        K.correct_nominal(states[i], S[i], flat)  # the hypothesised truth: x ⊖ error
         K.propagate(states[i], fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
     K.propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws)
     out = np.empty_like(S)
@@ -126,7 +123,7 @@ def record(x, xe, P, flat, k, X, Pb, D):
     (9, 9) block and the diagonal of P; returns False if x or P is not finite or P's
     diagonal not positive (the filter diverged)."""
     est = x.copy()
-    K._correct(est, xe, flat)
+    K.correct_nominal(est, xe, flat)
     ok = True
     for i in range(K.NX):
         X[k, i] = est[i]
@@ -152,12 +149,9 @@ def state_add(x, dx):
     b = np.empty(4)
     rotvec_mul_quat(-x[K.IA], -x[K.IA + 1], -x[K.IA + 2], q, a)  # exp(-x)
     rotvec_mul_quat(-dx[K.IA], -dx[K.IA + 1], -dx[K.IA + 2], a, b)  # exp(-dx) exp(-x)
-    if b[3] < 0:
-        b = -b
-    s = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
-    f = 2.0 * np.arctan2(s, b[3]) / s if s > 1e-12 else 2.0
+    r = quat_rotvec(b[0], b[1], b[2], b[3])
     for i in range(3):
-        out[K.IA + i] = -b[i] * f
+        out[K.IA + i] = -r[i]
     return out
 
 
@@ -242,7 +236,7 @@ class UKF:
 
     def run(self, streams):
         cfg = self.config
-        par = K._params(self.assumed, cfg)
+        par = K.ins_params(self.assumed, cfg)
         opts = K.run_options(streams, cfg)
         self._srec = [] if self.record_smoother else None
 
@@ -262,7 +256,7 @@ class UKF:
         status, k = steps.run(gates, gstate)
         if status:
             return status, k0 + k
-        K._correct(x, steps.ukf.x, sub.flat)  # the segment's end state, for the next one
+        K.correct_nominal(x, steps.ukf.x, sub.flat)  # the segment's end state, for the next one
         P[:, :] = steps.ukf.P
         return 0, b0
 
@@ -340,7 +334,7 @@ class _UkfSteps(InsSteps):
     def lockout_reset(self, z, R, j, i, k):
         """Reset to the fix (:func:`uavfusion.filters.ekf.reset_to_gps`)."""
         x, ukf = self.x, self.ukf
-        K._correct(x, ukf.x, self.flat)
+        K.correct_nominal(x, ukf.x, self.flat)
         ukf.x = np.zeros(K.NS)
         at, av, av2 = self.aid["gps"]
         gps_fix(x, av[i], av2[i], self.flat, max(self.t[k] - at[i], 0.0), self.acc_n, z,
@@ -375,7 +369,7 @@ class _UkfSteps(InsSteps):
             K._record_update(self.srec, ukf.y, H, ukf.K, np.linalg.inv(S), turn)
         ukf.P = 0.5 * (ukf.P + ukf.P.T)
         K.rotate_attitude_cov(ukf.P, turn)
-        K._correct(self.x, ukf.x, self.flat)  # fold the error into the nominal
+        K.correct_nominal(self.x, ukf.x, self.flat)  # fold the error into the nominal
         ukf.x = np.zeros(K.NS)
 
 

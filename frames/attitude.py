@@ -1,34 +1,15 @@
-"""Attitude conversions through :class:`scipy.spatial.transform.Rotation` (batched).
+"""Batched attitude conversions in closed form, for the hot paths, and the angle wrap.
 
-Euler angles are ZYX (yaw, pitch, roll) and returned as ``(n, 3)`` arrays ordered
-``[roll, pitch, yaw]``; quaternions are scalar-last ``[x, y, z, w]`` ``(n, 4)``; DCMs are
-``C_nb`` ``(n, 3, 3)``.
+The conventions are :class:`scipy.spatial.transform.Rotation`'s, which the rest of the
+code uses directly (``tests/frames/test_attitude.py`` holds these forms equal to it): Euler
+angles are ZYX (yaw, pitch, roll), as ``(n, 3)`` arrays ordered ``[roll, pitch, yaw]``;
+quaternions are Hamilton, scalar-last ``[x, y, z, w]`` ``(n, 4)``; DCMs are ``C_nb``
+``(n, 3, 3)``.  The compiled scalar pieces of the filters are in
+:mod:`uavfusion.filters.ins`.
 """
 
 import numpy as np
 from numba import njit
-from scipy.spatial.transform import Rotation
-
-
-def euler_to_quat(roll, pitch, yaw):
-    """ZYX Euler angles (rad) to ``q_nb`` ``(n, 4)`` scalar-last."""
-    return Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1)).as_quat()
-
-
-def quat_to_euler(q_nb):
-    """``q_nb`` ``(n, 4)`` to ``[roll, pitch, yaw]`` ``(n, 3)`` (rad), yaw in (-pi, pi]."""
-    ypr = Rotation.from_quat(q_nb).as_euler("ZYX")
-    return ypr[..., ::-1]
-
-
-def euler_to_dcm(roll, pitch, yaw):
-    """ZYX Euler angles (rad) to ``C_nb`` ``(n, 3, 3)``."""
-    return Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1)).as_matrix()
-
-
-def quat_to_dcm(q_nb):
-    """``q_nb`` ``(n, 4)`` to ``C_nb`` ``(n, 3, 3)``."""
-    return Rotation.from_quat(q_nb).as_matrix()
 
 
 def wrap_pi(angle):
@@ -57,36 +38,9 @@ def quat_from_euler_zyx(roll, pitch, yaw):
     ], axis=-1)
 
 
-def quat_multiply(p, q):
-    """Hamilton product ``p (x) q`` of scalar-last quaternions ``(n, 4)``."""
-    px, py, pz, pw = np.moveaxis(np.asarray(p), -1, 0)
-    qx, qy, qz, qw = np.moveaxis(np.asarray(q), -1, 0)
-    return np.stack([
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-        pw * qw - px * qx - py * qy - pz * qz,
-    ], axis=-1)
-
-
-def quat_to_dcm_fast(q):
-    """``C_nb`` ``(n, 3, 3)`` of unit quaternions ``(n, 4)`` (closed form)."""
-    x, y, z, w = np.moveaxis(np.asarray(q), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=-2)
-
-
 def rotate(C, v):
     """``C @ v`` for stacks ``(n, 3, 3)`` and ``(n, 3)``."""
     return np.einsum("nij,nj->ni", C, v)
-
-
-def rotate_T(C, v):
-    """``C.T @ v`` for stacks ``(n, 3, 3)`` and ``(n, 3)``."""
-    return np.einsum("nji,nj->ni", C, v)
 
 
 def dcm_to_quat_fast(C):

@@ -12,8 +12,8 @@ from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
 from uavfusion.filters.base import AIDING
-from uavfusion.filters.ekf import cholesky
-from uavfusion.frames.attitude import quat_multiply, quat_to_euler_fast, wrap_pi
+from uavfusion.filters.ins import cholesky, hamilton, quat_rotvec
+from uavfusion.frames.attitude import quat_to_euler_fast, wrap_pi
 
 QUAT = ("q_x", "q_y", "q_z", "q_w")
 #: the errors (estimate - truth) the estimates table carries for the evaluation
@@ -51,14 +51,18 @@ def truth_at(truth, t):
 
 def rotation_error(q_est, q_true):
     """``theta`` (n, 3) (rad) with ``C_est = exp([theta x]) C_true``: the rotation vector of
-    ``q_est (x) q_true^-1`` (closed form, the shorter way round)."""
-    conj = q_true * np.array([-1.0, -1.0, -1.0, 1.0])
-    d = quat_multiply(q_est, conj)
-    d = d * np.where(d[:, 3:4] < 0, -1.0, 1.0)
-    s = np.linalg.norm(d[:, :3], axis=1)
-    angle = 2.0 * np.arctan2(s, d[:, 3])
-    scale = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return d[:, :3] * scale[:, None]
+    ``q_est (x) q_true^-1`` (the shorter way round)."""
+    return _rotation_error(np.ascontiguousarray(q_est, dtype=float),
+                           np.ascontiguousarray(q_true, dtype=float))
+
+
+@njit(cache=True)
+def _rotation_error(qe, qt):
+    out = np.empty((qe.shape[0], 3))
+    for i in range(qe.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = quat_rotvec(*hamilton(
+            qe[i, 0], qe[i, 1], qe[i, 2], qe[i, 3], -qt[i, 0], -qt[i, 1], -qt[i, 2], qt[i, 3]))
+    return out
 
 
 def errors_vs_truth(out, truth):

@@ -49,7 +49,7 @@ from scipy.spatial.transform import Rotation
 from uavfusion.datasets.schema import FORCES, TRUTH, WIND
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.attitude import quat_to_euler_fast
+from uavfusion.frames.attitude import quat_to_euler_fast, wrap_pi
 from uavfusion.pipeline.truth import wind as W
 from uavfusion.pipeline.truth.kinematics import geodetic_to_ned
 from uavfusion.pipeline.truth.trajectory import compile_phases, duration, profile
@@ -121,10 +121,6 @@ def _fdm(spec, terrain_m, outdir, w):
                              f"within its flight envelope ({exc})") from None
     fdm["atmosphere/wind-down-fps"] = w[2] / FT  # (the trim keeps only the horizontal wind)
     return fdm
-
-
-def _wrap(a):
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _clip(x, lo, hi):
@@ -202,7 +198,7 @@ class Autopilot:
         e = -math.sin(chi_p) * (p_n[0] - pj[0]) + math.cos(chi_p) * (p_n[1] - pj[1])
         self.i_e = _clip(self.i_e + dt * e, -200.0, 200.0)
         chi_cmd = chi_p - math.atan2(e + K_XI * self.i_e, max(LOOKAHEAD_S * Vg, 50.0))
-        dchi = _wrap(chi_cmd - math.atan2(v_n[1], v_n[0]))
+        dchi = wrap_pi(chi_cmd - math.atan2(v_n[1], v_n[0]))
         bank_cmd = _clip(math.atan(path.kappa[j] * Vg * Vg / g)
                          + math.atan(Vg * K_CHI * dchi / g), -BANK_MAX, BANK_MAX)
         vs_cmd = _clip(path.slope[j] * Vg + K_ALT * (p_n[2] - pj[2]), -CLIMB_MAX, CLIMB_MAX)

@@ -70,7 +70,7 @@ def runs(bench):
 
 
 def test_every_filter_is_registered_with_a_config():
-    # and the filter of tests/filters/conftest.py, written with only predict and update
+    # and the filter of tests/filters/textbook_filter.py, written with only predict and update
     assert {"ekf", "ukf", "pf", "kf", "textbook"} <= set(FILTERS)
 
 
@@ -145,6 +145,12 @@ def test_bad_config_names_the_key(kind):
         make_filter({"type": kind, "proces_noise_scale": 2.0})
     with pytest.raises(UavfusionError, match="`gate_prob`"):
         make_filter({"type": kind, "gate_prob": 2.0})
+    # a sensor the filter cannot fuse is refused, not silently left out
+    cls = filter_registry()[kind][0]
+    other = [s for s in ("imu", "mag", "rangefinder") if s not in cls.fusable]
+    for s in other:
+        with pytest.raises(UavfusionError, match=f"`sensors`.*does not fuse `{s}`"):
+            make_filter({"type": kind, "sensors": [*cls.fusable, s]})
 
 
 def test_pf_bootstrap_proposal_is_consistent_on_the_linear_benchmark(bench):

@@ -118,7 +118,7 @@ def test_reset_to_gps_takes_the_fix_and_its_covariance():
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_covariance_turns_with_the_nominal(seed):
     """The attitude rows of P turn by the rotation the nominal's correction applies
-    (``_correct``: C_new = T C_old), so an error written as C_old phi (a body-frame
+    (``correct_nominal``: C_new = T C_old), so an error written as C_old phi (a body-frame
     rotation phi, e.g. the IMU's mounting) is C_new phi after it; the other rows stay."""
     rng = np.random.default_rng(seed)
     x = np.zeros(K.NX)
@@ -130,7 +130,7 @@ def test_the_covariance_turns_with_the_nominal(seed):
     dx[K.IA:K.IA + 3] = dth
     C_old, C_new = np.empty((3, 3)), np.empty((3, 3))
     K.quat_to_dcm(x[6:10], C_old)
-    K._correct(x, dx, True)
+    K.correct_nominal(x, dx, True)
     K.quat_to_dcm(x[6:10], C_new)
     T = K.attitude_turn(dth)
     np.testing.assert_allclose(C_new, T @ C_old, atol=1e-12)

@@ -34,7 +34,7 @@ def perturbed(x, j, eps, flat):
     dx = np.zeros(K.NS)
     dx[j] = eps
     xe = x.copy()
-    K._correct(xe, -dx, flat)  # _correct subtracts an error
+    K.correct_nominal(xe, -dx, flat)  # correct_nominal subtracts an error
     return xe
 
 

@@ -125,12 +125,17 @@ def test_recovers_from_an_outage_in_a_turn(kind, outage, turn):
 @pytest.mark.parametrize("kind", FILTERS)
 def test_recovers_from_a_gate_lock_out(kind, turn):
     store, traj_id = turn
+    rejected = resets = 0
     for seed in SEEDS:
         res = run_fusion(store, traj_id, seed, {"type": kind, **MISTUNED, **FAST.get(kind, {})},
                          write=False)
         err = _final_error_h(res)
         assert err < 3.0 * SIGMA_H, (seed, err, res.metrics)
         _check_reset_timing(res)
+        rejected += int(np.sum(res.output.rejected["gps"]))
+        resets += int(np.sum(res.output.extras["gps_reset"]))
+    # the mistuned model did lock the filter out, and the reset is what brought it back
+    assert rejected > 0 and resets > 0, (rejected, resets)
 
 
 @pytest.mark.parametrize("cls,cfg_cls", [(KF, KfConfig), (PF, PfConfig)], ids=["kf", "pf"])
