@@ -886,7 +886,7 @@ def initial_filter_state(streams, assumed, cfg):
         # Leveling with the uncorrected accelerometer tilts the attitude by J (b_a + M_a f):
         # theta = A dx + eps with dx = estimate - truth = -(b_a, M_a) (estimates start at 0).
         # Without these correlations the filter believes it can tell the tilt from the
-        # accelerometer errors, which coordinated flight cannot (NEES 21 instead of 9).
+        # accelerometer errors, which coordinated flight cannot (docs/DESIGN.md, Filters).
         f = init["f_level"]
         J = leveling_jacobian(f, yaw)
         G = np.zeros((3, 9))
@@ -914,10 +914,10 @@ def initial_filter_state(streams, assumed, cfg):
         h0 = ellipsoid_height(x, streams.flat, streams.origin[2])
         if j < len(b["t"]) and b["t"][j] <= init["t0"] + 1.0 and prior_contradicted(
                 b["alt"][j] - h0, P[IBB, IBB] + P[IP + 2, IP + 2] + r_b, cfg):
-            # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m
-            # below its GPS height: with a zero bias and a 30 m prior every sample was
-            # rejected): the bias from that sample against the fix's height; its error is
-            # the sample's noise plus the height's, db = n + dp_D
+            # the first sample contradicts the bias prior (a log's baro can sit hundreds of
+            # metres off its GPS height, and every sample would be rejected): the bias from
+            # that sample against the fix's height; its error is the sample's noise plus
+            # the height's, db = n + dp_D
             x[XBB] = b["alt"][j] - h0
             P[IBB, :] = P[IP + 2, :]
             P[:, IBB] = P[:, IP + 2]
@@ -1055,8 +1055,7 @@ def run_segments(streams, cfg, assumed, par, segment):
             continue  # a later segment with no fix to start from: left out
         if not np.isfinite(init["gps_t"]) and rec.gps_flight:
             # a GPS flight whose segment has no fix to start from (a gap in an outage):
-            # left out; dead reckoning across the gap made the INS diverge (with the
-            # unknown rotation in the gap, 950 m in 14 s of a turn)
+            # left out; dead reckoning across the gap, with its unknown rotation, diverges
             continue
         if prev is not None:
             gap = t_all[a0] - prev[2]

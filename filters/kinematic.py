@@ -176,10 +176,9 @@ def initial(streams, assumed, cfg):
         streams.baro["alt"][j] - streams.origin[2] - curvature_drop(x[0], x[1]))
     if z is not None and (z + x[2]) ** 2 / (P[9, 9] + P[2, 2] + r_b) > chi2_gate(
             cfg.gate_prob, 1):
-        # the first sample contradicts the bias prior (a PX4 log's baro sits 203 m below
-        # its GPS height: with a zero bias and a 30 m prior every sample was rejected): the
-        # bias from that sample against the fix's height; its error is the sample's noise
-        # plus the height's, db = n + dp_D
+        # the first sample contradicts the bias prior, as in the EKF
+        # (:func:`uavfusion.filters.ekf.initial_filter_state`): the bias from that sample
+        # against the fix's height; its error is the sample's noise plus the height's
         x[9] = z + x[2]
         P[9, :] = P[2, :]
         P[:, 9] = P[:, 2]

@@ -220,3 +220,20 @@ def test_ukf_clamps_an_unknown_heading_so_no_sigma_point_wraps():
     assert np.allclose(Pc / np.outer(dc, dc), P / np.outer(d, d))  # correlations kept
     assert np.array_equal(np.delete(np.delete(Pc, i, 0), i, 1), np.delete(np.delete(P, i, 0), i, 1))
     np.linalg.cholesky(Pc)
+
+
+def test_every_registered_aiding_sensor_has_its_jacobian_checked_here():
+    # a new sensor registers its model (filters.aiding): its H must be tested in this file
+    import inspect
+    import sys
+
+    from uavfusion.filters.aiding import REGISTRY
+
+    tested = " ".join(n for n, _ in inspect.getmembers(sys.modules[__name__],
+                                                       inspect.isfunction)
+                      if n.startswith("test_") and "jacobian" in n)
+    names = {"gps": "gps_fix", "baro": "baro_height", "mag": "magnetometer",
+             "rangefinder": "rangefinder"}
+    missing = [s for s in REGISTRY if names.get(s, s) not in tested]
+    assert missing == [], f"no Jacobian test for {missing}"
+
