@@ -1080,7 +1080,7 @@ def run_segments(streams, cfg, assumed, par, segment):
     keep = rec.segment >= 0
     keep[k_bad:] = False  # keep what was estimated up to a divergence
     out = rec.output(cfg, streams, keep, diverged)
-    out.notes += unaided_notes(streams, cfg)
+    out.notes += unaided_notes(streams, cfg) + slow_imu_notes(streams)
     return out
 
 
@@ -1172,6 +1172,24 @@ def carry_heading(x, P, x_prev, P_prev, w_b, gap_s):
     P[i, :] = 0.0
     P[:, i] = 0.0
     P[i, i] = P_prev[i, i] + (np.linalg.norm(w_b) * gap_s + np.radians(5.0)) ** 2
+
+
+#: below this IMU rate (Hz) an INS cannot carry the attitude between samples, even with the
+#: sampling noise of its instantaneous samples (filters.model.sampling_variance); the
+#: pipeline then picks the KF, and an INS run says so (docs/DESIGN.md, Real logs)
+INS_MIN_RATE_HZ = 20.0
+
+
+def slow_imu_notes(streams):
+    """A line for the summary when the IMU is too slow for an INS (below
+    :data:`INS_MIN_RATE_HZ`): its estimates are not meaningful."""
+    t = streams.imu["t"]
+    rate = 1.0 / float(np.median(np.diff(t))) if len(t) > 2 else 0.0
+    if rate >= INS_MIN_RATE_HZ:
+        return []
+    return [f"the IMU is sampled at {rate:.1f} Hz, below the {INS_MIN_RATE_HZ:g} Hz an INS "
+            "needs to carry the attitude between samples: these estimates are not "
+            "meaningful (the kf fuses GPS and baro alone)"]
 
 
 def unaided_notes(streams, cfg):

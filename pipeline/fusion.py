@@ -28,6 +28,7 @@ from uavfusion.datasets.store import (
 )
 from uavfusion.filters import base
 from uavfusion.filters.aiding import REGISTRY as AIDS
+from uavfusion.filters.ekf import INS_MIN_RATE_HZ
 from uavfusion.filters.model import assumed_from_params, maneuver_psd
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
@@ -60,10 +61,6 @@ ID_SELECTION_SENSORS = ("imu", "gps", "baro", "mag")
 #: half the time to the same accuracy (PX4 SITL 0.10 m, ArduPlane 4.6 0.12 m)
 LOG_IMU_RATE_HZ = 100.0
 
-#: below this IMU rate (Hz) an INS cannot carry the attitude between samples (a PX4 log at
-#: 9.6 Hz: EKF 3.5 m against the raw GPS's 0.22 m, roll 10 deg), even with the sampling
-#: noise of its instantaneous samples (filters.model.sampling_variance); 25 Hz logs work
-INS_MIN_RATE_HZ = 20.0
 
 
 def default_filter(store, traj_id, seed=0):

@@ -155,6 +155,16 @@ def test_a_25hz_instantaneous_imu_keeps_the_filter_consistent(kind):
     # conservative, not inflated out of the test (a tenfold noise would put it near 1)
     assert 9 / 3 < np.mean(out_nees) < 2 * 9, out_nees
     assert np.mean(h) < 0.8, h
+    assert not any("not meaningful" in n for n in out.notes)
+
+
+def test_an_ins_run_on_an_imu_too_slow_for_it_says_so():
+    # a telemetry log's IMU at 1-4 Hz (the ArduCopter hover's tlog: 1 Hz, an EKF forced on
+    # it drifted 58 m): the run's summary says its estimates are not meaningful
+    streams, _ = _point_sampled_streams(5.0, 0)
+    cfg, cls = make_filter({"type": "ekf", "sensors": ["imu", "gps", "baro"]})
+    out = cls(cfg, assumed_from_params(None, None, None, None, 0.01)).run(streams)
+    assert any("5.0 Hz, below the 20 Hz an INS needs" in n for n in out.notes), out.notes
 
 
 @pytest.mark.parametrize("kind", INS)
