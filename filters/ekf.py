@@ -242,27 +242,48 @@ PWS = 34 + WS  #: workspace size of :func:`propagate`
 
 
 @njit(cache=True)
+def _solve_i_plus(x, at, u, out, inv):
+    """``out = (I + M)^-1 u`` for the 3x3 error matrix M stored row major at ``x[at:at + 9]``
+    and ``u`` (3,), by the adjugate (``inv``: 9 floats of scratch)."""
+    a, b, c = 1.0 + x[at], x[at + 1], x[at + 2]
+    d, e, f = x[at + 3], 1.0 + x[at + 4], x[at + 5]
+    g, h, k = x[at + 6], x[at + 7], 1.0 + x[at + 8]
+    inv[0], inv[1], inv[2] = e * k - f * h, c * h - b * k, b * f - c * e
+    inv[3], inv[4], inv[5] = f * g - d * k, a * k - c * g, c * d - a * f
+    inv[6], inv[7], inv[8] = d * h - e * g, b * g - a * h, a * e - b * d
+    det = a * inv[0] + b * inv[3] + c * inv[6]
+    for i in range(3):
+        out[i] = (inv[3 * i] * u[0] + inv[3 * i + 1] * u[1] + inv[3 * i + 2] * u[2]) / det
+
+
+@njit(cache=True)
+def imu_correct(x, fm, wm, f, w, ws):
+    """The specific force ``f`` and body rate ``w`` (3,) of the raw samples ``fm``, ``wm``
+    (3,) under the nominal ``x``'s IMU errors: the exact inverse of the sensor model
+    ``w_m = (I + M) w + b_g`` (and ``f_m`` alike), ``w = (I + M)^-1 (w_m - b_g)``.  The
+    first-order ``(I - M)(w_m - b_g)`` leaves ``M^2 w`` (the product of two 1 % scale
+    factors, 3e-4 of the rate: 0.1 deg a 360 deg turn) where the filter believes its
+    estimate exact, and made it overconfident after steep turns (docs/DESIGN.md, outage
+    consistency).  ``ws``: 12 floats of scratch."""
+    u, inv = ws[0:3], ws[3:12]
+    for i in range(3):
+        u[i] = wm[i] - x[XBG + i]
+    _solve_i_plus(x, XM, u, w, inv)
+    for i in range(3):
+        u[i] = fm[i] - x[XBA + i]
+    _solve_i_plus(x, XMA, u, f, inv)
+
+
+@njit(cache=True)
 def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
     """Propagate the nominal x (39,) in place with raw IMU samples, correcting them with
-    x's own biases and error matrices; returns the corrected (f1, w1) for F.  ``ws``: an
-    optional scratch array of :data:`PWS` floats."""
+    x's own biases and error matrices (:func:`imu_correct`); returns the corrected (f1, w1)
+    for F.  ``ws``: an optional scratch array of :data:`PWS` floats."""
     if ws is None:
         ws = np.empty(PWS)
-    u0, u1, a0, a1 = ws[0:3], ws[3:6], ws[6:9], ws[9:12]
     f0, f1, w0, w1 = ws[12:15], ws[15:18], ws[18:21], ws[21:24]
-    # w = (I + M)^-1 (w_m - bg) ~ (I - M)(w_m - bg), the same for f
-    for i in range(3):
-        u0[i] = wm0[i] - x[XBG + i]
-        u1[i] = wm1[i] - x[XBG + i]
-        a0[i] = fm0[i] - x[XBA + i]
-        a1[i] = fm1[i] - x[XBA + i]
-    for i in range(3):
-        w0[i], w1[i], f0[i], f1[i] = u0[i], u1[i], a0[i], a1[i]
-        for j in range(3):
-            w0[i] -= x[XM + 3 * i + j] * u0[j]
-            w1[i] -= x[XM + 3 * i + j] * u1[j]
-            f0[i] -= x[XMA + 3 * i + j] * a0[j]
-            f1[i] -= x[XMA + 3 * i + j] * a1[j]
+    imu_correct(x, fm0, wm0, f0, w0, ws[0:12])
+    imu_correct(x, fm1, wm1, f1, w1, ws[0:12])
     xt = ws[24:34]
     ins_step(x[0:10], f0, f1, w0, w1, dt, flat, g_flat, xt, ws[34:])
     for i in range(10):  # loops, not slice assignments: numba's shape-error code
@@ -600,14 +621,7 @@ def record_linearization(srec, k, x, fm, wm, dt, flat, par):
     the raw IMU sample ``fm``, ``wm`` (3,), corrected by x's biases and error matrices as
     :func:`propagate` corrects it (for the UKF, whose prediction builds no F)."""
     f1, w1 = np.empty(3), np.empty(3)
-    for i in range(3):
-        f1[i] = fm[i] - x[XBA + i]
-        w1[i] = wm[i] - x[XBG + i]
-    f, w = f1.copy(), w1.copy()
-    for i in range(3):
-        for j in range(3):
-            f1[i] -= x[XMA + 3 * i + j] * f[j]
-            w1[i] -= x[XM + 3 * i + j] * w[j]
+    imu_correct(x, fm, wm, f1, w1, np.empty(12))
     C = np.empty((3, 3))
     quat_to_dcm(x[6:10], C)
     w_ie, w_en = np.empty(3), np.empty(3)

@@ -72,8 +72,9 @@ def _diff(xe, xt, flat, d):
 
 @njit(cache=True)
 def propagate_sigmas(S, x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par):
-    """Propagate every error hypothesis S (m, 38) and the nominal x (in place); returns the
-    propagated errors against the propagated nominal (m, 38)."""
+    """Propagate every error hypothesis S (m, 38) and the nominal x (in place), each with
+    the IMU corrected by its own errors (:func:`uavfusion.filters.ekf.imu_correct`); returns
+    the propagated errors against the propagated nominal (m, 38)."""
     m = S.shape[0]
     states = np.empty((m, K.NX))
     ws = np.empty(K.PWS)
