@@ -261,10 +261,11 @@ def imu_correct(x, fm, wm, f, w, ws):
     """The specific force ``f`` and body rate ``w`` (3,) of the raw samples ``fm``, ``wm``
     (3,) under the nominal ``x``'s IMU errors: the exact inverse of the sensor model
     ``w_m = (I + M) w + b_g`` (and ``f_m`` alike), ``w = (I + M)^-1 (w_m - b_g)``.  The
-    first-order ``(I - M)(w_m - b_g)`` leaves ``M^2 w`` (the product of two 1 % scale
-    factors, 3e-4 of the rate: 0.1 deg a 360 deg turn) where the filter believes its
-    estimate exact, and made it overconfident after steep turns (docs/DESIGN.md, outage
-    consistency).  ``ws``: 12 floats of scratch."""
+    first-order ``(I - M)(f_m - b_a)`` leaves ``M^2 f`` (a 3 % z scale factor squared: 8e-3
+    m/s^2 of the 1 g specific force, changing with the load factor in turns) that no state
+    carries; on IMUs with large scale-factor draws it drove the accelerometer scale, bias
+    and tilt estimates apart in the first turns (attitude NEES up to 26 for dof 3;
+    docs/DESIGN.md, GPS outages and the IMU correction).  ``ws``: 12 floats of scratch."""
     u, inv = ws[0:3], ws[3:12]
     for i in range(3):
         u[i] = wm[i] - x[XBG + i]
