@@ -1,12 +1,12 @@
 """The INS filters correct the IMU with the exact inverse of its error model
 (:func:`uavfusion.filters.ekf.imu_correct`), and stay consistent in attitude on a racetrack.
 
-The first-order ``(I - M)(f_m - b)`` left ``M^2 f`` (a 3 % scale factor squared: 8e-3 m/s^2
-of the 1 g) in every step, an error the filter believed it did not make.  On the windy_racetrack
-flight with its wind off (12 seeds, root 2026: the consumer IMU 100 Hz, GPS 5 Hz, baro 10 Hz), a
-few seeds with large scale-factor and misalignment draws walked in attitude after the
-turns: the time-averaged attitude NEES per seed was up to 26 (dof 3) and its mean 6.40, out
-of the band 1.8-4.5; with the exact inverse 3.58 and at most 8.7.
+The first-order ``(I - M)(f_m - b)`` left ``M^2 f`` (a 3 % scale factor squared: 8e-3
+m/s^2 of the 1 g) in every step, an error the filter believed it did not make.  On the
+windy_racetrack flight with its wind off (12 seeds, root 2026: the consumer IMU 100 Hz, GPS
+5 Hz, baro 10 Hz), a few seeds with large scale-factor and misalignment draws walked in
+attitude after the turns: the time-averaged attitude NEES per seed was up to 26 (dof 3) and
+its mean 6.40, out of the band 1.8-4.5; with the exact inverse 3.58 and at most 8.7.
 """
 
 import numpy as np
