@@ -2,8 +2,8 @@
 the fixed-point storage of the generations' noisy columns."""
 
 import numpy as np
-from numba import njit
 
+from uavfusion.frames.jit import njit
 from uavfusion.sensors.config import MODELS
 
 TRUTH = ["t", "pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "q_x", "q_y", "q_z", "q_w",

@@ -42,7 +42,6 @@ steps on the Python loop (tested equal).
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from uavfusion.filters import lockout
 from uavfusion.filters.aiding import REGISTRY as AIDS
@@ -100,6 +99,7 @@ from uavfusion.filters.segments import imu_segments, window
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.config import non_negative, positive
+from uavfusion.frames.jit import njit
 
 # the error-state (NS) and nominal (NX) index space is the GPS/INS model's (one place):
 # nominal pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33, bb 34, ge 35-37,

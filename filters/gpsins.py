@@ -26,12 +26,12 @@ white noise to add to R).
 """
 
 import numpy as np
-from numba import njit
 
 from uavfusion.filters.aiding import Aiding, register
 from uavfusion.filters.ins import quat_to_dcm, radii_h
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import wrap_angle
+from uavfusion.frames.jit import njit
 
 # the error state (NS = 38, documented in filters.ekf) and the nominal state (NX = 39):
 # pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33, bb 34, ge 35-37, mb 38

@@ -16,9 +16,9 @@ Hamilton product) and a Cholesky factorization.
 """
 
 import numpy as np
-from numba import njit
 
 from uavfusion.frames import earth as E
+from uavfusion.frames.jit import njit
 
 _A, _E2, _OM = E.A, E.E2, E.OMEGA_IE
 _GEQ, _K, _F, _M = E.G_EQ, E._K, E.F, E._M

@@ -14,7 +14,8 @@ current run (NaN: none), the number of resets, the time of the last rejection.
 """
 
 import numpy as np
-from numba import njit
+
+from uavfusion.frames.jit import njit
 
 FIRST, RESETS, LAST = 0, 1, 2  #: the fields of the lock-out state
 

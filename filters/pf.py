@@ -42,7 +42,6 @@ filter (the pipeline does when the run is recorded), as float32: 16 bytes a part
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from uavfusion.filters import resample
 from uavfusion.filters.base import register
@@ -50,6 +49,7 @@ from uavfusion.filters.kf import KfConfig
 from uavfusion.filters.kinematic import reset_to_fix, transition
 from uavfusion.filters.loop import KinematicFilter
 from uavfusion.frames.config import require
+from uavfusion.frames.jit import njit
 
 
 @dataclass(frozen=True, kw_only=True)

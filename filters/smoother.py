@@ -34,13 +34,13 @@ repeat the filter's).
 import dataclasses
 
 import numpy as np
-from numba import njit
 from scipy.spatial.transform import Rotation
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.ins import radii_h
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
+from uavfusion.frames.jit import njit
 
 SUFFIX = "-rts"  #: the smoothed run's filter id is the filter's with this suffix
 SMOOTHABLE = ("kf", "ekf", "ukf")  #: filter types with a smoother

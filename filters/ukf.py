@@ -21,7 +21,6 @@ segments, resets, time of validity and the no-GPS levelling are the EKF's
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from uavfusion.filters import ekf as K
 from uavfusion.filters.base import aiding_gates, register
@@ -40,6 +39,7 @@ from uavfusion.filters.ins import (
 )
 from uavfusion.filters.ins_steps import InsSteps
 from uavfusion.frames.config import positive
+from uavfusion.frames.jit import njit
 
 
 @njit(cache=True)

@@ -9,7 +9,8 @@ quaternions are Hamilton, scalar-last ``[x, y, z, w]`` ``(n, 4)``; DCMs are ``C_
 """
 
 import numpy as np
-from numba import njit
+
+from uavfusion.frames.jit import njit
 
 
 def wrap_pi(angle):

@@ -8,12 +8,12 @@ the NEES, and as wrapped ZYX Euler differences for the RMSE tables.
 """
 
 import numpy as np
-from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
 from uavfusion.filters.base import AIDING
 from uavfusion.filters.ins import cholesky, hamilton, quat_rotvec
 from uavfusion.frames.attitude import quat_to_euler_fast, wrap_pi
+from uavfusion.frames.jit import njit
 
 QUAT = ("q_x", "q_y", "q_z", "q_w")
 #: the errors (estimate - truth) the estimates table carries for the evaluation

@@ -15,7 +15,6 @@ import tomllib
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, to_fixed_point
 from uavfusion.datasets.store import (
@@ -34,6 +33,7 @@ from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
 from uavfusion.frames.config import build
+from uavfusion.frames.jit import njit
 from uavfusion.pipeline.estimation_errors import (
     ERROR_COLUMNS,
     EVALUATED_COLUMNS,

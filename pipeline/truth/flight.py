@@ -24,12 +24,12 @@ velocity ``v_n - wind_n`` are columns of it (zeros and ``v_n`` in still air).
 """
 
 import numpy as np
-from numba import njit
 
 from uavfusion.datasets.schema import FORCES, TRUTH, WIND
 from uavfusion.filters.ins import gravity_s2
 from uavfusion.frames import earth as E
 from uavfusion.frames.attitude import quat_to_euler_fast
+from uavfusion.frames.jit import njit
 from uavfusion.pipeline.truth import multirotor
 from uavfusion.pipeline.truth import trajectory as fixed_wing
 from uavfusion.pipeline.truth.kinematics import geodetic_to_ned

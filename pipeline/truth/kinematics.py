@@ -19,10 +19,10 @@ All angles in rad, SI units.
 """
 
 import numpy as np
-from numba import njit
 
 from uavfusion.filters.ins import gravity_s2, radii_h
 from uavfusion.frames import earth as E
+from uavfusion.frames.jit import njit
 
 _OM = E.OMEGA_IE
 _A, _E2 = E.A, E.E2
