@@ -302,7 +302,14 @@ ND = 9  #: error dynamics: only the rows of dp, dv and dtheta of F are not zero
 
 
 @njit(cache=True)
-def propagate_cov(P, F, dt, ea, qd, A):
+def cov_workspace():
+    """Scratch of :func:`propagate_cov`: each row's terms ``F[r, k] dt`` (ND, NS), their
+    columns k (ND, NS) and counts (ND,)."""
+    return np.empty((ND, NS)), np.empty((ND, NS), np.int64), np.empty(ND, np.int64)
+
+
+@njit(cache=True)
+def propagate_cov(P, F, dt, ea, qd, A, ws=None):
     """``P <- Phi P Phi^T + diag(qd)`` in place, ``Phi = I + F dt`` except for the
     GPS-error diagonal ``ea``, for this filter's F: zero outside its first :data:`ND` rows.
 
@@ -315,28 +322,46 @@ def propagate_cov(P, F, dt, ea, qd, A):
     P : (NS, NS) symmetric covariance, updated in place.
     F : (ND, NS) the first rows of the continuous error dynamics.
     dt : step (s).  ea : exp(-dt / tau) of the GPS error.  qd : (NS,) process noise.
-    A : (ND, NS) scratch.
+    A : (ND, NS) scratch.  ws : None, or the scratch :func:`cov_workspace` (saves its
+    allocation).
     """
     n = P.shape[0]  # a run-time trip count: LLVM vectorizes it (a constant one it unrolls)
-    # A = Phi[:ND] P, over the entries of F that can be nonzero (F_NZ)
+    # each row's nonzero ``F[r, k] dt`` (of the entries F_NZ lists, in its order) and k
+    fs, ks, nq = cov_workspace() if ws is None else ws
     for r in range(ND):
-        for j in range(n):
-            A[r, j] = P[r, j]
+        c = 0
         for q in range(F_NNZ[r]):
             k = F_NZ[r, q]
             f = F[r, k] * dt
             if f != 0.0:
-                for j in range(n):
-                    A[r, j] += f * P[k, j]
+                fs[r, c] = f
+                ks[r, c] = k
+                c += 1
+        nq[r] = c
+    # A = Phi[:ND] P: row r is P[r] plus f P[k] over the row's terms in order, four terms
+    # a pass over the row (the same sums in the same order as one a pass)
+    for r in range(ND):
+        for j in range(n):
+            A[r, j] = P[r, j]
+        q = 0
+        while q + 4 <= nq[r]:
+            f0, f1, f2, f3 = fs[r, q], fs[r, q + 1], fs[r, q + 2], fs[r, q + 3]
+            k0, k1, k2, k3 = ks[r, q], ks[r, q + 1], ks[r, q + 2], ks[r, q + 3]
+            for j in range(n):
+                A[r, j] = (((A[r, j] + f0 * P[k0, j]) + f1 * P[k1, j]) + f2 * P[k2, j]) \
+                    + f3 * P[k3, j]
+            q += 4
+        while q < nq[r]:
+            f0, k0 = fs[r, q], ks[r, q]
+            for j in range(n):
+                A[r, j] += f0 * P[k0, j]
+            q += 1
     # the top-left block A Phi[:ND]^T, symmetric
     for i in range(ND):
         for c in range(i + 1):
             s = A[i, c]
-            for q in range(F_NNZ[c]):
-                k = F_NZ[c, q]
-                f = F[c, k] * dt
-                if f != 0.0:
-                    s += f * A[i, k]
+            for q in range(nq[c]):
+                s += fs[c, q] * A[i, ks[c, q]]
             P[i, c] = s
             P[c, i] = s
     # the blocks beside it: A Phi[ND:]^T = A (the ge columns scaled below)
@@ -440,18 +465,18 @@ def _spd_inv(S, Si):
 
 
 @njit(cache=True)
-def _times_ht(M, H):
-    """``M H^T`` (n, m) for M (n, NS) and a sparse H (m, NS): only H's entries that are
-    not zero cost work."""
-    n, m = M.shape[0], H.shape[0]
-    out = np.zeros((n, m))
+def _h_times(H, M, out):
+    """``out <- H M^T`` (m, n) for a sparse H (m, NS) and M (n, NS), over H's entries that
+    are not zero only, in column order."""
+    m, n = H.shape[0], M.shape[0]
     for r in range(m):
+        for i in range(n):
+            out[r, i] = 0.0
         for k in range(NS):
             h = H[r, k]
             if h != 0.0:
                 for i in range(n):
-                    out[i, r] += M[i, k] * h
-    return out
+                    out[r, i] += M[i, k] * h
 
 
 @njit(cache=True)
@@ -460,12 +485,15 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
 
     ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
     ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
-    multiply-adds instead of 4 NS^3.  The Joseph form holds for any gain, so the states
-    ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K are zeroed,
-    they are not corrected, and their covariance with the rest is still updated.  ``srec``:
-    the smoother's records (:func:`smoother_records`), or None."""
-    m = y.shape[0]
-    PHt = _times_ht(P, H)
+    multiply-adds instead of 4 NS^3.  The gain and the m-row products are held transposed
+    (``K^T``, ``H P``, ``(B H^T - K R)^T``: (m, NS) each), so the long loops run along
+    rows.  The Joseph form holds for any gain, so the states ``consider_lo:consider_hi``
+    can be *considered* (Schmidt): their rows of K are zeroed, they are not corrected, and
+    their covariance with the rest is still updated.  ``srec``: the smoother's records
+    (:func:`smoother_records`), or None."""
+    m, n = y.shape[0], P.shape[0]  # n: a run-time trip count, vectorized
+    HP = np.empty((m, n))  # H P^T = (P H^T)^T
+    _h_times(H, P, HP)
     S = np.empty((m, m))
     for r in range(m):
         for c in range(m):
@@ -473,7 +501,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             for k in range(NS):
                 h = H[r, k]
                 if h != 0.0:
-                    s += h * PHt[k, c]
+                    s += h * HP[c, k]
             S[r, c] = s
     Si = np.empty((m, m))
     if not _spd_inv(S, Si):
@@ -484,48 +512,53 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             nis += y[r] * Si[r, c] * y[c]
     if nis > gate:
         return nis, False
-    K = np.zeros((NS, m))
+    Kt = np.zeros((m, NS))  # K^T
     for i in range(NS):
         if consider_lo <= i < consider_hi:
             continue
         for c in range(m):
             s = 0.0
             for r in range(m):
-                s += PHt[i, r] * Si[r, c]
-            K[i, c] = s
+                s += HP[r, i] * Si[r, c]
+            Kt[c, i] = s
     dx = np.zeros(NS)
     for i in range(NS):
         for r in range(m):
-            dx[i] += K[i, r] * y[r]
-    # B = P - K (H P), with H P = PHt^T (P symmetric)
+            dx[i] += Kt[r, i] * y[r]
+    # B = P - K (H P)
     B = P.copy()
     for i in range(NS):
         for r in range(m):
-            kr = K[i, r]
-            for j in range(NS):
-                B[i, j] -= kr * PHt[j, r]
-    # D = B H^T - K R
-    D = _times_ht(B, H)
+            kr = Kt[r, i]
+            for j in range(n):
+                B[i, j] -= kr * HP[r, j]
+    # D^T = (B H^T - K R)^T
+    Dt = np.empty((m, NS))
+    _h_times(H, B, Dt)
     for i in range(NS):
         for r in range(m):
             s = 0.0
             for c in range(m):
-                s += K[i, c] * R[c, r]
-            D[i, r] -= s
-    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T
+                s += Kt[c, i] * R[c, r]
+            Dt[r, i] -= s
+    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T, row i's lower triangle at a time
+    a, b = np.empty(NS), np.empty(NS)
     for i in range(NS):
         for j in range(i + 1):
-            a = B[i, j]
-            b = B[j, i]
-            for r in range(m):
-                a -= D[i, r] * K[j, r]
-                b -= D[j, r] * K[i, r]
-            P[i, j] = P[j, i] = 0.5 * (a + b)
+            a[j] = B[i, j]
+            b[j] = B[j, i]
+        for r in range(m):
+            d_ir, k_ir = Dt[r, i], Kt[r, i]
+            for j in range(i + 1):
+                a[j] -= d_ir * Kt[r, j]
+                b[j] -= Dt[r, j] * k_ir
+        for j in range(i + 1):
+            P[i, j] = P[j, i] = 0.5 * (a[j] + b[j])
     turn = dx[IA:IA + 3] if consider_hi == 0 else np.zeros(3)
     rotate_attitude_cov(P, turn)  # not after the heading update (rotate_attitude_cov)
     _correct(x, dx, flat)
     if srec is not None:
-        _record_update(srec, y, H, K, Si, turn)
+        _record_update(srec, y, H, np.ascontiguousarray(Kt.T), Si, turn)
     return nis, True
 
 
@@ -696,6 +729,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     F = np.zeros((ND, NS))  # every entry that is not zero is set at every step
     qd = np.zeros(NS)
     A = np.empty((ND, NS))
+    cws = cov_workspace()
     fn = np.empty(3)
     acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
@@ -734,7 +768,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             for i in range(3):
                 qd[IA + i] += q_samp[k, 0]
                 qd[IV + i] += q_samp[k, 1]
-            propagate_cov(P, F, dt, ea, qd, A)
+            propagate_cov(P, F, dt, ea, qd, A, cws)
             for i in range(NX):
                 if not np.isfinite(x[i]):
                     return 1, k
