@@ -15,6 +15,7 @@ from uavfusion.datasets.schema import MEASUREMENTS_FORMAT, fixed_point
 from uavfusion.datasets.store import (
     Store,
     metadata_or_reason,
+    read_columns,
     stored_metadata,
     table_from_columns,
     write_table,
@@ -152,10 +153,12 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
     if store.is_log(traj_id):
         raise UavfusionError(f"{traj_id} is an imported log: its measurements are the log's "
                              "(seed 0); sensor data are generated for simulated trajectories")
-    truth = load_truth(store, traj_id)
-    if truth is None:
+    path = store.scoring_path(traj_id)
+    if path is None:
         raise UavfusionError(f"no truth for trajectory {traj_id} in {store.root}")
-    dense = 1.0 / float(np.median(np.diff(truth["t"])))
+    # the times only: a resumed or repeated run has nothing to generate (the whole truth
+    # is a fifth of a second to read), the serial path reads the rest when it needs it
+    dense = 1.0 / float(np.median(np.diff(read_columns(path, ["t"])["t"])))
     for spec in config.sensors:
         r = spec.selection.rate_hz
         if r is not None and r > dense * (1 + 1e-9):
@@ -186,6 +189,7 @@ def generate_seeds(store, traj_id, seeds, config, *, workers=1, force=False, pro
             f.result()
             bar.advance()
     elif workers <= 1 or len(jobs) <= 1:
+        truth = load_truth(store, traj_id) if jobs else None
         for s in jobs:
             write_seed(store, traj_id, s, config, truth, plan[s])
             bar.advance()

@@ -55,11 +55,9 @@ def _job(root, traj_id, seed, table, selection, record, smooth=False):
 
     The worker is one of N parallel jobs: BLAS, pyarrow and polars get one thread each
     (their own pools made two workers barely faster than one: 1.10x measured)."""
-    import pyarrow as pa
     from threadpoolctl import threadpool_limits
 
-    pa.set_cpu_count(1)
-    pa.set_io_thread_count(1)
+    _warm_worker()  # a no-op in a local worker (its initializer); a Dask worker's first
     from uavfusion.pipeline.fusion import run_fusion
     from uavfusion.pipeline.recording import make_recorder
 
@@ -73,6 +71,60 @@ def _job(root, traj_id, seed, table, selection, record, smooth=False):
         return True, res.diverged, time.perf_counter() - t0
     except Exception as exc:  # reported with the job's key; the others go on
         return False, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
+
+
+#: the local worker pools a process keeps between runs (``run_experiment(keep_workers=
+#: True)``), by worker count
+_POOLS = {}
+
+
+def _warm_worker():
+    """A fusion worker's start, once a process: one thread for pyarrow, and the modules of
+    a job imported (numpy, numba, pyarrow, polars, the filters registered), so that a
+    job's time is its own.  The numba kernels load from their cache at their first call."""
+    import pyarrow as pa
+
+    pa.set_cpu_count(1)
+    pa.set_io_thread_count(1)
+    import polars  # noqa: F401  (the run's metrics)
+
+    from uavfusion.pipeline import fusion, recording  # noqa: F401
+
+    fusion.filter_registry()
+
+
+def _local_pool(workers):
+    """A pool of ``workers`` spawned processes, each started by :func:`_warm_worker`, with
+    BLAS, polars and numba at one thread (:data:`ONE_THREAD`, read at import); the one kept
+    from this process's last run when it is whole."""
+    import multiprocessing as mp
+
+    ex = _POOLS.get(workers)
+    if ex is not None and not getattr(ex, "_broken", False) and \
+            not getattr(ex, "_shutdown_thread", False):
+        return ex
+    old = {k: os.environ.get(k) for k in ONE_THREAD}
+    os.environ.update(ONE_THREAD)  # inherited by the spawned workers
+    try:
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_warm_worker)
+        for _ in range(workers):  # each submission spawns a worker, with this environment
+            ex.submit(int)
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    _POOLS[workers] = ex
+    return ex
+
+
+def shutdown_workers():
+    """Stop the local worker pools kept by ``run_experiment(keep_workers=True)``."""
+    for ex in _POOLS.values():
+        ex.shutdown(wait=False, cancel_futures=True)
+    _POOLS.clear()
 
 
 def plan(exp, store, traj_id, notes=None):
@@ -151,22 +203,18 @@ def executor(kind="local", workers=None, scheduler=None):
     LocalCluster of ``workers`` processes on 127.0.0.1 with no dashboard."""
     workers = workers or os.cpu_count() or 1
     if kind == "local":
-        import multiprocessing as mp
+        ex = _local_pool(workers)
 
-        old = {k: os.environ.get(k) for k in ONE_THREAD}
-        os.environ.update(ONE_THREAD)  # inherited by the spawned workers, read at import
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-
-        def close():
+        def close(keep=False):
+            """``keep``: leave the workers running for this process's next run (warm);
+            else they exit (the pool is dropped)."""
+            if keep and not getattr(ex, "_broken", False):
+                return
+            _POOLS.pop(workers, None)
             # the workers' exit (0.3 s of interpreter teardown with numba and polars
             # loaded) need not hold up the evaluation; a job still running after an error
             # finishes in its worker and writes atomically, as before
             ex.shutdown(wait=False, cancel_futures=True)
-            for k, v in old.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
         return ex, close
     if kind == "dask":
         try:
@@ -191,7 +239,7 @@ def executor(kind="local", workers=None, scheduler=None):
             client = Client(cluster)
         ex = client.get_executor()
 
-        def close():
+        def close(keep=False):
             client.close()
             if cluster is not None:
                 cluster.close()
@@ -208,8 +256,13 @@ def _say(lines):
 
 
 def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler=None,
-                   progress=True, evaluate=True, console=None):
+                   progress=True, evaluate=True, console=None, keep_workers=False):
     """Simulate if needed, generate every seed, run every job, then evaluate.
+
+    ``keep_workers`` (the local executor): the worker processes stay up for this process's
+    next run (:func:`shutdown_workers` stops them), which then starts no process, imports
+    nothing and loads no kernel: the 1-2 s a run's workers take to start (a sweep of many
+    small experiments in one Python process).
 
     On the ``dask`` executor the generation runs on the cluster too (one task a seed), and
     the workers read and write the store themselves: an object store (``s3://...``) when
@@ -232,6 +285,7 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     exp_dir = store.root / "experiments" / exp.exp_id
     write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     ex = close = None
+    ok = False
     try:
         if not store.is_log(traj_id):
             gen_ex = None
@@ -252,9 +306,10 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
                 ex, close = executor(executor_kind, workers, scheduler)
             _run_jobs(ex, exp, store, traj_id, todo, report,
                       Bar(progress, len(todo), exp.exp_id, unit="runs", console=console))
+        ok = True
     finally:
         if close is not None:
-            close()
+            close(keep=keep_workers and ok)
     report.seconds = time.perf_counter() - t0
     return report
 

@@ -288,6 +288,29 @@ def test_same_metrics_with_one_worker_and_with_dask(small, tmp_path):
         assert_frame_equal(other.select(cols), runs.select(cols), check_exact=True)
 
 
+def test_kept_workers_serve_the_next_run_with_the_same_metrics(small, tmp_path):
+    from uavfusion.pipeline import montecarlo
+
+    exp, _, _, _, runs, _ = small
+    cols = ["filter_name", "seed", "rmse_pos_h", "rmse_pos_3d", "mean_nees", "mi_h"]
+    pools = []
+    try:
+        for i in range(2):
+            store = Store(tmp_path / f"kept{i}")
+            rep = run_experiment(exp, store, workers=2, progress=False, keep_workers=True)
+            assert not rep.failed and len(rep.done) == 8, rep.failed
+            pools.append(montecarlo._POOLS[2])
+            _, other = evaluate(exp, store, rep.traj_id, figures=False)
+            assert_frame_equal(other.select(cols), runs.select(cols), check_exact=True)
+        assert pools[0] is pools[1]  # the second run started no worker
+        # without keep_workers the pool is dropped after the run
+        run_experiment(exp, Store(tmp_path / "kept2"), workers=2, progress=False)
+        assert 2 not in montecarlo._POOLS
+    finally:
+        montecarlo.shutdown_workers()
+    assert not montecarlo._POOLS
+
+
 def test_resume_after_a_kill_gives_the_same_metrics(small, tmp_path):
     exp, _, _, _, runs, f = small
     big = tmp_path / "big.toml"
