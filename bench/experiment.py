@@ -13,18 +13,21 @@ evaluation run on the code of ``--base`` (default: the merge-base with main) unp
 same bench run: the ratios.  Its numba kernels compile there the first time (a minute).
 
 ``--part workers``: each timing is a whole N-seed experiment (``run_experiment``, as
-``uavfusion run`` does:
-the pool started, every job run, the pool shut down), its estimates deleted before it.
+``uavfusion run`` does: the pool started, every job run, the pool shut down), its estimates
+deleted before it, for three variants, each in its own process: the ``--base`` code, this
+code, and this code with the workers kept between runs (``keep_workers``: a sweep of runs
+in one Python process; one unmeasured run of each worker count first).  The variants
+alternate and ``--repeats R`` runs each pair R times in the order 1-2, 2-1, ... (drift
+cancels); the walls are summed per worker count.
 These virtual machines lose CPU to the host ("steal", up to half of it in one run here),
-so every run reports the seconds stolen during it, and ``--repeats R`` runs the pair R
-times in the order 1-2, 2-1, 1-2, ... (drift cancels); the walls are summed per worker
-count.  Beside the walls: each job's own time in its worker (alone, and beside another),
-and what is left of the wall (starting the workers, their first imports and kernel loads,
-the last job's imbalance).  ``speedup_steal_corrected`` takes the stolen seconds out of the
-walls (all of them with one worker, half with two: one share per busy vCPU).  Before each
-run, a host control: the same fixed compute in two processes against one
-(``machine.host_pair_ratio``); 2 over its mean is the speedup the host allowed at the time,
-whatever the code.  The generation is not timed.
+so every run reports the seconds stolen during it.  Beside the walls: each job's own time
+in its worker (alone, and beside another), and what is left of the wall (``rest_s``:
+starting the workers, their first imports and kernel loads, the last job's imbalance).
+``speedup_steal_corrected`` takes the stolen seconds out of the walls (all of them with
+one worker, half with two: one share per busy vCPU).  Before each run, a host control:
+the same fixed compute in two processes against one (``machine.host_pair_ratio``); 2
+over its mean is the speedup the host allowed at the time, whatever the code.  The
+generation is not timed.
 """
 
 import argparse
@@ -69,59 +72,100 @@ def experiment(d, first, last, output_rate_hz=None):
     return load_experiment(f)
 
 
+def workers_runs(args):
+    """``--part workers-runs`` (this code or the base's, in its own process): the N-seed
+    experiment of ``--exp`` on ``--store`` with 1 and 2 workers in the order ``--order``,
+    each run's wall, mean job, rest of the wall, steal and the host's pair ratio before
+    it.  ``--keep``: the workers are kept between runs (``keep_workers``), after one
+    unmeasured run of each count (their start), so each run is a warm pool's."""
+    from uavfusion.pipeline import montecarlo
+
+    store, full = Store(args.store), load_experiment(Path(args.exp))
+    order = [int(w) for w in args.order.split(",")]
+    kw = {"keep_workers": True} if args.keep else {}
+    if args.keep:
+        for w in sorted(set(order)):
+            shutil.rmtree(store.root / "estimates", ignore_errors=True)
+            run_experiment(full, store, workers=w, progress=False, **kw)
+    runs = []
+    for w in order:
+        shutil.rmtree(store.root / "estimates", ignore_errors=True)
+        host = host_pair_ratio()
+        with Steal() as st:
+            t0 = time.perf_counter()
+            rep = run_experiment(full, store, workers=w, progress=False, **kw)
+            wall = time.perf_counter() - t0
+        assert len(rep.done) == len(full.seeds) and not rep.failed, rep.failed
+        job = sum(rep.job_seconds) / len(rep.job_seconds)
+        runs.append({"workers": w, "wall_s": round(wall, 3), "job_s": round(job, 3),
+                     "jobs_s": round(sum(rep.job_seconds), 3),
+                     "rest_s": round(wall - sum(rep.job_seconds) / w, 2),
+                     "steal_s": st.seconds or 0.0, "host_pair_ratio": host})
+    if args.keep:
+        montecarlo.shutdown_workers()
+    return runs
+
+
+def _speedups(runs):
+    """The 1 over 2 workers figures of a variant's runs (walls and jobs summed)."""
+    w = {n: [r for r in runs if r["workers"] == n] for n in (1, 2)}
+    wall = {n: sum(r["wall_s"] for r in w[n]) for n in w}
+    steal = {n: sum(r["steal_s"] for r in w[n]) for n in w}
+    job = {n: sum(r["job_s"] for r in w[n]) / len(w[n]) for n in w}
+    return {
+        "wall_s_1_worker": round(wall[1] / len(w[1]), 2),
+        "wall_s_2_workers": round(wall[2] / len(w[2]), 2),
+        "speedup": round(wall[1] / wall[2], 3),
+        # the walls less the CPU stolen from the busy vCPUs: one worker loses its steal
+        # (the idle vCPU is halted and accrues none), two workers half of both vCPUs' each
+        "speedup_steal_corrected": round((wall[1] - steal[1]) / (wall[2] - steal[2] / 2), 3),
+        # a job's own time in its worker, alone and beside another: without the rest of
+        # the wall (rest_s) the speedup would be 2 x their ratio
+        "job_s_1_worker": round(job[1], 3), "job_s_2_workers": round(job[2], 3),
+        "job_speedup_ceiling": round(2 * job[1] / job[2], 3),
+        "rest_s_1_worker": round(sum(r["rest_s"] for r in w[1]) / len(w[1]), 2),
+        "rest_s_2_workers": round(sum(r["rest_s"] for r in w[2]) / len(w[2]), 2)}
+
+
 def workers_main(args):
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    rev = args.base or subprocess.run(["git", "-C", str(root), "merge-base", "HEAD", "main"],
+                                      check=True, capture_output=True, text=True).stdout.strip()
+    sha, base_path = _base_code(rev)
     with tempfile.TemporaryDirectory() as d:
         full = experiment(d, 0, args.seeds - 1)
         store = Store(Path(d) / "store")
         traj_id, _ = simulate_to_store(load_spec(SPEC), store)
         generate_seeds(store, traj_id, list(full.seeds), full.sensors, workers=2)
-        times, steal, runs = {1: 0.0, 2: 0.0}, {1: 0.0, 2: 0.0}, []
-        jobs = {1: [], 2: []}
+        # base, this code (a fresh pool a run, as `uavfusion run`) and this code with kept
+        # workers alternate, each pair in the order 1-2, 2-1, ... (drift cancels)
+        runs = {"base": [], "new": [], "new_kept_workers": []}
         for r in range(args.repeats):
-            for workers in ((1, 2) if r % 2 == 0 else (2, 1)):
-                shutil.rmtree(store.root / "estimates", ignore_errors=True)
-                host = host_pair_ratio()
-                with Steal() as st:
-                    t0 = time.perf_counter()
-                    rep = run_experiment(full, store, workers=workers, progress=False)
-                    wall = time.perf_counter() - t0
-                assert len(rep.done) == len(full.seeds) and not rep.failed, rep.failed
-                times[workers] += wall
-                jobs[workers] += rep.job_seconds
-                steal[workers] += st.seconds or 0.0
-                runs.append({"workers": workers, "wall_s": round(wall, 2),
-                             "job_s": round(sum(rep.job_seconds) / len(rep.job_seconds), 3),
-                             "rest_s": round(wall - sum(rep.job_seconds) / workers, 2),
-                             "steal_s": st.seconds, "host_pair_ratio": host})
+            order = "1,2" if r % 2 == 0 else "2,1"
+            for which in (("base", "new", "new_kept_workers") if r % 2 == 0
+                          else ("new_kept_workers", "new", "base")):
+                a = ["--part", "workers-runs", "--store", store.root, "--exp", full.source,
+                     "--order", order] + (["--keep"] if which == "new_kept_workers" else [])
+                runs[which] += _sub(a, base_path if which == "base" else None)
         with Steal() as st:
             t0 = time.perf_counter()
             evaluate(full, store, traj_id, figures=False)
             t_eval = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        evaluate(full, store, traj_id, figures=True)
-        t_fig = time.perf_counter() - t0
+    every = [r for v in runs.values() for r in v]
+    out = {w: _speedups(v) for w, v in runs.items()}
     print(json.dumps({
-        "benchmark": "experiment", "spec": SPEC.name, "seeds": args.seeds, "filter": "ekf",
-        "wall_s_1_worker": round(times[1], 2), "wall_s_2_workers": round(times[2], 2),
-        "speedup": round(times[1] / times[2], 3),
-        # the walls less the CPU stolen from the busy vCPUs: one worker loses its steal
-        # (the idle vCPU is halted and accrues none), two workers half of both vCPUs' each
-        "speedup_steal_corrected": round((times[1] - steal[1]) / (times[2] - steal[2] / 2), 3),
-        # a job's own time in its worker, alone and beside another: without the rest of
-        # the wall (rest_s) the speedup would be 2 x their ratio
-        "job_s_1_worker": round(sum(jobs[1]) / len(jobs[1]), 3),
-        "job_s_2_workers": round(sum(jobs[2]) / len(jobs[2]), 3),
-        "job_speedup_ceiling": round(2 * sum(jobs[1]) / len(jobs[1]) * len(jobs[2])
-                                     / sum(jobs[2]), 3),
+        "benchmark": "experiment-workers", "spec": SPEC.name, "seeds": args.seeds,
+        "filter": "ekf", "base": sha, **out,
+        "wall_speedup_vs_base": {
+            w: {n: round(out["base"][f"wall_s_{n}"] / out[w][f"wall_s_{n}"], 3)
+                for n in ("1_worker", "2_workers")} for w in out if w != "base"},
         # the same fixed compute in two processes against one, just before each run: 2 /
         # its mean is what the host let two cores give at the time
-        "host_ceiling": round(2 * len(runs) / sum(r["host_pair_ratio"] for r in runs), 3),
-        "evaluation_s": round(t_eval, 3),
-        "evaluation_with_figures_s": round(t_fig, 3),
-        "steal_s": {"1_worker": round(steal[1], 2), "2_workers": round(steal[2], 2),
-                    "evaluation": st.seconds},
-        "runs": runs,
-        "targets": {"speedup": 1.7, "evaluation_s": 2.0}}, indent=2))
+        "host_ceiling": round(2 * len(every) / sum(r["host_pair_ratio"] for r in every), 3),
+        "evaluation_s": round(t_eval, 3), "evaluation_steal_s": st.seconds,
+        "runs": runs, "targets": {"speedup": 1.8}}, indent=2))
 
 
 #: what a job's seconds are split into: the functions run_fusion calls, timed by their names
@@ -316,7 +360,8 @@ def scale_main(args):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--part", choices=("scale", "workers", "phases", "evaluate"),
+    ap.add_argument("--part", choices=("scale", "workers", "workers-runs", "phases",
+                                       "evaluate"),
                     default="scale")
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=2)
@@ -328,11 +373,15 @@ def main():
     ap.add_argument("--store")
     ap.add_argument("--exp")
     ap.add_argument("--seed-list")
+    ap.add_argument("--order", default="1,2")
+    ap.add_argument("--keep", action="store_true")
     args = ap.parse_args()
     if args.part == "workers":
         return workers_main(args)
     if args.part == "scale":
         return scale_main(args)
+    if args.part == "workers-runs":
+        return print(json.dumps(workers_runs(args)))
     store, exp = Store(args.store), load_experiment(Path(args.exp))
     traj_id = store.trajectories()[0]
     if args.part == "phases":
