@@ -94,7 +94,7 @@ from uavfusion.filters.model import sampling_variance
 from uavfusion.filters.segments import imu_segments, window
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.config import non_negative, positive
+from uavfusion.frames.config import non_negative, positive, require
 
 # the error-state (NS) and nominal (NX) index space is the GPS/INS model's (one place):
 # nominal pos 0-2, vel 3-5, q 6-9, ba 10-12, bg 13-15, M 16-24, Ma 25-33, bb 34, ge 35-37,
@@ -690,7 +690,8 @@ def aiding_noise(par, scale_r):
 
 
 #: the scalars of :func:`ekf_run`, packed in one float array
-(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
+(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, O_COVN,
+ N_OPT) = range(12)
 #: the GPS lock-out state :func:`ekf_run` carries from chunk to chunk: the time the fixes
 #: started being rejected (NaN while they are accepted) and the number of resets
 
@@ -743,6 +744,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     yb = np.empty(1)
     yf = np.empty(2)
     pws = np.empty(PWS)
+    cov_n = int(opts[O_COVN])
+    qd_acc = np.zeros(NS)
+    dt_acc, k_cov = 0.0, 0
     f1, w1 = pws[15:18], pws[21:24]  # the slices propagate returns them in
     for i in range(3):
         f1[i] = imu_f[0, i] - x[XBA + i]
@@ -759,16 +763,43 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             quat_to_dcm(x[6:10], C)
             for i in range(3):
                 fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
-            fill_F(F, C, fn, f1, w1, w_ie, w_en)
-            if srec is not None:
-                _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
-            ea = np.exp(-dt / par[TAU_G])
-            fill_qd_diag(dt, par, scale_q, qd)
-            qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
-            for i in range(3):
-                qd[IA + i] += q_samp[k, 0]
-                qd[IV + i] += q_samp[k, 1]
-            propagate_cov(P, F, dt, ea, qd, A, cws)
+            if cov_n > 1:
+                # the option: P over several steps at once (the process noise of each step
+                # summed, F at the interval's end), and at every step with a measurement
+                dt_acc += dt
+                fill_qd_diag(dt, par, scale_q, qd)
+                qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
+                for i in range(3):
+                    qd[IA + i] += q_samp[k, 0]
+                    qd[IV + i] += q_samp[k, 1]
+                for i in range(NS):
+                    qd_acc[i] += qd[i]
+                t = imu_t[k] + 1e-9
+                if k - k_cov >= cov_n or k == n - 1 or (
+                        ig < gps_t.shape[0] and gps_t[ig] <= t) or (
+                        ib < baro_t.shape[0] and baro_t[ib] <= t) or (
+                        im < mag_t.shape[0] and mag_t[im] <= t) or (
+                        iff < level_t.shape[0] and level_t[iff] <= t):
+                    fill_F(F, C, fn, f1, w1, w_ie, w_en)
+                    ea = np.exp(-dt_acc / par[TAU_G])
+                    for i in range(3):  # the Gauss-Markov GPS error over the interval
+                        g = par[GM_H] if i < 2 else par[GM_V]
+                        qd_acc[IGE + i] = g * g * (1.0 - ea * ea)
+                    propagate_cov(P, F, dt_acc, ea, qd_acc, A, cws)
+                    qd_acc[:] = 0.0
+                    dt_acc = 0.0
+                    k_cov = k
+            else:
+                fill_F(F, C, fn, f1, w1, w_ie, w_en)
+                if srec is not None:
+                    _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
+                ea = np.exp(-dt / par[TAU_G])
+                fill_qd_diag(dt, par, scale_q, qd)
+                qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
+                for i in range(3):
+                    qd[IA + i] += q_samp[k, 0]
+                    qd[IV + i] += q_samp[k, 1]
+                propagate_cov(P, F, dt, ea, qd, A, cws)
             for i in range(NX):
                 if not np.isfinite(x[i]):
                     return 1, k
@@ -867,6 +898,12 @@ class EkfConfig(FilterConfig):
     #: without GPS the accelerometer levels the tilt as gravity; the vehicle's horizontal
     #: acceleration is the noise of that measurement, this sigma (m/s^2)
     no_gps_accel_sigma_mps2: float = 1.0
+    #: an option, off by default (1): propagate P once every this many IMU steps (and at
+    #: every step with a measurement), the nominal state still at every step; the
+    #: covariance step is two thirds of the kernel's time (docs/DESIGN.md, Throughput:
+    #: its accuracy cost).  The stored sigmas of the steps between are the last
+    #: propagation's; no smoother, and the Python loop (ekf_loop) runs every step
+    covariance_steps: int = 1
 
     def __post_init__(self):
         super().__post_init__()
@@ -875,6 +912,9 @@ class EkfConfig(FilterConfig):
         non_negative(self.gps_reset_s, "gps_reset_s")
         non_negative(self.init_wind_sigma_mps, "init_wind_sigma_mps")
         positive(self.no_gps_accel_sigma_mps2, "no_gps_accel_sigma_mps2")
+        require(isinstance(self.covariance_steps, int) and not isinstance(
+            self.covariance_steps, bool) and self.covariance_steps >= 1, "covariance_steps",
+            f"must be a whole number of IMU steps, 1 or more, got {self.covariance_steps!r}")
 
 
 def _params(assumed, cfg):
@@ -998,6 +1038,9 @@ class EKF:
         opts = run_options(streams, cfg)
         gates = aiding_gates(cfg.gate_prob)
 
+        if self.record_smoother and cfg.covariance_steps != 1:
+            raise UavfusionError(f"filter {cfg.name or cfg.type}: the smoother needs the "
+                                 "covariance at every step (`covariance_steps` = 1)")
         self._srec = [] if self.record_smoother else None
         if self.record_smoother:
             on_chunk = None  # one chunk a segment: the records' step indices are its own
@@ -1167,6 +1210,7 @@ def run_options(streams, cfg):
     opts[O_RESET] = cfg.gps_reset_s
     opts[O_MEAN] = float(bool(streams.imu.get("interval_mean", False)))
     opts[O_NOAID] = cfg.no_gps_accel_sigma_mps2
+    opts[O_COVN] = cfg.covariance_steps
     return opts
 
 

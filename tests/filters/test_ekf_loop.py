@@ -66,3 +66,33 @@ def test_kernel_equals_the_shared_loop(case, turn):
         assert np.sum(a.extras["gps_reset"]) >= 1
     if case == "two_per_step":  # and rejections
         assert np.sum(a.rejected["baro"]) >= 1
+
+
+def test_covariance_steps_option_stays_near_every_step(turn):
+    """The option (off by default) propagating P once every few IMU steps: the estimate of
+    the turn stays within millimetres and its sigmas within a few percent of the
+    every-step filter's; off (1), it is the default filter bit for bit; it is validated,
+    and the smoother refuses it."""
+    from uavfusion.frames import UavfusionError
+
+    store, traj = turn
+    cfg, cls = make_filter({"type": "ekf"}, "<test>")
+    streams, assumed, _ = load_streams(store, traj, 3, cfg.sensors, None)
+    ref = cls(cfg, assumed).run(streams)
+    one = cls(*make_filter({"type": "ekf", "covariance_steps": 1}, "<test>")[:1],
+              assumed).run(streams)
+    assert np.array_equal(ref.pos_n, one.pos_n) and np.array_equal(ref.P, one.P)
+    cfg4, _ = make_filter({"type": "ekf", "covariance_steps": 4}, "<test>")
+    four = cls(cfg4, assumed).run(streams)
+    assert not four.diverged
+    d = np.linalg.norm(four.pos_n - ref.pos_n, axis=1)
+    assert 0 < np.max(d) < 0.01, np.max(d)  # m (3 mm measured)
+    s_ref, s4 = (np.sqrt(np.diagonal(o.P, axis1=1, axis2=2)) for o in (ref, four))
+    assert np.max(np.abs(s4[100:] / s_ref[100:] - 1)) < 0.05  # 4.0 % measured
+    for bad in (0, 1.5, True):
+        with pytest.raises(UavfusionError, match="covariance_steps"):
+            make_filter({"type": "ekf", "covariance_steps": bad}, "<test>")
+    flt = cls(cfg4, assumed)
+    flt.record_smoother = True
+    with pytest.raises(UavfusionError, match="covariance_steps"):
+        flt.run(streams)
