@@ -39,7 +39,11 @@ GYR_CLIP = np.radians(2000.0)
 def clipped(acc, gyr):
     """(n,) bool: the IMU samples ``acc``, ``gyr`` (n, 3) with an axis at :data:`ACC_CLIP`
     or :data:`GYR_CLIP` or beyond."""
-    return (np.max(np.abs(acc), axis=1) >= ACC_CLIP) | (np.max(np.abs(gyr), axis=1) >= GYR_CLIP)
+    def top(x):  # the largest |axis| of each row (NaN if any is), by columns: a row-wise
+        x = np.abs(x)  # max over 3 costs numpy 3x as much
+        return np.maximum(np.maximum(x[:, 0], x[:, 1]), x[:, 2])
+
+    return (top(acc) >= ACC_CLIP) | (top(gyr) >= GYR_CLIP)
 
 
 def imu_segments(t, acc=None, gyr=None):
@@ -50,23 +54,15 @@ def imu_segments(t, acc=None, gyr=None):
     t = np.asarray(t, float)
     if len(t) == 0:
         return []
-    bad = np.zeros(len(t), bool) if acc is None else clipped(np.asarray(acc), np.asarray(gyr))
-    gap = np.diff(t) > gap_threshold(t)
-    out, a = [], None
-    for k in range(len(t)):
-        if bad[k]:
-            if a is not None:
-                out.append((a, k))
-            a = None
-            continue
-        if a is None:
-            a = k
-        elif gap[k - 1]:
-            out.append((a, k))
-            a = k
-    if a is not None:
-        out.append((a, len(t)))
-    return [(a, b) for a, b in out if b - a >= 2 and t[b - 1] - t[a] >= MIN_SEGMENT_S]
+    good = np.ones(len(t), bool) if acc is None else ~clipped(np.asarray(acc),
+                                                               np.asarray(gyr))
+    cut = np.r_[True, np.diff(t) > gap_threshold(t), True]  # before each sample, and last
+    # a segment starts at a good sample after a cut or a clipped one, and ends (exclusive)
+    # at the next cut or clipped sample
+    starts = np.flatnonzero(good & (cut[:-1] | ~np.r_[False, good[:-1]]))
+    ends = np.flatnonzero(np.r_[False, good] & (cut | ~np.r_[good, False]))
+    return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)
+            if b - a >= 2 and t[b - 1] - t[a] >= MIN_SEGMENT_S]
 
 
 def window(streams, t_lo, t_hi):
@@ -75,6 +71,8 @@ def window(streams, t_lo, t_hi):
         if s is None:
             return None
         m = (s["t"] >= t_lo) & (s["t"] <= t_hi)
+        if m.all():  # the whole stream (a run without gaps): no copies
+            return dict(s)
         return {k: (v[m] if isinstance(v, np.ndarray) and v.shape[:1] == m.shape else v)
                 for k, v in s.items()}
 
