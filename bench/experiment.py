@@ -63,10 +63,14 @@ type = "ekf"
 {extra}"""
 
 
-def experiment(d, first, last, output_rate_hz=None):
-    """The bench experiment over seeds ``first..last`` (its file in ``d``)."""
+def experiment(d, first, last, output_rate_hz=None, covariance_steps=None):
+    """The bench experiment over seeds ``first..last`` (its file in ``d``); with
+    ``covariance_steps``, the EKF's option (``filters.ekf.EkfConfig``)."""
     extra = "" if output_rate_hz is None else f"output_rate_hz = {output_rate_hz}\n"
     tag = "" if output_rate_hz is None else f"-{output_rate_hz:g}hz"
+    if covariance_steps is not None:
+        extra += f"covariance_steps = {covariance_steps}\n"
+        tag += f"-cov{covariance_steps}"
     f = Path(d) / f"bench-{first}-{last}{tag}.toml"
     f.write_text(EXPERIMENT.format(spec=SPEC, first=first, last=last, extra=extra))
     return load_experiment(f)
@@ -201,14 +205,21 @@ def phases(store, traj_id, seeds, exp, reps=1):
         if hasattr(F, name):
             setattr(F, name, timed(name, getattr(F, name)))
     jobs = []
+    acc.update({n: 0.0 for n in PHASES})
     with threadpool_limits(1):
+        # a first job, not counted: it loads the kernels and fills the truth cache, as a
+        # worker's first job does
+        F.run_fusion(store, traj_id, seeds[0], exp.filters[0], source=exp.source,
+                     selection=exp.selection)
         for _ in range(reps):
             for seed in seeds:
                 acc.update({n: 0.0 for n in PHASES})
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = F.run_fusion(store, traj_id, seed, exp.filters[0], source=exp.source,
                                    selection=exp.selection)
                 row = {"total": time.perf_counter() - t0, "filter": res.seconds, **acc,
+                       # CPU seconds: less of what other processes take (not their caches)
+                       "cpu_total": time.process_time() - c0,
                        "MB": res.path.stat().st_size / 1e6, "rows": len(res.columns["t"]),
                        "path": str(res.path), "rmse_pos_h": res.metrics["rmse_pos_h"]}
                 row["estimates_table"] -= (row["errors_vs_truth"] + row["nees"]
@@ -219,12 +230,12 @@ def phases(store, traj_id, seeds, exp, reps=1):
 
 
 def _median_job(jobs):
-    """The median of each phase over the jobs after the first (the first in a process
-    loads the kernels and fills the truth cache, as a worker's first job does)."""
+    """The median of each phase over the jobs (each process's first is not among them:
+    :func:`phases`)."""
     import numpy as np
 
-    use = jobs[1:] or jobs
-    keys = ["total", "filter", *PHASES, "rest", "MB"]
+    use = jobs
+    keys = ["total", "cpu_total", "filter", *PHASES, "rest", "MB"]
     return {k: round(float(np.median([j[k] for j in use])), 4) for k in keys} | {
         "rows": use[0]["rows"], "jobs": len(use)}
 
@@ -257,8 +268,11 @@ def _sub(args, pythonpath=None):
     env = {**os.environ, "POLARS_MAX_THREADS": os.environ.get("POLARS_MAX_THREADS", "2")}
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
-    out = subprocess.run([sys.executable, __file__, *map(str, args)], env=env, check=True,
-                         capture_output=True, text=True).stdout
+    p = subprocess.run([sys.executable, __file__, *map(str, args)], env=env,
+                       capture_output=True, text=True)
+    if p.returncode:
+        raise RuntimeError(f"{' '.join(map(str, args))} failed:\n{p.stderr}")
+    out = p.stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -308,15 +322,17 @@ def scale_main(args):
                   "base": file_size(old.seed_dir(traj_id, 0)) / 1e6}
         seeds = ",".join(map(str, range(k)))
         jobs = {}
+        variants = {"every_step": exp, "10hz": experiment(d, 0, k - 1, 10),
+                    # the EKF's option (off by default): P once every 4 IMU steps
+                    "10hz_cov4_option": experiment(d, 0, k - 1, 10, 4)}
         for r in range(args.repeats):  # base and new alternate (drift cancels)
-            order = ("base", "every_step", "10hz") if r % 2 == 0 else (
-                "10hz", "every_step", "base")
+            order = ("base", *variants) if r % 2 == 0 else (*reversed(variants), "base")
             for which in order:
                 if which == "base":
                     j = _sub(["--part", "phases", "--store", old.root, "--exp",
                               exp.source, "--seed-list", seeds], base_path)
                 else:
-                    e = exp if which == "every_step" else experiment(d, 0, k - 1, 10)
+                    e = variants[which]
                     j = _sub(["--part", "phases", "--store", new.root, "--exp", e.source,
                               "--seed-list", seeds])
                 jobs.setdefault(which, []).extend(j)
@@ -335,6 +351,9 @@ def scale_main(args):
         "job_s": {w: j["total"] for w, j in job.items()},
         "job_speedup_vs_base": {w: round(job["base"]["total"] / j["total"], 2)
                                 for w, j in job.items() if w != "base"},
+        "job_cpu_s": {w: j["cpu_total"] for w, j in job.items()},
+        "job_cpu_speedup_vs_base": {w: round(job["base"]["cpu_total"] / j["cpu_total"], 2)
+                                    for w, j in job.items() if w != "base"},
         # the filter's kernel is the same code in both: what changed is the rest of a job,
         # and the filter's own time says how loaded the machine was meanwhile
         "job_outside_filter_s": {w: round(j["total"] - j["filter"], 4)
