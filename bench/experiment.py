@@ -322,15 +322,16 @@ def scale_main(args):
                   "base": file_size(old.seed_dir(traj_id, 0)) / 1e6}
         seeds = ",".join(map(str, range(k)))
         jobs = {}
-        variants = {"every_step": exp, "10hz": experiment(d, 0, k - 1, 10),
+        e10 = experiment(d, 0, k - 1, 10)
+        variants = {"base": exp, "every_step": exp, "base_10hz": e10, "10hz": e10,
                     # the EKF's option (off by default): P once every 4 IMU steps
                     "10hz_cov4_option": experiment(d, 0, k - 1, 10, 4)}
         for r in range(args.repeats):  # base and new alternate (drift cancels)
-            order = ("base", *variants) if r % 2 == 0 else (*reversed(variants), "base")
+            order = list(variants) if r % 2 == 0 else list(reversed(variants))
             for which in order:
-                if which == "base":
+                if which.startswith("base"):
                     j = _sub(["--part", "phases", "--store", old.root, "--exp",
-                              exp.source, "--seed-list", seeds], base_path)
+                              variants[which].source, "--seed-list", seeds], base_path)
                 else:
                     e = variants[which]
                     j = _sub(["--part", "phases", "--store", new.root, "--exp", e.source,
@@ -349,18 +350,30 @@ def scale_main(args):
     print(json.dumps({
         "benchmark": "experiment-scale", "spec": SPEC.name, "filter": "ekf", "base": sha,
         "job_s": {w: j["total"] for w, j in job.items()},
-        "job_speedup_vs_base": {w: round(job["base"]["total"] / j["total"], 2)
-                                for w, j in job.items() if w != "base"},
+        "job_speedup_vs_base": {
+            w: round(job["base_10hz" if "10hz" in w else "base"]["total"] / j["total"], 2)
+            for w, j in job.items() if not w.startswith("base")},
+        # the fastest job of each: the least disturbed by the other processes of a shared
+        # host (a median moves with their bursts)
+        "job_s_min": {w: round(min(r["total"] for r in jobs[w]), 4) for w in jobs},
+        "job_speedup_vs_base_min": {
+            w: round(min(r["total"] for r in jobs["base_10hz" if "10hz" in w else "base"])
+                     / min(r["total"] for r in jobs[w]), 2)
+            for w in jobs if not w.startswith("base")},
+        "filter_s_min": {w: round(min(r["filter"] for r in jobs[w]), 4) for w in jobs},
+        "job_outside_filter_s_min": {
+            w: round(min(r["total"] - r["filter"] for r in jobs[w]), 4) for w in jobs},
         "job_cpu_s": {w: j["cpu_total"] for w, j in job.items()},
-        "job_cpu_speedup_vs_base": {w: round(job["base"]["cpu_total"] / j["cpu_total"], 2)
-                                    for w, j in job.items() if w != "base"},
-        # the filter's kernel is the same code in both: what changed is the rest of a job,
-        # and the filter's own time says how loaded the machine was meanwhile
+        "job_cpu_speedup_vs_base": {
+            w: round(job["base_10hz" if "10hz" in w else "base"]["cpu_total"] / j["cpu_total"],
+                     2) for w, j in job.items() if not w.startswith("base")},
+        # what is not the filter (Filter.run: the kernel and its Python around it)
         "job_outside_filter_s": {w: round(j["total"] - j["filter"], 4)
                                  for w, j in job.items()},
         "job_outside_filter_speedup_vs_base": {
-            w: round((job["base"]["total"] - job["base"]["filter"])
-                     / (j["total"] - j["filter"]), 2) for w, j in job.items() if w != "base"},
+            w: round((job[b]["total"] - job[b]["filter"]) / (j["total"] - j["filter"]), 2)
+            for w, j in job.items() if not w.startswith("base")
+            for b in ["base_10hz" if "10hz" in w else "base"]},
         "filter_us_a_step": {w: round(1e6 * j["filter"] / job["every_step"]["rows"], 2)
                              for w, j in job.items()},
         "job_phases_s": job,
