@@ -480,7 +480,15 @@ def _h_times(H, M, out):
 
 
 @njit(cache=True)
-def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
+def update_workspace():
+    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``D^T``
+    (6, NS) each, ``B`` (NS, NS) and three (NS,) rows."""
+    return (np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty((NS, NS)),
+            np.empty(NS), np.empty(NS), np.empty(NS))
+
+
+@njit(cache=True)
+def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, ws=None):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
     ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
@@ -490,10 +498,13 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
     rows.  The Joseph form holds for any gain, so the states ``consider_lo:consider_hi``
     can be *considered* (Schmidt): their rows of K are zeroed, they are not corrected, and
     their covariance with the rest is still updated.  ``srec``: the smoother's records
-    (:func:`smoother_records`), or None."""
+    (:func:`smoother_records`), or None; ``ws``: None, or the scratch
+    :func:`update_workspace` (saves its allocations)."""
     m, n = y.shape[0], P.shape[0]  # n: a run-time trip count, vectorized
-    HP = np.empty((m, n))  # H P^T = (P H^T)^T
-    _h_times(H, P, HP)
+    if ws is None:
+        ws = update_workspace()
+    HP, Kt, Dt, B, dx, a, b = ws[0][:m], ws[1][:m], ws[2][:m], ws[3], ws[4], ws[5], ws[6]
+    _h_times(H, P, HP)  # H P^T = (P H^T)^T
     S = np.empty((m, m))
     for r in range(m):
         for c in range(m):
@@ -512,7 +523,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             nis += y[r] * Si[r, c] * y[c]
     if nis > gate:
         return nis, False
-    Kt = np.zeros((m, NS))  # K^T
+    Kt[:, :] = 0.0  # K^T
     for i in range(NS):
         if consider_lo <= i < consider_hi:
             continue
@@ -521,19 +532,20 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             for r in range(m):
                 s += HP[r, i] * Si[r, c]
             Kt[c, i] = s
-    dx = np.zeros(NS)
+    dx[:] = 0.0
     for i in range(NS):
         for r in range(m):
             dx[i] += Kt[r, i] * y[r]
     # B = P - K (H P)
-    B = P.copy()
+    for i in range(NS):
+        for j in range(n):
+            B[i, j] = P[i, j]
     for i in range(NS):
         for r in range(m):
             kr = Kt[r, i]
             for j in range(n):
                 B[i, j] -= kr * HP[r, j]
     # D^T = (B H^T - K R)^T
-    Dt = np.empty((m, NS))
     _h_times(H, B, Dt)
     for i in range(NS):
         for r in range(m):
@@ -542,7 +554,6 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
                 s += Kt[c, i] * R[c, r]
             Dt[r, i] -= s
     # P = (Pn + Pn^T) / 2 with Pn = B - D K^T, row i's lower triangle at a time
-    a, b = np.empty(NS), np.empty(NS)
     for i in range(NS):
         for j in range(i + 1):
             a[j] = B[i, j]
@@ -731,6 +742,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     qd = np.zeros(NS)
     A = np.empty((ND, NS))
     cws = cov_workspace()
+    uws = update_workspace()
     fn = np.empty(3)
     acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
@@ -825,7 +837,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
                 acc_n[i] = fn[i]
             acc_n[2] += g_flat if flat else gravity(x[0], x[2])
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
-            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec)
+            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec, uws)
             o_nis[k, 0] = nis
             o_rej[k, 0] = o_rej[k, 0] or not ok  # any of the step's fixes
             if ok:
@@ -838,7 +850,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             ig += 1
         while ib < baro_t.shape[0] and baro_t[ib] <= t + 1e-9:
             baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
-            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec)
+            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec, uws)
             o_nis[k, 1] = nis
             o_rej[k, 1] = o_rej[k, 1] or not ok
             o_inn[k, 6] = yb[0]
@@ -849,7 +861,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
-            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
+            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec, uws)
             o_nis[k, 2] = nis
             o_rej[k, 2] = o_rej[k, 2] or not ok
             o_inn[k, 7] = yb[0]
@@ -858,7 +870,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             level_from_gravity(x, imu_f[k], yf, Hf)
             g = g_flat if flat else gravity(x[0], x[2])
             Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, opts[O_NOAID])
-            _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec)
+            _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec, uws)
             iff += 1
         for i in range(NX):
             o_x[k, i] = x[i]
