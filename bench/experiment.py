@@ -11,6 +11,10 @@ bench may), each in its own process with its peak RSS.  The same job, sizes and 
 evaluation run on the code of ``--base`` (default: the merge-base with main) unpacked by
 ``git archive`` into a temporary directory and imported from there (PYTHONPATH), in the
 same bench run: the ratios.  Its numba kernels compile there the first time (a minute).
+Each variant (base and this code every step and at 10 Hz, and this code with the EKF's
+``covariance_steps = 4`` option) is one process that runs a job whenever asked; the
+variants' jobs interleave job by job, ``--repeats`` passes over the 4 seeds (the shared
+host's bursts fall on all variants alike); each process's first job is not counted.
 
 ``--part workers``: each timing is a whole N-seed experiment (``run_experiment``, as
 ``uavfusion run`` does: the pool started, every job run, the pool shut down), its estimates
@@ -180,9 +184,11 @@ PHASES = ("load_trajectory", "load_streams", "estimates_table", "errors_vs_truth
           "to_fixed_point", "table_from_columns", "write_table")
 
 
-def phases(store, traj_id, seeds, exp, reps=1):
-    """Each job of ``seeds`` x ``reps`` (``run_fusion`` as a worker runs it: one thread):
-    its phases' seconds, total, filter (``Filter.run``) and MB written."""
+def _job_timer(store, traj_id, exp):
+    """A function running one job of seed ``s`` (``run_fusion`` as a worker runs it: one
+    thread) and returning its phases' seconds, total, CPU, filter (``Filter.run``) and MB
+    written; the process's first job (kernel loads, the truth cache, as a worker's first)
+    is run and not counted."""
     import pyarrow as pa
     from threadpoolctl import threadpool_limits
 
@@ -190,7 +196,8 @@ def phases(store, traj_id, seeds, exp, reps=1):
 
     pa.set_cpu_count(1)
     pa.set_io_thread_count(1)
-    acc = {}
+    threadpool_limits(1)
+    acc = {n: 0.0 for n in PHASES}
 
     def timed(name, f):
         def g(*a, **k):
@@ -204,29 +211,75 @@ def phases(store, traj_id, seeds, exp, reps=1):
     for name in PHASES:
         if hasattr(F, name):
             setattr(F, name, timed(name, getattr(F, name)))
-    jobs = []
-    acc.update({n: 0.0 for n in PHASES})
-    with threadpool_limits(1):
-        # a first job, not counted: it loads the kernels and fills the truth cache, as a
-        # worker's first job does
-        F.run_fusion(store, traj_id, seeds[0], exp.filters[0], source=exp.source,
-                     selection=exp.selection)
-        for _ in range(reps):
-            for seed in seeds:
-                acc.update({n: 0.0 for n in PHASES})
-                t0, c0 = time.perf_counter(), time.process_time()
-                res = F.run_fusion(store, traj_id, seed, exp.filters[0], source=exp.source,
-                                   selection=exp.selection)
-                row = {"total": time.perf_counter() - t0, "filter": res.seconds, **acc,
-                       # CPU seconds: less of what other processes take (not their caches)
-                       "cpu_total": time.process_time() - c0,
-                       "MB": res.path.stat().st_size / 1e6, "rows": len(res.columns["t"]),
-                       "path": str(res.path), "rmse_pos_h": res.metrics["rmse_pos_h"]}
-                row["estimates_table"] -= (row["errors_vs_truth"] + row["nees"]
-                                           + row["nees_blocks"])
-                row["rest"] = row["total"] - row["filter"] - sum(row[p] for p in PHASES)
-                jobs.append(row)
-    return jobs
+
+    def job(seed):
+        acc.update({n: 0.0 for n in PHASES})
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = F.run_fusion(store, traj_id, seed, exp.filters[0], source=exp.source,
+                           selection=exp.selection)
+        row = {"total": time.perf_counter() - t0, "filter": res.seconds, **acc,
+               # CPU seconds: less of what other processes take (not their caches)
+               "cpu_total": time.process_time() - c0,
+               "MB": res.path.stat().st_size / 1e6, "rows": len(res.columns["t"]),
+               "path": str(res.path), "rmse_pos_h": res.metrics["rmse_pos_h"]}
+        row["estimates_table"] -= row["errors_vs_truth"] + row["nees"] + row["nees_blocks"]
+        row["rest"] = row["total"] - row["filter"] - sum(row[p] for p in PHASES)
+        return row
+
+    job(0)
+    return job
+
+
+def phases(store, traj_id, seeds, exp, reps=1):
+    """Each job of ``seeds`` x ``reps``: :func:`_job_timer`'s row."""
+    job = _job_timer(store, traj_id, exp)
+    return [job(seed) for _ in range(reps) for seed in seeds]
+
+
+def phases_server(store, traj_id, exp):
+    """``--part phases-server``: a job a seed read from stdin, its row (JSON) on stdout."""
+    import sys
+
+    job = _job_timer(store, traj_id, exp)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        print(json.dumps(job(int(line))), flush=True)
+
+
+class _Servers:
+    """One ``--part phases-server`` process a variant (this code, or the base's on its
+    PYTHONPATH), each asked for one job at a time: the variants' jobs interleave job by
+    job, so a burst of the other processes on the host falls on all of them alike."""
+
+    def __init__(self, specs):
+        import os
+        import subprocess
+        import sys
+
+        self.procs = {}
+        for which, (store, exp, pythonpath) in specs.items():
+            env = {**os.environ,
+                   "POLARS_MAX_THREADS": os.environ.get("POLARS_MAX_THREADS", "2")}
+            if pythonpath:
+                env["PYTHONPATH"] = pythonpath
+            self.procs[which] = subprocess.Popen(
+                [sys.executable, __file__, "--part", "phases-server", "--store", str(store),
+                 "--exp", str(exp)], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                text=True)
+        for which, p in self.procs.items():
+            if p.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"the phases server of {which} did not start")
+
+    def job(self, which, seed):
+        p = self.procs[which]
+        p.stdin.write(f"{seed}\n")
+        p.stdin.flush()
+        return json.loads(p.stdout.readline())
+
+    def close(self):
+        for p in self.procs.values():
+            p.stdin.close()
+            p.wait()
 
 
 def _median_job(jobs):
@@ -320,23 +373,20 @@ def scale_main(args):
             write_seed(old, traj_id, s, exp.sensors, truth, None, fixed=False)
         gen_mb = {"new": file_size(new.seed_dir(traj_id, 0)) / 1e6,
                   "base": file_size(old.seed_dir(traj_id, 0)) / 1e6}
-        seeds = ",".join(map(str, range(k)))
-        jobs = {}
         e10 = experiment(d, 0, k - 1, 10)
         variants = {"base": exp, "every_step": exp, "base_10hz": e10, "10hz": e10,
                     # the EKF's option (off by default): P once every 4 IMU steps
                     "10hz_cov4_option": experiment(d, 0, k - 1, 10, 4)}
-        for r in range(args.repeats):  # base and new alternate (drift cancels)
-            order = list(variants) if r % 2 == 0 else list(reversed(variants))
-            for which in order:
-                if which.startswith("base"):
-                    j = _sub(["--part", "phases", "--store", old.root, "--exp",
-                              variants[which].source, "--seed-list", seeds], base_path)
-                else:
-                    e = variants[which]
-                    j = _sub(["--part", "phases", "--store", new.root, "--exp", e.source,
-                              "--seed-list", seeds])
-                jobs.setdefault(which, []).extend(j)
+        servers = _Servers({w: (old.root, e.source, base_path) if w.startswith("base")
+                            else (new.root, e.source, None) for w, e in variants.items()})
+        jobs = {w: [] for w in variants}
+        try:
+            for r in range(args.repeats * k):  # job by job, the order turned each time
+                order = list(variants) if r % 2 == 0 else list(reversed(variants))
+                for which in order:
+                    jobs[which].append(servers.job(which, r % k))
+        finally:
+            servers.close()
         job = {w: _median_job(j) for w, j in jobs.items()}
         evals = {}
         for which, store, n, py in () if args.jobs_only else (
@@ -393,7 +443,7 @@ def scale_main(args):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--part", choices=("scale", "workers", "workers-runs", "phases",
-                                       "evaluate"),
+                                       "phases-server", "evaluate"),
                     default="scale")
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=2)
@@ -419,6 +469,8 @@ def main():
     if args.part == "phases":
         seeds = [int(s) for s in args.seed_list.split(",")]
         print(json.dumps(phases(store, traj_id, seeds, exp)))
+    elif args.part == "phases-server":
+        phases_server(store, traj_id, exp)
     else:
         rss0 = _peak_rss_mb()
         t0 = time.perf_counter()
