@@ -98,7 +98,7 @@ from uavfusion.filters.model import noise_sigmas, sampling_variance
 from uavfusion.filters.segments import imu_segments, window
 from uavfusion.frames import UavfusionError
 from uavfusion.frames import earth as E
-from uavfusion.frames.config import non_negative, positive
+from uavfusion.frames.config import non_negative, positive, require
 from uavfusion.frames.jit import njit
 
 # the error-state (NS) and nominal (NX) index space is the GPS/INS model's (one place):
@@ -309,7 +309,14 @@ ND = 9  #: error dynamics: only the rows of dp, dv and dtheta of F are not zero
 
 
 @njit(cache=True)
-def propagate_cov(P, F, dt, ea, qd, A):
+def cov_workspace():
+    """Scratch of :func:`propagate_cov`: each row's terms ``F[r, k] dt`` (ND, NS), their
+    columns k (ND, NS) and counts (ND,)."""
+    return np.empty((ND, NS)), np.empty((ND, NS), np.int64), np.empty(ND, np.int64)
+
+
+@njit(cache=True)
+def propagate_cov(P, F, dt, ea, qd, A, ws=None):
     """``P <- Phi P Phi^T + diag(qd)`` in place, ``Phi = I + F dt`` except for the
     GPS-error diagonal ``ea``, for this filter's F: zero outside its first :data:`ND` rows.
 
@@ -322,28 +329,46 @@ def propagate_cov(P, F, dt, ea, qd, A):
     P : (NS, NS) symmetric covariance, updated in place.
     F : (ND, NS) the first rows of the continuous error dynamics.
     dt : step (s).  ea : exp(-dt / tau) of the GPS error.  qd : (NS,) process noise.
-    A : (ND, NS) scratch.
+    A : (ND, NS) scratch.  ws : None, or the scratch :func:`cov_workspace` (saves its
+    allocation).
     """
     n = P.shape[0]  # a run-time trip count: LLVM vectorizes it (a constant one it unrolls)
-    # A = Phi[:ND] P, over the entries of F that can be nonzero (F_NZ)
+    # each row's nonzero ``F[r, k] dt`` (of the entries F_NZ lists, in its order) and k
+    fs, ks, nq = cov_workspace() if ws is None else ws
     for r in range(ND):
-        for j in range(n):
-            A[r, j] = P[r, j]
+        c = 0
         for q in range(F_NNZ[r]):
             k = F_NZ[r, q]
             f = F[r, k] * dt
             if f != 0.0:
-                for j in range(n):
-                    A[r, j] += f * P[k, j]
+                fs[r, c] = f
+                ks[r, c] = k
+                c += 1
+        nq[r] = c
+    # A = Phi[:ND] P: row r is P[r] plus f P[k] over the row's terms in order, four terms
+    # a pass over the row (the same sums in the same order as one a pass)
+    for r in range(ND):
+        for j in range(n):
+            A[r, j] = P[r, j]
+        q = 0
+        while q + 4 <= nq[r]:
+            f0, f1, f2, f3 = fs[r, q], fs[r, q + 1], fs[r, q + 2], fs[r, q + 3]
+            k0, k1, k2, k3 = ks[r, q], ks[r, q + 1], ks[r, q + 2], ks[r, q + 3]
+            for j in range(n):
+                A[r, j] = (((A[r, j] + f0 * P[k0, j]) + f1 * P[k1, j]) + f2 * P[k2, j]) \
+                    + f3 * P[k3, j]
+            q += 4
+        while q < nq[r]:
+            f0, k0 = fs[r, q], ks[r, q]
+            for j in range(n):
+                A[r, j] += f0 * P[k0, j]
+            q += 1
     # the top-left block A Phi[:ND]^T, symmetric
     for i in range(ND):
         for c in range(i + 1):
             s = A[i, c]
-            for q in range(F_NNZ[c]):
-                k = F_NZ[c, q]
-                f = F[c, k] * dt
-                if f != 0.0:
-                    s += f * A[i, k]
+            for q in range(nq[c]):
+                s += fs[c, q] * A[i, ks[c, q]]
             P[i, c] = s
             P[c, i] = s
     # the blocks beside it: A Phi[ND:]^T = A (the ge columns scaled below)
@@ -447,32 +472,46 @@ def _spd_inv(S, Si):
 
 
 @njit(cache=True)
-def _times_ht(M, H):
-    """``M H^T`` (n, m) for M (n, NS) and a sparse H (m, NS): only H's entries that are
-    not zero cost work."""
-    n, m = M.shape[0], H.shape[0]
-    out = np.zeros((n, m))
+def _h_times(H, M, out):
+    """``out <- H M^T`` (m, n) for a sparse H (m, NS) and M (n, NS), over H's entries that
+    are not zero only, in column order."""
+    m, n = H.shape[0], M.shape[0]
     for r in range(m):
+        for i in range(n):
+            out[r, i] = 0.0
         for k in range(NS):
             h = H[r, k]
             if h != 0.0:
                 for i in range(n):
-                    out[i, r] += M[i, k] * h
-    return out
+                    out[r, i] += M[i, k] * h
 
 
 @njit(cache=True)
-def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
+def update_workspace():
+    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``D^T``
+    (6, NS) each, ``B`` (NS, NS) and three (NS,) rows."""
+    return (np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty((NS, NS)),
+            np.empty(NS), np.empty(NS), np.empty(NS))
+
+
+@njit(cache=True)
+def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, ws=None):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
     ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
     ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
-    multiply-adds instead of 4 NS^3.  The Joseph form holds for any gain, so the states
-    ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K are zeroed,
-    they are not corrected, and their covariance with the rest is still updated.  ``srec``:
-    the smoother's records (:func:`smoother_records`), or None."""
-    m = y.shape[0]
-    PHt = _times_ht(P, H)
+    multiply-adds instead of 4 NS^3.  The gain and the m-row products are held transposed
+    (``K^T``, ``H P``, ``(B H^T - K R)^T``: (m, NS) each), so the long loops run along
+    rows.  The Joseph form holds for any gain, so the states ``consider_lo:consider_hi``
+    can be *considered* (Schmidt): their rows of K are zeroed, they are not corrected, and
+    their covariance with the rest is still updated.  ``srec``: the smoother's records
+    (:func:`smoother_records`), or None; ``ws``: None, or the scratch
+    :func:`update_workspace` (saves its allocations)."""
+    m, n = y.shape[0], P.shape[0]  # n: a run-time trip count, vectorized
+    if ws is None:
+        ws = update_workspace()
+    HP, Kt, Dt, B, dx, a, b = ws[0][:m], ws[1][:m], ws[2][:m], ws[3], ws[4], ws[5], ws[6]
+    _h_times(H, P, HP)  # H P^T = (P H^T)^T
     S = np.empty((m, m))
     for r in range(m):
         for c in range(m):
@@ -480,7 +519,7 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             for k in range(NS):
                 h = H[r, k]
                 if h != 0.0:
-                    s += h * PHt[k, c]
+                    s += h * HP[c, k]
             S[r, c] = s
     Si = np.empty((m, m))
     if not _spd_inv(S, Si):
@@ -491,48 +530,53 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None):
             nis += y[r] * Si[r, c] * y[c]
     if nis > gate:
         return nis, False
-    K = np.zeros((NS, m))
+    Kt[:, :] = 0.0  # K^T
     for i in range(NS):
         if consider_lo <= i < consider_hi:
             continue
         for c in range(m):
             s = 0.0
             for r in range(m):
-                s += PHt[i, r] * Si[r, c]
-            K[i, c] = s
-    dx = np.zeros(NS)
+                s += HP[r, i] * Si[r, c]
+            Kt[c, i] = s
+    dx[:] = 0.0
     for i in range(NS):
         for r in range(m):
-            dx[i] += K[i, r] * y[r]
-    # B = P - K (H P), with H P = PHt^T (P symmetric)
-    B = P.copy()
+            dx[i] += Kt[r, i] * y[r]
+    # B = P - K (H P)
+    for i in range(NS):
+        for j in range(n):
+            B[i, j] = P[i, j]
     for i in range(NS):
         for r in range(m):
-            kr = K[i, r]
-            for j in range(NS):
-                B[i, j] -= kr * PHt[j, r]
-    # D = B H^T - K R
-    D = _times_ht(B, H)
+            kr = Kt[r, i]
+            for j in range(n):
+                B[i, j] -= kr * HP[r, j]
+    # D^T = (B H^T - K R)^T
+    _h_times(H, B, Dt)
     for i in range(NS):
         for r in range(m):
             s = 0.0
             for c in range(m):
-                s += K[i, c] * R[c, r]
-            D[i, r] -= s
-    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T
+                s += Kt[c, i] * R[c, r]
+            Dt[r, i] -= s
+    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T, row i's lower triangle at a time
     for i in range(NS):
         for j in range(i + 1):
-            a = B[i, j]
-            b = B[j, i]
-            for r in range(m):
-                a -= D[i, r] * K[j, r]
-                b -= D[j, r] * K[i, r]
-            P[i, j] = P[j, i] = 0.5 * (a + b)
+            a[j] = B[i, j]
+            b[j] = B[j, i]
+        for r in range(m):
+            d_ir, k_ir = Dt[r, i], Kt[r, i]
+            for j in range(i + 1):
+                a[j] -= d_ir * Kt[r, j]
+                b[j] -= Dt[r, j] * k_ir
+        for j in range(i + 1):
+            P[i, j] = P[j, i] = 0.5 * (a[j] + b[j])
     turn = dx[IA:IA + 3] if consider_hi == 0 else np.zeros(3)
     rotate_attitude_cov(P, turn)  # not after the heading update (rotate_attitude_cov)
     correct_nominal(x, dx, flat)
     if srec is not None:
-        _record_update(srec, y, H, K, Si, turn)
+        _record_update(srec, y, H, np.ascontiguousarray(Kt.T), Si, turn)
     return nis, True
 
 
@@ -657,7 +701,9 @@ def aiding_noise(par, scale_r):
 
 
 #: the scalars of :func:`ekf_run`, packed in one float array
-(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, N_OPT) = range(11)
+(O_DEC, O_TAN_INCL, O_FLAT, O_G, O_H0, O_SQ, O_SR, O_RESET, O_MEAN, O_NOAID, O_COVN,
+ N_OPT) = range(12)
+
 
 @njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
@@ -693,6 +739,8 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     F = np.zeros((ND, NS))  # every entry that is not zero is set at every step
     qd = np.zeros(NS)
     A = np.empty((ND, NS))
+    cws = cov_workspace()
+    uws = update_workspace()
     fn = np.empty(3)
     acc_n = np.zeros(3)
     Hg = np.zeros((6, NS))
@@ -706,6 +754,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     yb = np.empty(1)
     yf = np.empty(2)
     pws = np.empty(PWS)
+    cov_n = int(opts[O_COVN])
+    qd_acc = np.zeros(NS)
+    dt_acc, k_cov = 0.0, 0
     f1, w1 = pws[15:18], pws[21:24]  # the slices propagate returns them in
     for i in range(3):
         f1[i] = imu_f[0, i] - x[XBA + i]
@@ -722,16 +773,43 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             quat_to_dcm(x[6:10], C)
             for i in range(3):
                 fn[i] = C[i, 0] * f1[0] + C[i, 1] * f1[1] + C[i, 2] * f1[2]
-            fill_F(F, C, fn, f1, w1, w_ie, w_en)
-            if srec is not None:
-                _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
-            ea = np.exp(-dt / par[TAU_G])
-            fill_qd_diag(dt, par, scale_q, qd)
-            qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
-            for i in range(3):
-                qd[IA + i] += q_samp[k, 0]
-                qd[IV + i] += q_samp[k, 1]
-            propagate_cov(P, F, dt, ea, qd, A)
+            if cov_n > 1:
+                # the option: P over several steps at once (the process noise of each step
+                # summed, F at the interval's end), and at every step with a measurement
+                dt_acc += dt
+                fill_qd_diag(dt, par, scale_q, qd)
+                qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
+                for i in range(3):
+                    qd[IA + i] += q_samp[k, 0]
+                    qd[IV + i] += q_samp[k, 1]
+                for i in range(NS):
+                    qd_acc[i] += qd[i]
+                t = imu_t[k] + 1e-9
+                if k - k_cov >= cov_n or k == n - 1 or (
+                        ig < gps_t.shape[0] and gps_t[ig] <= t) or (
+                        ib < baro_t.shape[0] and baro_t[ib] <= t) or (
+                        im < mag_t.shape[0] and mag_t[im] <= t) or (
+                        iff < level_t.shape[0] and level_t[iff] <= t):
+                    fill_F(F, C, fn, f1, w1, w_ie, w_en)
+                    ea = np.exp(-dt_acc / par[TAU_G])
+                    for i in range(3):  # the Gauss-Markov GPS error over the interval
+                        g = par[GM_H] if i < 2 else par[GM_V]
+                        qd_acc[IGE + i] = g * g * (1.0 - ea * ea)
+                    propagate_cov(P, F, dt_acc, ea, qd_acc, A, cws)
+                    qd_acc[:] = 0.0
+                    dt_acc = 0.0
+                    k_cov = k
+            else:
+                fill_F(F, C, fn, f1, w1, w_ie, w_en)
+                if srec is not None:
+                    _record_lin(srec, k, C, f1, w1, w_ie, w_en, dt, par)
+                ea = np.exp(-dt / par[TAU_G])
+                fill_qd_diag(dt, par, scale_q, qd)
+                qd[IMB] = par[Q_MB] * abs(heading_rate(C, w1)) * dt * scale_q
+                for i in range(3):
+                    qd[IA + i] += q_samp[k, 0]
+                    qd[IV + i] += q_samp[k, 1]
+                propagate_cov(P, F, dt, ea, qd, A, cws)
             for i in range(NX):
                 if not np.isfinite(x[i]):
                     return 1, k
@@ -757,7 +835,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
                 acc_n[i] = fn[i]
             acc_n[2] += g_flat if flat else gravity(x[0], x[2])
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
-            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec)
+            nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec, uws)
             o_nis[k, 0] = nis
             o_rej[k, 0] = o_rej[k, 0] or not ok  # any of the step's fixes
             if ok:
@@ -770,7 +848,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             ig += 1
         while ib < baro_t.shape[0] and baro_t[ib] <= t + 1e-9:
             baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
-            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec)
+            nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec, uws)
             o_nis[k, 1] = nis
             o_rej[k, 1] = o_rej[k, 1] or not ok
             o_inn[k, 6] = yb[0]
@@ -781,7 +859,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
-            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec)
+            nis, ok = _update(x, P, yb, Hm, Rm, gates[2], flat, IA, IA + 2, srec, uws)
             o_nis[k, 2] = nis
             o_rej[k, 2] = o_rej[k, 2] or not ok
             o_inn[k, 7] = yb[0]
@@ -790,7 +868,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             level_from_gravity(x, imu_f[k], yf, Hf)
             g = g_flat if flat else gravity(x[0], x[2])
             Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, opts[O_NOAID])
-            _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec)
+            _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec, uws)
             iff += 1
         for i in range(NX):
             o_x[k, i] = x[i]
@@ -830,6 +908,12 @@ class EkfConfig(FilterConfig):
     #: without GPS the accelerometer levels the tilt as gravity; the vehicle's horizontal
     #: acceleration is the noise of that measurement, this sigma (m/s^2)
     no_gps_accel_sigma_mps2: float = 1.0
+    #: an option, off by default (1): propagate P once every this many IMU steps (and at
+    #: every step with a measurement), the nominal state still at every step; the
+    #: covariance step is two thirds of the kernel's time (docs/DESIGN.md, Throughput:
+    #: its accuracy cost).  The stored sigmas of the steps between are the last
+    #: propagation's; no smoother, and the Python loop (ekf_loop) runs every step
+    covariance_steps: int = 1
 
     def __post_init__(self):
         super().__post_init__()
@@ -838,6 +922,9 @@ class EkfConfig(FilterConfig):
         non_negative(self.gps_reset_s, "gps_reset_s")
         non_negative(self.init_wind_sigma_mps, "init_wind_sigma_mps")
         positive(self.no_gps_accel_sigma_mps2, "no_gps_accel_sigma_mps2")
+        require(isinstance(self.covariance_steps, int) and not isinstance(
+            self.covariance_steps, bool) and self.covariance_steps >= 1, "covariance_steps",
+            f"must be a whole number of IMU steps, 1 or more, got {self.covariance_steps!r}")
 
 
 def ins_params(assumed, cfg):
@@ -968,6 +1055,9 @@ class EKF:
         opts = run_options(streams, cfg)
         gates = aiding_gates(cfg.gate_prob)
 
+        if self.record_smoother and cfg.covariance_steps != 1:
+            raise UavfusionError(f"filter {cfg.name or cfg.type}: the smoother needs the "
+                                 "covariance at every step (`covariance_steps` = 1)")
         self._srec = [] if self.record_smoother else None
         if self.record_smoother:
             on_chunk = None  # one chunk a segment: the records' step indices are its own
@@ -1155,6 +1245,7 @@ def run_options(streams, cfg):
     opts[O_RESET] = cfg.gps_reset_s
     opts[O_MEAN] = float(bool(streams.imu.get("interval_mean", False)))
     opts[O_NOAID] = cfg.no_gps_accel_sigma_mps2
+    opts[O_COVN] = cfg.covariance_steps
     return opts
 
 
