@@ -39,11 +39,14 @@ class Aiding:
     measure : ``(steps, v_i, v2_i, late, z, H) -> consider``: fill the innovation ``z``
         (dim,) and rows ``H`` (dim, NS) at the state of the INS steps ``steps``
         (:class:`~uavfusion.filters.ins_steps.InsSteps`: ``x``, ``C``, ``w1``, ``flat``,
-        ``opts``) for a measurement valid ``late`` seconds before it; returns the error
+        ``origin_h``, ``assumed_of(name)``) for a measurement valid ``late`` seconds before
+        it; returns the error
         state's ``(lo, hi)`` the update considers without correcting (Schmidt), or None.
     assume : ``params -> dict`` (params of the generation or None): the filter's assumed
         errors (``latency`` in s, and what ``noise`` reads); None for kernel sensors.
     noise : ``(assumed, scale_r) -> R`` (dim, dim); None for kernel sensors.
+    notes : ``assumed -> [line]``: what a run fusing it should say of the assumed model
+        (an error the model leaves out), or None.
     kernel : the EKF's compiled kernel fuses it.
     """
 
@@ -57,6 +60,7 @@ class Aiding:
     value_shape: tuple = ()
     assume: Callable | None = None
     noise: Callable | None = None
+    notes: Callable | None = None
     kernel: bool = False
 
     def __post_init__(self):

@@ -1186,6 +1186,10 @@ def run_segments(streams, cfg, assumed, par, segment):
     keep[k_bad:] = False  # keep what was estimated up to a divergence
     out = rec.output(cfg, streams, keep, diverged)
     out.notes += unaided_notes(streams, cfg) + slow_imu_notes(streams)
+    for s in loop_only_sensors(streams, cfg):  # what the model of a sensor leaves out
+        if AIDS[s].notes is not None:
+            got = assumed.aiding.get(s)
+            out.notes += AIDS[s].notes(got if got is not None else AIDS[s].assume(None))
     return out
 
 

@@ -9,7 +9,7 @@ equal), at several times its cost a step (docs/DESIGN.md, Filters); it is the re
 the kernel is checked against, the EKF of a flight with an aiding sensor the kernel has no
 code for (:attr:`uavfusion.filters.ekf.EKF.on_loop`) and the place to try a measurement
 model before it goes into the kernel.  It keeps no smoother records and runs a segment in
-one piece (no live chunks).
+one piece (a live view gets each segment whole).
 """
 
 import numpy as np
@@ -30,7 +30,11 @@ class EkfOnLoop(K.EKF):
                  chunk_s):
         status, k = _EkfSteps(sub, cfg, par, opts, self.assumed, x, P, init, k0, b0, rec).run(
             gates, gstate)
-        return (status, k0 + k) if status else (0, b0)
+        if status:
+            return status, k0 + k
+        if on_chunk is not None:  # a live view gets the segment whole
+            on_chunk(rec.output(cfg, sub, slice(k0, b0), ""))
+        return 0, b0
 
 
 class _EkfSteps(InsSteps):

@@ -206,7 +206,9 @@ def range_to_ground(x, r, flat, origin_h, ground_h, late, y, H):
 
     The range is the height above the ground over the cosine of the tilt,
     ``r = (h - ground_h) / c`` with ``c = C_nb[2, 2]`` the body z axis's down component
-    (the height as :func:`baro_height` has it, moved back by ``late``).  A tilt error
+    (the height as :func:`baro_height` has it, moved back by ``late``; the attitude is not
+    moved back: ``late`` is below one IMU step, 10 ms at 100 Hz, in which a 0.3 rad/s roll
+    tilts the beam by 3 mrad, 0.1 % of the range at 20 deg of bank).  A tilt error
     ``dtheta`` changes ``c`` by ``dtheta_N u_E - dtheta_E u_N`` (``u = C_nb[:, 2]``)."""
     C = np.empty((3, 3))
     quat_to_dcm(x[6:10], C)
@@ -249,8 +251,8 @@ def _measure_mag(st, v, v2, late, z, H):
 
 
 def _measure_range(st, v, v2, late, z, H):
-    range_to_ground(st.x, v, st.flat, st.origin_h, st.assumed.aiding["rangefinder"]["ground"],
-                    late, z, H)
+    range_to_ground(st.x, v, st.flat, st.origin_h, st.assumed_of("rangefinder")["ground"], late,
+                    z, H)
 
 
 register(Aiding(
@@ -283,15 +285,24 @@ def _range_stream(tab):
 
 def _range_assumed(p):
     if p is None:
-        return {"sigma": 0.05, "ground": 0.0, "latency": 0.0}
+        return {"sigma": 0.05, "ground": 0.0, "latency": 0.0, "scale": 0.0}
     q = p.quantization_m
     return {"sigma": float(np.sqrt(p.noise_sigma_m**2 + q**2 / 12)),
-            "ground": float(p.ground_alt_m), "latency": float(p.latency_s)}
+            "ground": float(p.ground_alt_m), "latency": float(p.latency_s),
+            "scale": float(p.scale_sigma)}
+
+
+def _range_notes(a):
+    if not a.get("scale"):
+        return []
+    return [f"rangefinder: its scale error (1 sigma {a['scale']:g}) is not estimated; the "
+            f"height it gives is biased by up to that fraction of the range while its sigma "
+            f"claims the noise's: the height's NEES is not a consistency test"]
 
 
 register(Aiding(
     name="rangefinder", dim=1, value_shape=(), columns=("range",),
     innovations=("rangefinder_innov",),
     stream=_range_stream, values=lambda s, flat: (s["range"], _E3), measure=_measure_range,
-    assume=_range_assumed,
+    assume=_range_assumed, notes=_range_notes,
     noise=lambda a, scale_r: np.array([[max(a["sigma"], 1e-3) ** 2 * scale_r]])))

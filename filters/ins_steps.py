@@ -45,8 +45,8 @@ class InsSteps(Steps):
         self.R = dict(zip((s for s, a in AIDS.items() if a.kernel),
                           K.aiding_noise(par, opts[K.O_SR]), strict=True))
         for s, a in AIDS.items():
-            if not a.kernel and s in assumed.aiding:
-                self.R[s] = a.noise(assumed.aiding[s], opts[K.O_SR])
+            if not a.kernel:
+                self.R[s] = a.noise(self.assumed_of(s), opts[K.O_SR])
         self.H = {s: np.zeros((a.dim, K.NS)) for s, a in AIDS.items()}
         self.C = np.empty((3, 3))
 
@@ -54,6 +54,13 @@ class InsSteps(Steps):
         """The navigation-frame acceleration (3,) that moves the velocity back to a fix's
         time."""
         raise NotImplementedError
+
+    def assumed_of(self, name):
+        """What the filter assumes of aiding sensor ``name`` without fields of its own
+        (:attr:`uavfusion.filters.aiding.Aiding.assume`): the assumed model's entry, else
+        the sensor's defaults (a model built without its params)."""
+        got = self.assumed.aiding.get(name)
+        return got if got is not None else AIDS[name].assume(None)
 
     def heading_rate(self):
         """The heading's rate (rad/s) at the step's attitude and body rate."""

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from uavfusion.filters import gpsins  # noqa: F401  (registers the aiding sensors)
 from uavfusion.filters.aiding import REGISTRY
 
 

@@ -65,5 +65,4 @@ def simulate(truth, params, rng):
 
 
 MODEL = SensorModel(AirspeedParams, simulate, {}, rate_hz=None, order=4,
-                    columns=("t", "airspeed"),
-                    float32=frozenset({"airspeed", "diff_pressure", "bias", "airspeed_true"}))
+                    columns=("t", "airspeed"))

@@ -49,7 +49,7 @@ def _discover():
     return dict(sorted(found.items(), key=lambda kv: (kv[1].order, kv[0])))
 
 
-#: name -> (params class, simulate, presets, default rate, order) of every sensor module
+#: name -> :class:`uavfusion.sensors.SensorModel` of every sensor module
 MODELS = _discover()
 #: sensors a generation has unless a sensors file says otherwise
 DEFAULT_SENSORS = ("imu", "gps", "baro", "mag")

@@ -19,7 +19,9 @@ from uavfusion.sensors import SensorModel, noise
 @dataclass(frozen=True, kw_only=True)
 class RangefinderParams:
     noise_sigma_m: float = 0.025  #: m, white (LIDAR-Lite v3 class)
-    scale_sigma: float = 0.0  #: per-seed scale factor error, 1 sigma
+    #: per-seed scale factor error, 1 sigma; the filters do not estimate it (a run whose
+    #: generation has one says so: its heights are then overconfident)
+    scale_sigma: float = 0.0
     min_range_m: float = 0.1
     max_range_m: float = 40.0
     max_tilt_deg: float = 45.0  #: no return beyond this tilt of the beam

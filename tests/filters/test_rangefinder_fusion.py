@@ -90,3 +90,15 @@ def test_recordings_show_the_rangefinder(approach, tmp_path):
                      recorder=make_recorder(store, path=tmp_path / "f.rrd"))
     assert rows(tmp_path / "f.rrd")["/nis/rangefinder"] == np.sum(
         np.isfinite(res.columns["rangefinder_nis"])) > 300
+
+
+def test_a_scale_error_the_filter_does_not_estimate_is_said(approach):
+    store, traj = approach
+    sensors = sensors_from_dict({"imu": {}, "gps": {}, "baro": {"bias_sigma_m": 3.0},
+                                 "rangefinder": {"ground_alt_m": 420.0, "scale_sigma": 0.01}},
+                                "test")
+    generate_seeds(store, traj, [5], sensors)
+    res = run_fusion(store, traj, 5, {"type": "ekf", "sensors": WITH}, write=False)
+    assert any("scale error (1 sigma 0.01) is not estimated" in n for n in res.notes)
+    res = run_fusion(store, traj, 0, {"type": "ekf", "sensors": WITH}, write=False)
+    assert not any("scale error" in n for n in res.notes)
