@@ -247,22 +247,29 @@ PWS = 34 + WS  #: workspace size of :func:`propagate`
 
 
 @njit(cache=True)
-def _solve_i_plus(x, at, u, out, inv):
-    """``out = (I + M)^-1 u`` for the 3x3 error matrix M stored row major at ``x[at:at + 9]``
-    and ``u`` (3,), by the adjugate (``inv``: 9 floats of scratch)."""
+def _correct_pair(x, at, bias_at, m0, m1, o0, o1):
+    """``o = (I + M)^-1 (m - b)`` for two raw samples ``m0``, ``m1`` (3,) into ``o0``,
+    ``o1``: M the 3x3 error matrix stored row major at ``x[at:at + 9]``, b the bias at
+    ``x[bias_at:bias_at + 3]``; the inverse by the adjugate, formed once for both."""
     a, b, c = 1.0 + x[at], x[at + 1], x[at + 2]
     d, e, f = x[at + 3], 1.0 + x[at + 4], x[at + 5]
     g, h, k = x[at + 6], x[at + 7], 1.0 + x[at + 8]
-    inv[0], inv[1], inv[2] = e * k - f * h, c * h - b * k, b * f - c * e
-    inv[3], inv[4], inv[5] = f * g - d * k, a * k - c * g, c * d - a * f
-    inv[6], inv[7], inv[8] = d * h - e * g, b * g - a * h, a * e - b * d
-    det = a * inv[0] + b * inv[3] + c * inv[6]
-    for i in range(3):
-        out[i] = (inv[3 * i] * u[0] + inv[3 * i + 1] * u[1] + inv[3 * i + 2] * u[2]) / det
+    i0, i1, i2 = e * k - f * h, c * h - b * k, b * f - c * e
+    i3, i4, i5 = f * g - d * k, a * k - c * g, c * d - a * f
+    i6, i7, i8 = d * h - e * g, b * g - a * h, a * e - b * d
+    r = 1.0 / (a * i0 + b * i3 + c * i6)
+    u0, u1, u2 = m0[0] - x[bias_at], m0[1] - x[bias_at + 1], m0[2] - x[bias_at + 2]
+    o0[0] = (i0 * u0 + i1 * u1 + i2 * u2) * r
+    o0[1] = (i3 * u0 + i4 * u1 + i5 * u2) * r
+    o0[2] = (i6 * u0 + i7 * u1 + i8 * u2) * r
+    u0, u1, u2 = m1[0] - x[bias_at], m1[1] - x[bias_at + 1], m1[2] - x[bias_at + 2]
+    o1[0] = (i0 * u0 + i1 * u1 + i2 * u2) * r
+    o1[1] = (i3 * u0 + i4 * u1 + i5 * u2) * r
+    o1[2] = (i6 * u0 + i7 * u1 + i8 * u2) * r
 
 
 @njit(cache=True)
-def imu_correct(x, fm, wm, f, w, ws):
+def imu_correct(x, fm, wm, f, w, ws=None):
     """The specific force ``f`` and body rate ``w`` (3,) of the raw samples ``fm``, ``wm``
     (3,) under the nominal ``x``'s IMU errors: the exact inverse of the sensor model
     ``w_m = (I + M) w + b_g`` (and ``f_m`` alike), ``w = (I + M)^-1 (w_m - b_g)``.  The
@@ -270,14 +277,10 @@ def imu_correct(x, fm, wm, f, w, ws):
     m/s^2 of the 1 g specific force, changing with the load factor in turns) that no state
     carries; on IMUs with large scale-factor draws it drove the accelerometer scale, bias
     and tilt estimates apart in the first turns (attitude NEES up to 26 for dof 3;
-    docs/DESIGN.md, GPS outages and the IMU correction).  ``ws``: 12 floats of scratch."""
-    u, inv = ws[0:3], ws[3:12]
-    for i in range(3):
-        u[i] = wm[i] - x[XBG + i]
-    _solve_i_plus(x, XM, u, w, inv)
-    for i in range(3):
-        u[i] = fm[i] - x[XBA + i]
-    _solve_i_plus(x, XMA, u, f, inv)
+    docs/DESIGN.md, GPS outages and the IMU correction).  ``ws``: unused (kept for
+    callers)."""
+    _correct_pair(x, XM, XBG, wm, wm, w, w)
+    _correct_pair(x, XMA, XBA, fm, fm, f, f)
 
 
 @njit(cache=True)
@@ -288,8 +291,8 @@ def propagate(x, fm0, fm1, wm0, wm1, dt, flat, g_flat, par, ws=None):
     if ws is None:
         ws = np.empty(PWS)
     f0, f1, w0, w1 = ws[12:15], ws[15:18], ws[18:21], ws[21:24]
-    imu_correct(x, fm0, wm0, f0, w0, ws[0:12])
-    imu_correct(x, fm1, wm1, f1, w1, ws[0:12])
+    _correct_pair(x, XM, XBG, wm0, wm1, w0, w1)
+    _correct_pair(x, XMA, XBA, fm0, fm1, f0, f1)
     xt = ws[24:34]
     ins_step(x[0:10], f0, f1, w0, w1, dt, flat, g_flat, xt, ws[34:])
     for i in range(10):  # loops, not slice assignments: numba's shape-error code
@@ -651,7 +654,7 @@ def record_linearization(srec, k, x, fm, wm, dt, flat, par):
     the raw IMU sample ``fm``, ``wm`` (3,), corrected by x's biases and error matrices as
     :func:`propagate` corrects it (for the UKF, whose prediction builds no F)."""
     f1, w1 = np.empty(3), np.empty(3)
-    imu_correct(x, fm, wm, f1, w1, np.empty(12))
+    imu_correct(x, fm, wm, f1, w1)
     C = np.empty((3, 3))
     quat_to_dcm(x[6:10], C)
     w_ie, w_en = np.empty(3), np.empty(3)
