@@ -152,8 +152,9 @@ def workers_main(args):
         runs = {"base": [], "new": [], "new_kept_workers": []}
         for r in range(args.repeats):
             order = "1,2" if r % 2 == 0 else "2,1"
-            for which in (("base", "new", "new_kept_workers") if r % 2 == 0
-                          else ("new_kept_workers", "new", "base")):
+            # (this code last: the evaluation below reads this code's run ids)
+            for which in (("base", "new_kept_workers", "new") if r % 2 == 0
+                          else ("new_kept_workers", "base", "new")):
                 a = ["--part", "workers-runs", "--store", store.root, "--exp", full.source,
                      "--order", order] + (["--keep"] if which == "new_kept_workers" else [])
                 runs[which] += _sub(a, base_path if which == "base" else None)
