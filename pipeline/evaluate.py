@@ -38,11 +38,13 @@ otherwise *consistent* when the fraction of epochs inside their band reaches wha
 consistent filter reaches with 99 % probability: 95 % expected, less a binomial margin over
 the *effective* number of epochs (neighbouring epochs share their errors: ``n`` over the
 in-band indicator's integrated autocorrelation time; a short flight with slow errors has
-few), at most :data:`EPOCH_FRACTION_MIN` (90 %); else *inconsistent over
-time* (with a single run, the side with more epochs out of
-the band names it).  ``nees_consistent`` / ``nis_<sensor>_consistent`` is the verdict being
-*consistent*.  ``anees``, ``nees_low``, ``nees_high`` (the mean over every run and epoch, and
-the band ``chi2(N dof) / N``) are kept for continuity; they are not the verdict.
+few), at most :data:`EPOCH_FRACTION_MIN` (90 %); else the side that holds at least
+:data:`ONE_SIDED` (3/4) of the epochs out of the band names it (*overconfident* above,
+*underconfident* below; with a single run, the side with more), and epochs out on both
+sides are *inconsistent over time*.  ``nees_consistent`` / ``nis_<sensor>_consistent`` is
+the verdict being *consistent*.  ``anees``, ``nees_low``, ``nees_high`` (the mean over every
+run and epoch, and the band ``chi2(N dof) / N``) are kept for continuity; they are not the
+verdict.
 
 Integrity: protection levels from each step's covariance for the integrity risk ``IR``:
 ``HPL = sqrt(-2 ln IR) sigma_major`` (the radial tail of a 2-D Gaussian is at most
@@ -667,6 +669,11 @@ def fraction_threshold(n_eff, p=0.95):
     return float(min(EPOCH_FRACTION_MIN, p - 2.326 * np.sqrt(p * (1 - p) / n_eff)))
 
 
+#: the share of the epochs out of their band on one side that names the verdict when the
+#: t-interval does not (a consistent filter's are half above, half below)
+ONE_SIDED = 0.75
+
+
 def verdict(band, ci, dof):
     """The consistency verdict from :func:`epoch_band` and the t-interval (module doc)."""
     if ci is not None and ci[0] > dof:
@@ -677,8 +684,11 @@ def verdict(band, ci, dof):
         return "untested"
     if band["inside"] >= band.get("threshold", EPOCH_FRACTION_MIN):
         return "consistent"
-    if ci is None:
-        return "overconfident" if band["above"] > band["below"] else "underconfident"
+    above, below = band["above"], band["below"]
+    if ci is None or above >= ONE_SIDED * (above + below):
+        return "overconfident" if above > below else "underconfident"
+    if below >= ONE_SIDED * (above + below):
+        return "underconfident"
     return "inconsistent over time"
 
 

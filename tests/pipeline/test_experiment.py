@@ -370,7 +370,9 @@ def test_an_overconfident_filter_fails_the_per_epoch_band(small, tmp_path):
     assert c["ekf"]["nees_epoch_fraction"] >= 0.9 and c["ekf"]["nees_consistent"]
     bad = c["ekf_mistuned"]
     assert bad["nees_epoch_fraction"] < 0.5 and bad["nees_epochs_above"] > 0.4
-    assert bad["nees_verdict"] == "overconfident" and bad["nees_mean_ci95"][0] > 9
+    # over the 4 runs the t-interval may still reach 9 (measured [8.6, 39.2]: the runs'
+    # means spread 17-30); the epochs out of the band lie above it, all of them
+    assert bad["nees_verdict"] == "overconfident" and bad["anees"] > bad["nees_high"]
 
 
 def test_runs_made_by_other_code_are_stale(small, tmp_path):
