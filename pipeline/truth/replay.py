@@ -96,12 +96,11 @@ def source_table(store, log_id, source="auto"):
                                  "run): replay needs an INS filter's estimates")
         return cols, source
     paths = {"truth": store.truth_path(log_id), "reference": store.reference_path(log_id)}
-    order = ("truth", "reference") if source == "auto" else (source,)
-    for kind in order:
-        if paths[kind].is_file():
-            return read_columns(paths[kind]), kind
-    raise UavfusionError(f"--from-log: {log_id} has no "
-                         f"{' and no '.join(order)} table to replay")
+    p = store.scoring_path(log_id) if source == "auto" else paths[source]
+    if p is not None and p.is_file():
+        return read_columns(p), "truth" if p == paths["truth"] else "reference"
+    what = "truth and no reference" if source == "auto" else source
+    raise UavfusionError(f"--from-log: {log_id} has no {what} table to replay")
 
 
 def _clean(src):
