@@ -685,9 +685,12 @@ def verdict(band, ci, dof):
     if band["inside"] >= band.get("threshold", EPOCH_FRACTION_MIN):
         return "consistent"
     above, below = band["above"], band["below"]
-    if ci is None or above >= ONE_SIDED * (above + below):
+    out = above + below
+    if ci is None and out > 0:
         return "overconfident" if above > below else "underconfident"
-    if below >= ONE_SIDED * (above + below):
+    if out > 0 and above >= ONE_SIDED * out:
+        return "overconfident"
+    if out > 0 and below >= ONE_SIDED * out:
         return "underconfident"
     return "inconsistent over time"
 

@@ -178,3 +178,18 @@ def test_slowly_correlated_consistent_errors_are_not_called_inconsistent():
         v = verdict(band, t_interval(nees.mean(axis=1)), dof)
         bad += v != "consistent"
     assert bad / trials <= 0.12, bad / trials
+
+
+def test_the_verdict_names_the_side_the_epochs_out_of_band_lie_on():
+    from uavfusion.pipeline.evaluate import verdict
+
+    def band(inside, above, below):
+        return {"inside": inside, "above": above, "below": below, "threshold": 0.9}
+
+    # the t-interval reaches dof (few, spread runs); the epochs say which way
+    assert verdict(band(0.29, 0.71, 0.0), (8.6, 39.2), 9) == "overconfident"
+    assert verdict(band(0.85, 0.01, 0.14), (7.0, 9.5), 9) == "underconfident"
+    assert verdict(band(0.5, 0.25, 0.25), (8.0, 10.0), 9) == "inconsistent over time"
+    assert verdict(band(0.95, 0.03, 0.02), (8.0, 10.0), 9) == "consistent"
+    assert verdict(band(0.5, 0.5, 0.0), (9.5, 12.0), 9) == "overconfident"  # the t-test
+    assert verdict(band(0.5, 0.0, 0.5), (9.5, 12.0), 9) == "overconfident"  # comes first
