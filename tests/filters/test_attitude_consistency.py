@@ -13,10 +13,9 @@ filter gain information on them (these six seeds: attitude NEES 21.7 for dof 3 b
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
+from attitude_nees import mean_band, per_seed_attitude_nees
 
 from uavfusion.datasets.store import Store
-from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
 from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.pipeline.truth.spec import spec_from_toml
@@ -68,10 +67,7 @@ def turns(tmp_path_factory):
 
 def test_attitude_nees_inside_chi2_bounds_through_turns(turns):
     store, traj_id = turns
-    runs = [run_fusion(store, traj_id, s, {"type": "ekf"}, write=False).columns
-            for s in SEEDS]
     # one time-averaged NEES per seed; their mean over N seeds ~ chi2(N dof) / N
-    per_seed = [float(np.nanmean(c["nees_att"][c["t"] >= c["t"][0] + SKIP_S])) for c in runs]
-    n = len(per_seed)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
-    assert lo < np.mean(per_seed) < hi, (np.round(per_seed, 2), lo, hi)
+    per_seed = per_seed_attitude_nees(store, traj_id, SEEDS, SKIP_S)
+    lo, hi = mean_band(len(per_seed))
+    assert lo < per_seed.mean() < hi, (np.round(per_seed, 2), lo, hi)

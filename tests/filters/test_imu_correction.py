@@ -11,11 +11,11 @@ its mean 6.40, out of the band 1.8-4.5; with the exact inverse 3.58 and at most 
 
 import numpy as np
 import pytest
+from attitude_nees import mean_band, per_seed_attitude_nees
 from scipy.stats import chi2
 
 from uavfusion.datasets.store import Store
 from uavfusion.filters import ekf as K
-from uavfusion.pipeline.fusion import run_fusion
 from uavfusion.pipeline.generate import generate_seeds
 from uavfusion.pipeline.truth.simulate import simulate_to_store
 from uavfusion.pipeline.truth.spec import spec_from_toml
@@ -90,12 +90,9 @@ def racetrack(tmp_path_factory):
 
 def test_attitude_nees_in_band_on_the_calm_racetrack(racetrack):
     store, traj_id = racetrack
-    runs = [run_fusion(store, traj_id, s, {"type": "ekf"}, write=False).columns
-            for s in SEEDS]
-    per_seed = np.array([np.nanmean(c["nees_att"][c["t"] >= c["t"][0] + SKIP_S])
-                         for c in runs])
+    per_seed = per_seed_attitude_nees(store, traj_id, SEEDS, SKIP_S)
     n = len(per_seed)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    lo, hi = mean_band(n)
     assert lo < per_seed.mean() < hi, (np.round(per_seed, 2), lo, hi)
     # a seed's attitude error is persistent (its time average ~ one chi2(3) draw at most):
     # no seed beyond the 1 % quantile of the largest of n such draws
