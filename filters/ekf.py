@@ -171,7 +171,16 @@ def turn_attitude_rows(P, T):
             r[i] = T[i, 0] * P[IA, j] + T[i, 1] * P[IA + 1, j] + T[i, 2] * P[IA + 2, j]
         for i in range(3):
             P[IA + i, j] = P[j, IA + i] = r[i]
-    B = T @ np.ascontiguousarray(P[IA:IA + 3, IA:IA + 3]) @ T.T
+    # the block T P_aa T^T (written out: a 3 x 3 product through BLAS costs more than it)
+    TP = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            TP[i, j] = T[i, 0] * P[IA, IA + j] + T[i, 1] * P[IA + 1, IA + j] \
+                + T[i, 2] * P[IA + 2, IA + j]
+    B = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            B[i, j] = TP[i, 0] * T[j, 0] + TP[i, 1] * T[j, 1] + TP[i, 2] * T[j, 2]
     for i in range(3):
         for j in range(3):
             P[IA + i, IA + j] = 0.5 * (B[i, j] + B[j, i])
@@ -491,29 +500,28 @@ def _h_times(H, M, out):
 
 @njit(cache=True)
 def update_workspace():
-    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``D^T``
-    (6, NS) each, ``B`` (NS, NS) and three (NS,) rows."""
-    return (np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty((NS, NS)),
-            np.empty(NS), np.empty(NS), np.empty(NS))
+    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``W^T``
+    (6, NS) each, and the state correction (NS,)."""
+    return np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty(NS)
 
 
 @njit(cache=True)
 def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, ws=None):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
-    ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - (B H^T - K R) K^T`` with
-    ``B = P - K (H P)``: the same products grouped for a sparse H (m, NS), 2 m NS^2
-    multiply-adds instead of 4 NS^3.  The gain and the m-row products are held transposed
-    (``K^T``, ``H P``, ``(B H^T - K R)^T``: (m, NS) each), so the long loops run along
-    rows.  The Joseph form holds for any gain, so the states ``consider_lo:consider_hi``
-    can be *considered* (Schmidt): their rows of K are zeroed, they are not corrected, and
-    their covariance with the rest is still updated.  ``srec``: the smoother's records
-    (:func:`smoother_records`), or None; ``ws``: None, or the scratch
-    :func:`update_workspace` (saves its allocations)."""
+    ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated, for the symmetric P, as
+    ``P - K U + W K^T`` with ``U = H P`` and ``W = K S - U^T`` (``S = H P H^T + R``): the
+    Joseph form multiplied out, exact for any gain, m NS^2 multiply-adds over P's lower
+    triangle (mirrored) for a sparse H (m, NS).  The gain and the m-row products are held
+    transposed (``K^T``, ``U``, ``W^T``: (m, NS) each), so the long loops run along rows.
+    The states ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K
+    are zeroed, they are not corrected, and their covariance with the rest is still
+    updated.  ``srec``: the smoother's records (:func:`smoother_records`), or None; ``ws``:
+    None, or the scratch :func:`update_workspace` (saves its allocations)."""
     m, n = y.shape[0], P.shape[0]  # n: a run-time trip count, vectorized
     if ws is None:
         ws = update_workspace()
-    HP, Kt, Dt, B, dx, a, b = ws[0][:m], ws[1][:m], ws[2][:m], ws[3], ws[4], ws[5], ws[6]
+    HP, Kt, Wt, dx = ws[0][:m], ws[1][:m], ws[2][:m], ws[3]
     _h_times(H, P, HP)  # H P^T = (P H^T)^T
     S = np.empty((m, m))
     for r in range(m):
@@ -546,35 +554,23 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, 
     for i in range(NS):
         for r in range(m):
             dx[i] += Kt[r, i] * y[r]
-    # B = P - K (H P)
-    for i in range(NS):
-        for j in range(n):
-            B[i, j] = P[i, j]
-    for i in range(NS):
-        for r in range(m):
-            kr = Kt[r, i]
-            for j in range(n):
-                B[i, j] -= kr * HP[r, j]
-    # D^T = (B H^T - K R)^T
-    _h_times(H, B, Dt)
-    for i in range(NS):
-        for r in range(m):
-            s = 0.0
+    # W^T = (K S - U^T)^T = S^T K^T - U: zero for the optimal gain but for rounding and the
+    # considered states
+    for r in range(m):
+        for i in range(n):
+            s = -HP[r, i]
             for c in range(m):
-                s += Kt[c, i] * R[c, r]
-            Dt[r, i] -= s
-    # P = (Pn + Pn^T) / 2 with Pn = B - D K^T, row i's lower triangle at a time
-    for i in range(NS):
-        for j in range(i + 1):
-            a[j] = B[i, j]
-            b[j] = B[j, i]
+                s += S[c, r] * Kt[c, i]
+            Wt[r, i] = s
+    # P <- P - K U + W K^T, row i's lower triangle at a time, then mirrored
+    for i in range(n):
         for r in range(m):
-            d_ir, k_ir = Dt[r, i], Kt[r, i]
+            w_ir, k_ir = Wt[r, i], Kt[r, i]
             for j in range(i + 1):
-                a[j] -= d_ir * Kt[r, j]
-                b[j] -= Dt[r, j] * k_ir
-        for j in range(i + 1):
-            P[i, j] = P[j, i] = 0.5 * (a[j] + b[j])
+                P[i, j] += w_ir * Kt[r, j] - k_ir * HP[r, j]
+    for i in range(n):
+        for j in range(i):
+            P[j, i] = P[i, j]
     turn = dx[IA:IA + 3] if consider_hi == 0 else np.zeros(3)
     rotate_attitude_cov(P, turn)  # not after the heading update (rotate_attitude_cov)
     correct_nominal(x, dx, flat)
