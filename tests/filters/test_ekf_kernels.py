@@ -75,6 +75,29 @@ def test_update_equals_the_joseph_form(m):
     assert np.allclose(x[0:3], -(Kg @ y)[0:3], rtol=1e-12, atol=0)
 
 
+def test_update_with_considered_states_equals_the_joseph_form_of_its_gain():
+    # Schmidt: the considered states' rows of K are zero, so the gain is not the optimal
+    # one, and only the Joseph form gives the covariance of the estimate it makes
+    rng = np.random.default_rng(11)
+    P = _spd(rng, K.NS) * 1e-2
+    lo, hi = K.IA, K.IA + 2
+    H = np.zeros((1, K.NS))
+    H[0, [K.IA, K.IA + 1, K.IA + 2, K.IMB]] = rng.standard_normal(4)
+    R, y = np.array([[0.3]]), np.array([0.4])
+    S = H @ P @ H.T + R
+    Kg = P @ H.T @ np.linalg.inv(S)
+    Kg[lo:hi] = 0.0
+    A = np.eye(K.NS) - Kg @ H
+    want = A @ P @ A.T + Kg @ R @ Kg.T  # no attitude turn after a considered update
+    assert np.max(np.abs(want - (P - Kg @ H @ P))) > 1e-6 * np.max(np.abs(want))
+    x = np.zeros(K.NX)
+    x[9] = 1.0
+    nis, ok = K._update(x, P, y, H, R, 1e9, True, lo, hi)
+    assert ok
+    assert np.max(np.abs(P - 0.5 * (want + want.T))) < 1e-13 * np.max(np.abs(want))
+    assert np.array_equal(P, P.T)
+
+
 def test_update_gates_and_refuses_a_singular_innovation_covariance():
     P = np.eye(K.NS)
     H = np.zeros((1, K.NS))
