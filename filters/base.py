@@ -155,10 +155,28 @@ class Output:
     notes: list = field(default_factory=list)  #: lines for the summary (what was not observable)
 
 
-def chi2_gate(gate_prob, dof):
-    from scipy.stats import chi2
+def nearest_grid_steps(t, rate_hz):
+    """Mask (n,) of the steps at times ``t`` (n,), sorted, nearest each time
+    ``k / rate_hz`` (ties kept): the steps an output rate keeps besides its updates."""
+    t = np.asarray(t, float)
+    n = len(t)
+    if n == 0:
+        return np.zeros(0, bool)
+    k = np.round(t * rate_hz)
+    dist = np.abs(t - k / rate_hz)
+    # the nearest step to each grid time: a run of equal k is contiguous in a sorted t
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    best = np.minimum.reduceat(dist, start)
+    return dist == np.repeat(best, np.diff(np.r_[start, n]))
 
-    return float("inf") if gate_prob >= 1.0 else float(chi2.ppf(gate_prob, dof))
+
+def chi2_gate(gate_prob, dof):
+    """The chi-square quantile ``gate_prob`` of ``dof`` degrees of freedom (inf at 1):
+    ``2 P^-1(dof / 2, gate_prob)``, scipy.stats' ``chi2.ppf`` formula, without importing
+    scipy.stats (a third of a second at a worker's start)."""
+    from scipy.special import gammaincinv
+
+    return float("inf") if gate_prob >= 1.0 else float(2.0 * gammaincinv(dof / 2.0, gate_prob))
 
 
 def aiding_gates(gate_prob, sensors=AIDING):

@@ -53,6 +53,7 @@ from uavfusion.filters.base import (
     Output,
     aiding_gates,
     chi2_gate,
+    nearest_grid_steps,
     register,
 )
 from uavfusion.filters.gpsins import (  # noqa: F401  (the index space, re-exported)
@@ -707,7 +708,7 @@ def aiding_noise(par, scale_r):
 @njit(cache=True)
 def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, gps_v, baro_t,
             baro_z, mag_t, mag_m, level_t, gstate, o_x, o_P, o_d, o_nis, o_rej, o_inn, o_reset,
-            srec=None):
+            o_keep, srec=None):
     """Run the filter over the IMU steps of one segment (no gap inside).
 
     Each measurement is fused at the first step at or after its time of validity, against
@@ -724,6 +725,9 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
     samples (:func:`uavfusion.filters.model.sampling_variance`) added at each step.
     ``srec``: None, or the records an RTS smoother needs (:func:`smoother_records`): each
     step's linearization, rows of P, and each accepted update's H, K, S^-1 and y.
+    ``o_keep`` (n,) bool: the steps whose state and covariance rows (``o_x``, ``o_P``,
+    ``o_d``) are written; a step with a measurement (fused, rejected, or levelling) is
+    written too and set True.  The rows of the other steps are left as they were.
 
     Returns (status, step): 0 ok, 1 non-finite state, 2 covariance not positive definite.
     """
@@ -828,12 +832,14 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
         o_reset[k] = False
         if srec is not None:
             srec[6][1] = k
+        aided = False
         while ig < gps_t.shape[0] and gps_t[ig] <= t + 1e-9:
             # the navigation-frame acceleration, to move the velocity back to the fix's time
             for i in range(3):
                 acc_n[i] = fn[i]
             acc_n[2] += g_flat if flat else gravity(x[0], x[2])
             gps_fix(x, gps_p[ig], gps_v[ig], flat, max(t - gps_t[ig], 0.0), acc_n, yg, Hg)
+            aided = True
             nis, ok = _update(x, P, yg, Hg, Rg, gates[0], flat, 0, 0, srec, uws)
             o_nis[k, 0] = nis
             o_rej[k, 0] = o_rej[k, 0] or not ok  # any of the step's fixes
@@ -847,6 +853,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             ig += 1
         while ib < baro_t.shape[0] and baro_t[ib] <= t + 1e-9:
             baro_height(x, baro_z[ib], flat, origin_h, max(t - baro_t[ib], 0.0), yb, Hb)
+            aided = True
             nis, ok = _update(x, P, yb, Hb, Rb, gates[1], flat, 0, 0, srec, uws)
             o_nis[k, 1] = nis
             o_rej[k, 1] = o_rej[k, 1] or not ok
@@ -855,6 +862,7 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
         while im < mag_t.shape[0] and mag_t[im] <= t + 1e-9:
             mag_heading(x, mag_m[im], opts[O_DEC], opts[O_TAN_INCL], max(t - mag_t[im], 0.0),
                         heading_rate(C, w1), yb, Hm, h_tilt)
+            aided = True
             # the exact row, the tilt considered (Schmidt): the heading corrects no tilt
             Hm[0, IA] = h_tilt[0]
             Hm[0, IA + 1] = h_tilt[1]
@@ -865,17 +873,20 @@ def ekf_run(imu_t, imu_f, imu_w, q_samp, x, P, par, opts, gates, gps_t, gps_p, g
             im += 1
         while iff < level_t.shape[0] and level_t[iff] <= t + 1e-9:
             level_from_gravity(x, imu_f[k], yf, Hf)
+            aided = True
             g = g_flat if flat else gravity(x[0], x[2])
             Rf[0, 0] = Rf[1, 1] = level_variance(imu_f[k], g, opts[O_NOAID])
             _update(x, P, yf, Hf, Rf, np.inf, flat, 0, 0, srec, uws)
             iff += 1
-        for i in range(NX):
-            o_x[k, i] = x[i]
-        for i in range(9):
-            for j in range(9):
-                o_P[k, i, j] = P[i, j]
-        for i in range(NS):
-            o_d[k, i] = P[i, i]
+        if o_keep[k] or aided:
+            o_keep[k] = True
+            for i in range(NX):
+                o_x[k, i] = x[i]
+            for i in range(9):
+                for j in range(9):
+                    o_P[k, i, j] = P[i, j]
+            for i in range(NS):
+                o_d[k, i] = P[i, i]
         if srec is not None:
             _record_rows(srec, k, P)
         for i in range(NX):
@@ -1040,6 +1051,11 @@ class EKF:
     #: aiding sensor the compiled kernel has no code for
     on_loop = None
     runs_on_loop = False
+    #: set (Hz) before ``run`` to output only the steps that rate stores
+    #: (``pipeline.fusion.output_rows``: each nearest the rate's grid, each with a
+    #: measurement, each segment's first and last): the kernel writes no other step's
+    #: state and covariance rows (no live chunks, no smoother records)
+    output_rate_hz = None
 
     def __init__(self, config, assumed, rng=None):
         self.config = config
@@ -1075,7 +1091,8 @@ class EKF:
         def segment(sub, x, P, init, k0, b0, rec, gstate):
             return run_segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
                                on_chunk, chunk_s)
-        out = run_segments(streams, cfg, self.assumed, par, segment)
+        rate = None if on_chunk is not None or self.record_smoother else self.output_rate_hz
+        out = run_segments(streams, cfg, self.assumed, par, segment, rate)
         if self._srec is not None:
             out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
                                       "flat": bool(streams.flat), "origin": streams.origin}
@@ -1122,7 +1139,7 @@ class EKF:
                                  gates, gt, gp,
                                  gv, bt, bz, mt, mm, lt, gstate, rec.x[o], rec.P[o],
                                  rec.d[o], rec.nis[o], rec.rej[o], rec.inn[o], rec.reset[o],
-                                 srec)
+                                 rec.keep[o], srec)
             if a > 0:  # the overlap row was the last chunk's: keep its update records
                 rec.restore(k0 + s0, keep)
             if status:
@@ -1133,17 +1150,18 @@ class EKF:
         return 0, k0 + n
 
 
-def run_segments(streams, cfg, assumed, par, segment):
+def run_segments(streams, cfg, assumed, par, segment, output_rate_hz=None):
     """The INS filters' run: the IMU cut at its gaps (:mod:`uavfusion.filters.segments`),
     each segment initialized from its first measurements with the sensor error states
     carried over, and ``segment(sub, x, P, init, k0, b0, rec, gstate)`` running its steps
     ``k0:b0`` into the :class:`Records` ``rec`` (returns ``(status, step)``, status 0 when
     it ran to the end, 1 or 2 when it diverged at ``step``); ``gstate`` is the GPS lock-out
-    state (:mod:`uavfusion.filters.lockout`).  Returns the :class:`Output`."""
+    state (:mod:`uavfusion.filters.lockout`).  Returns the :class:`Output`: every step run,
+    or with ``output_rate_hz`` only those :class:`Records` keeps at that rate."""
     imu = streams.imu
     if imu is None or len(imu["t"]) < 2:
         raise UavfusionError(f"filter {cfg.filter_id} needs the IMU")
-    rec = Records(imu)
+    rec = Records(imu, output_rate_hz)
     rec.gps_flight = "gps" in cfg.sensors and streams.gps is not None and len(
         streams.gps["t"]) > 0
     t_all = rec.t
@@ -1170,6 +1188,7 @@ def run_segments(streams, cfg, assumed, par, segment):
         if b0 - k0 < 2:
             continue
         rec.segment[k0:b0] = seg
+        rec.keep[k0] = rec.keep[b0 - 1] = True
         lockout.accepted(gstate)  # a new segment: no run of rejections
         status, kk = segment(sub, x, P, init, k0, b0, rec, gstate)
         if status:
@@ -1181,7 +1200,7 @@ def run_segments(streams, cfg, assumed, par, segment):
         cause = {1: "non-finite state", 2: "covariance not positive definite"}.get(
             status, "numerical failure")
         diverged = f"filter {cfg.filter_id} diverged at t = {t_all[k_bad]:.3f} s: {cause}"
-    keep = rec.segment >= 0
+    keep = (rec.segment >= 0) & rec.keep
     keep[k_bad:] = False  # keep what was estimated up to a divergence
     out = rec.output(cfg, streams, keep, diverged)
     out.notes += unaided_notes(streams, cfg) + slow_imu_notes(streams)
@@ -1318,11 +1337,19 @@ class Records:
     uninitialized: a filter step writes its row whole, and :func:`run_segments` outputs only
     the rows of steps run (``segment >= 0``, before a divergence), so filling 80 MB with
     NaN first (a 10-minute 100 Hz flight) only cost time.  The update records (``nis``,
-    ``inn``) are NaN where no update."""
+    ``inn``) are NaN where no update.
 
-    def __init__(self, imu):
+    With ``output_rate_hz``, ``keep`` starts as the steps nearest that rate's grid
+    (:func:`~uavfusion.filters.base.nearest_grid_steps`); a filter writes the rows of those
+    steps and of every step with a measurement, and marks them in ``keep``; each segment's
+    first and last step are marked when it starts.  Without, every step is kept.  After a
+    divergence the output ends at the last row kept before it."""
+
+    def __init__(self, imu, output_rate_hz=None):
         self.imu, self.t = imu, np.asarray(imu["t"])
         n = len(self.t)
+        self.keep = np.ones(n, bool) if output_rate_hz is None else nearest_grid_steps(
+            self.t, output_rate_hz)
         self.x = np.empty((n, NX))
         self.P = np.empty((n, 9, 9))
         self.d = np.empty((n, NS))

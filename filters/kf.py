@@ -15,8 +15,6 @@ local-level NED frame at the estimated position (:mod:`uavfusion.filters.kinemat
 from dataclasses import dataclass
 from typing import ClassVar
 
-from filterpy.kalman import KalmanFilter
-
 from uavfusion.filters.base import FilterConfig, register
 from uavfusion.filters.loop import KinematicFilter
 from uavfusion.frames.config import non_negative, positive
@@ -45,6 +43,8 @@ class KF(KinematicFilter):
     ``KalmanFilter`` steps on the shared loop (:class:`~uavfusion.filters.loop.KinematicFilter`)."""
 
     def initialize(self, x, P):
+        from filterpy.kalman import KalmanFilter  # scipy.stats with it: imported when used
+
         self.kf = KalmanFilter(dim_x=10, dim_z=6)
         self.kf.x, self.kf.P = x.copy(), P.copy()
 

@@ -134,14 +134,8 @@ def output_rows(out, rate_hz):
     n = len(t)
     if n == 0:
         return np.arange(0)
-    keep = np.zeros(n, bool)
+    keep = base.nearest_grid_steps(t, rate_hz)
     keep[0] = keep[-1] = True
-    k = np.round(t * rate_hz)
-    dist = np.abs(t - k / rate_hz)
-    # the nearest step to each grid time: a run of equal k is contiguous in a sorted t
-    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    best = np.minimum.reduceat(dist, start)
-    keep |= dist == np.repeat(best, np.diff(np.r_[start, n]))
     for v in out.nis.values():
         keep |= np.isfinite(v)
     for v in out.rejected.values():
@@ -562,6 +556,8 @@ def run_fusion(store, traj_id, seed, table, *, source="<filter>", selection=None
         if smooth:
             _smoothable(cfg, flt)
             flt.record_smoother = True
+        elif rate is not None and recorder is None and hasattr(flt, "output_rate_hz"):
+            flt.output_rate_hz = rate  # the filter outputs only the steps stored
         t0 = time.perf_counter()
         out = flt.run(streams, **kwargs)
         seconds = time.perf_counter() - t0

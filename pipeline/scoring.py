@@ -5,7 +5,6 @@ neither imports the other back)."""
 
 import numpy as np
 import polars as pl
-from scipy import stats
 
 
 def rms(expr):
@@ -37,6 +36,8 @@ def protection_levels(lf, ev):
     N-E position covariance (``pos_n_std``, ``pos_e_std`` (m), ``pos_ne_cov`` (m^2), zero
     when absent), ``VPL = z(IR / 2) pos_d_std``.  The one HPL of the counts and the
     Stanford figure."""
+    from scipy import stats  # not at import: a fusion worker's run metrics need no scipy.stats
+
     kh = float(np.sqrt(-2.0 * np.log(ev.integrity_risk)))
     kv = float(stats.norm.isf(ev.integrity_risk / 2))
     names = lf.collect_schema().names()
@@ -55,6 +56,7 @@ def detectable_noncentrality(gate_prob, dof, p_md=P_MD):
     (``dof`` degrees of freedom) misses a bias with probability ``p_md``:
     ``ncx2.cdf(chi2.ppf(gate_prob, dof), dof, lambda) = p_md``; inf for a gate that is off
     (``gate_prob >= 1``: no fault is ever detected)."""
+    from scipy import stats
     from scipy.optimize import brentq
 
     if gate_prob >= 1.0:

@@ -81,6 +81,29 @@ def test_stored_rows_are_those_of_every_step(rates):
         assert 3 * file_size(b) < file_size(a)
 
 
+def test_the_ekf_told_its_output_rate_stores_the_rows_of_every_step(rates):
+    """The EKF given the output rate writes only the rows stored (the kernel skips the
+    others): through an outage, rejections and GPS resets (a mistuned R), the stored
+    table is that of every step's run at those rows, bit for bit."""
+    from uavfusion.sensors.config import Selection
+
+    exp, store, traj_id, _, _ = rates
+    sel = {**exp.selection, "gps": Selection(rate_hz=5.0, outages=((20.0, 35.0),))}
+    table = {"type": "ekf", "measurement_noise_scale": 0.02}
+    seed = exp.seeds[0]
+    full = run_fusion(store, traj_id, seed, table, selection=sel, write=False)
+    ten = run_fusion(store, traj_id, seed, {**table, "output_rate_hz": 10}, selection=sel,
+                     write=False)
+    ca, cb = full.columns, ten.columns
+    assert full.output.extras["gps_reset"].any() and full.output.rejected["gps"].any()
+    assert len(ten.output.t) == len(cb["t"]) < len(ca["t"]) / 3  # only those rows made
+    j = np.searchsorted(ca["t"], cb["t"])
+    np.testing.assert_array_equal(ca["t"][j], cb["t"])
+    assert set(ca) == set(cb)
+    for c in ca:
+        np.testing.assert_array_equal(ca[c][j], cb[c], err_msg=c)
+
+
 def test_the_evaluation_of_10hz_estimates_equals_that_of_every_step(rates):
     """At the score rate the evaluation scores the same rows: every per-run metric equal."""
     _, _, _, summary, runs = rates
