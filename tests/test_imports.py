@@ -110,3 +110,31 @@ def test_the_sensor_list_is_declared_once_and_every_part_knows_it():
     rec = Records({"t": [0.0, 1.0]})
     assert rec.nis.shape[1] == len(AIDING) == len(AIDING_DOF)
     assert rec.inn.shape[1] == innovation_columns(AIDING)[1] == sum(AIDING_DOF.values())
+
+
+def test_an_ekf_job_in_a_fresh_worker_imports_no_scipy_stats(tmp_path):
+    """A fusion worker's start and an EKF job import no scipy.stats (a third of a second at
+    each worker's start, and more inside its first job)."""
+    import subprocess
+    import sys
+
+    from uavfusion.datasets.store import Store
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
+    from uavfusion.sensors.config import default_config
+
+    store = Store(tmp_path / "store")
+    traj, _ = simulate_to_store(load_spec(ROOT / "examples" / "turn.toml"), store)
+    generate_seeds(store, traj, [0], default_config())
+    code = f"""
+import sys
+from uavfusion.pipeline.montecarlo import _warm_worker
+_warm_worker()
+from uavfusion.datasets.store import Store
+from uavfusion.pipeline.fusion import run_fusion
+run_fusion(Store({str(store.root)!r}), {traj!r}, 0, {{"type": "ekf", "output_rate_hz": 10}})
+print("scipy.stats" in sys.modules)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[-1] == "False"
