@@ -367,9 +367,10 @@ def read_columns(path, columns=None):
     out = {}
     for name in table.column_names:
         a = table.column(name).to_numpy()
-        out[name] = a.astype(np.float64) if a.dtype == np.float32 else a
-        if name in steps:  # counts of a step (datasets.schema.fixed_point)
-            out[name] = a.astype(np.float64) * steps[name]
+        if name in steps:  # counts of a step (datasets.schema.fixed_point), in one pass
+            out[name] = np.multiply(a, steps[name], dtype=np.float64)
+        else:
+            out[name] = a.astype(np.float64) if a.dtype == np.float32 else a
     return out
 
 
