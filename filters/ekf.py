@@ -501,28 +501,34 @@ def _h_times(H, M, out):
 
 @njit(cache=True)
 def update_workspace():
-    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``W^T``
-    (6, NS) each, and the state correction (NS,)."""
-    return np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty(NS)
+    """Scratch of :func:`_update` for up to 6 measurement rows: ``H P``, ``K^T``, ``D^T``
+    (6, NS) each, ``B`` (NS, NS) and the state correction (NS,)."""
+    return (np.empty((6, NS)), np.empty((6, NS)), np.empty((6, NS)), np.empty((NS, NS)),
+            np.empty(NS))
 
 
 @njit(cache=True)
 def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, ws=None):
     """Kalman update with NIS gate, Joseph form; returns (nis, accepted).
 
-    ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated, for the symmetric P, as
-    ``P - K U + W K^T`` with ``U = H P`` and ``W = K S - U^T`` (``S = H P H^T + R``): the
-    Joseph form multiplied out, exact for any gain, m NS^2 multiply-adds over P's lower
-    triangle (mirrored) for a sparse H (m, NS).  The gain and the m-row products are held
-    transposed (``K^T``, ``U``, ``W^T``: (m, NS) each), so the long loops run along rows.
-    The states ``consider_lo:consider_hi`` can be *considered* (Schmidt): their rows of K
-    are zeroed, they are not corrected, and their covariance with the rest is still
-    updated.  ``srec``: the smoother's records (:func:`smoother_records`), or None; ``ws``:
-    None, or the scratch :func:`update_workspace` (saves its allocations)."""
+    ``(I - K H) P (I - K H)^T + K R K^T`` is evaluated as ``B - D K^T`` with
+    ``B = P - K (H P)`` and ``D = B H^T - K R``: the same products grouped for a sparse H
+    (m, NS), about 1.5 m NS^2 multiply-adds instead of 4 NS^3, the last product over the
+    lower triangle only (mirrored).  ``D`` is formed from the rounded ``B``, so that
+    ``B``'s rounding along H is taken out again: for a measurement far more precise than
+    the prior (R / H P H^T of 1e-8), multiplying the form out as ``P - K U + W K^T``
+    instead left errors 1e4 times larger, and lost positive definiteness at 1e-12.  The
+    gain and the m-row products are held transposed (``K^T``, ``H P``,
+    ``(B H^T - K R)^T``: (m, NS) each), so the long loops run along rows.  The Joseph form
+    holds for any gain, so the states ``consider_lo:consider_hi`` can be *considered*
+    (Schmidt): their rows of K are zeroed, they are not corrected, and their covariance
+    with the rest is still updated.  ``srec``: the smoother's records
+    (:func:`smoother_records`), or None; ``ws``: None, or the scratch
+    :func:`update_workspace` (saves its allocations)."""
     m, n = y.shape[0], P.shape[0]  # n: a run-time trip count, vectorized
     if ws is None:
         ws = update_workspace()
-    HP, Kt, Wt, dx = ws[0][:m], ws[1][:m], ws[2][:m], ws[3]
+    HP, Kt, Dt, B, dx = ws[0][:m], ws[1][:m], ws[2][:m], ws[3], ws[4]
     _h_times(H, P, HP)  # H P^T = (P H^T)^T
     S = np.empty((m, m))
     for r in range(m):
@@ -555,20 +561,30 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, 
     for i in range(NS):
         for r in range(m):
             dx[i] += Kt[r, i] * y[r]
-    # W^T = (K S - U^T)^T = S^T K^T - U: zero for the optimal gain but for rounding and the
-    # considered states
-    for r in range(m):
-        for i in range(n):
-            s = -HP[r, i]
-            for c in range(m):
-                s += S[c, r] * Kt[c, i]
-            Wt[r, i] = s
-    # P <- P - K U + W K^T, row i's lower triangle at a time, then mirrored
-    for i in range(n):
+    # B = P - K (H P)
+    for i in range(NS):
+        for j in range(n):
+            B[i, j] = P[i, j]
         for r in range(m):
-            w_ir, k_ir = Wt[r, i], Kt[r, i]
+            kr = Kt[r, i]
+            for j in range(n):
+                B[i, j] -= kr * HP[r, j]
+    # D^T = (B H^T - K R)^T
+    _h_times(H, B, Dt)
+    for i in range(NS):
+        for r in range(m):
+            s = 0.0
+            for c in range(m):
+                s += Kt[c, i] * R[c, r]
+            Dt[r, i] -= s
+    # P = B - D K^T, row i's lower triangle at a time, then mirrored
+    for i in range(n):
+        for j in range(i + 1):
+            P[i, j] = B[i, j]
+        for r in range(m):
+            d_ir = Dt[r, i]
             for j in range(i + 1):
-                P[i, j] += w_ir * Kt[r, j] - k_ir * HP[r, j]
+                P[i, j] -= d_ir * Kt[r, j]
     for i in range(n):
         for j in range(i):
             P[j, i] = P[i, j]
@@ -1091,7 +1107,9 @@ class EKF:
         def segment(sub, x, P, init, k0, b0, rec, gstate):
             return run_segment(sub, cfg, par, opts, gates, x, P, init, k0, b0, rec, gstate,
                                on_chunk, chunk_s)
-        rate = None if on_chunk is not None or self.record_smoother else self.output_rate_hz
+        # the Python loop (a sensor the kernel has no code for) writes every row
+        rate = None if (on_chunk is not None or self.record_smoother or self.runs_on_loop) \
+            else self.output_rate_hz
         out = run_segments(streams, cfg, self.assumed, par, segment, rate)
         if self._srec is not None:
             out.extras["smoother"] = {"kind": "ins", "segments": self._srec,
@@ -1190,7 +1208,14 @@ def run_segments(streams, cfg, assumed, par, segment, output_rate_hz=None):
         rec.segment[k0:b0] = seg
         rec.keep[k0] = rec.keep[b0 - 1] = True
         lockout.accepted(gstate)  # a new segment: no run of rejections
+        start = (x.copy(), P.copy(), gstate.copy()) if output_rate_hz is not None else None
         status, kk = segment(sub, x, P, init, k0, b0, rec, gstate)
+        if status and start is not None and kk - 1 >= k0 and not rec.keep[kk - 1]:
+            # the output ends at the last step before a divergence, as every step's does:
+            # the segment again (the same steps, bit for bit) with every row written
+            rec.keep[k0:b0] = True
+            x[:], P[:], gstate[:] = start
+            status, kk = segment(sub, x, P, init, k0, b0, rec, gstate)
         if status:
             k_bad = kk
             break
@@ -1342,8 +1367,9 @@ class Records:
     With ``output_rate_hz``, ``keep`` starts as the steps nearest that rate's grid
     (:func:`~uavfusion.filters.base.nearest_grid_steps`); a filter writes the rows of those
     steps and of every step with a measurement, and marks them in ``keep``; each segment's
-    first and last step are marked when it starts.  Without, every step is kept.  After a
-    divergence the output ends at the last row kept before it."""
+    first and last step are marked when it starts.  Without, every step is kept.  A
+    segment that diverges is run again with every row kept (:func:`run_segments`), so
+    that the output ends at the last step before the divergence."""
 
     def __init__(self, imu, output_rate_hz=None):
         self.imu, self.t = imu, np.asarray(imu["t"])

@@ -98,6 +98,41 @@ def test_update_with_considered_states_equals_the_joseph_form_of_its_gain():
     assert np.array_equal(P, P.T)
 
 
+def test_update_keeps_its_accuracy_for_a_measurement_far_more_precise_than_the_prior():
+    """R / H P H^T of 1e-10 on ill-conditioned covariances: the updated P within 1e-9 of
+    the Joseph form in extended precision (each entry over its posterior sigmas), and
+    positive definite.  Multiplied out as P - K U + W K^T, the same update erred by 1e-8
+    (median) and lost definiteness at 1e-12."""
+    rng = np.random.default_rng(3)
+    errs = []
+    for _ in range(30):
+        sc = 10.0 ** rng.uniform(-6, 2, K.NS)
+        Q = np.linalg.qr(rng.standard_normal((K.NS, K.NS)))[0]
+        C = Q @ np.diag(10.0 ** rng.uniform(-9, 0, K.NS)) @ Q.T
+        d = np.sqrt(np.diag(C))
+        P = C / np.outer(d, d) * np.outer(sc, sc)
+        P = 0.5 * (P + P.T)
+        m = int(rng.choice([1, 3, 6]))
+        H = np.zeros((m, K.NS))
+        for r in range(m):
+            H[r, r] = 1.0
+            H[r, rng.integers(K.NS)] += rng.standard_normal()
+        R = np.diag(1e-10 * np.diag(H @ P @ H.T))
+        Pl, Hl, Rl = (np.asarray(a, np.longdouble) for a in (P, H, R))
+        Si = np.linalg.inv((Hl @ Pl @ Hl.T + Rl).astype(float)).astype(np.longdouble)
+        Si = Si @ (2 * np.eye(m) - (Hl @ Pl @ Hl.T + Rl) @ Si)  # one Newton step
+        Kg = Pl @ Hl.T @ Si
+        A = np.eye(K.NS) - Kg @ Hl
+        want = (A @ Pl @ A.T + Kg @ Rl @ Kg.T).astype(float)
+        x = np.zeros(K.NX)
+        x[9] = 1.0
+        assert K._update(x, P, np.zeros(m), H, R, np.inf, True)[1]
+        s = np.sqrt(np.abs(np.diag(want)))
+        errs.append(np.max(np.abs(P - want) / np.outer(s, s)))
+        np.linalg.cholesky(P)  # positive definite
+    assert np.median(errs) < 1e-9
+
+
 def test_update_gates_and_refuses_a_singular_innovation_covariance():
     P = np.eye(K.NS)
     H = np.zeros((1, K.NS))

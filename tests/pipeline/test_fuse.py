@@ -110,6 +110,13 @@ def test_divergence_is_reported_and_the_estimates_kept(turn, capsys):
     meta = read_metadata(res.path)
     assert meta["diverged"] == res.diverged
     assert pq.read_metadata(res.path).num_rows == len(res.columns["t"])
+    # at an output rate (the EKF writing only those rows): the same rows of the same run,
+    # the last step before the divergence included
+    ten = run_fusion(store, traj_id, 0, {"type": "ekf", "output_rate_hz": 10}, write=False)
+    assert ten.diverged == res.diverged and ten.columns["t"][-1] == res.columns["t"][-1]
+    j = np.searchsorted(res.columns["t"], ten.columns["t"])
+    for c in res.columns:
+        np.testing.assert_array_equal(res.columns[c][j], ten.columns[c], err_msg=c)
     with pytest.raises(SystemExit) as exc:
         main(["--store", str(store.root), "fuse", traj_id, "--seed", "0", "--filter", "ekf"])
     assert exc.value.code == 3
