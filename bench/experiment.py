@@ -43,12 +43,9 @@ from pathlib import Path
 
 from machine import Steal, host_pair_ratio
 
-from uavfusion.datasets.store import Store
-from uavfusion.pipeline.evaluate import evaluate
-from uavfusion.pipeline.experiment import load_experiment
-from uavfusion.pipeline.generate import generate_seeds
-from uavfusion.pipeline.montecarlo import run_experiment
-from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
+# no uavfusion import at module level: every spawned worker imports this main module, as a
+# worker of `uavfusion run` imports the CLI's (which imports nothing heavy); the functions
+# import what they use
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "racetrack_landing.toml"
 
@@ -70,6 +67,8 @@ type = "ekf"
 def experiment(d, first, last, output_rate_hz=None, covariance_steps=None):
     """The bench experiment over seeds ``first..last`` (its file in ``d``); with
     ``covariance_steps``, the EKF's option (``filters.ekf.EkfConfig``)."""
+    from uavfusion.pipeline.experiment import load_experiment
+
     extra = "" if output_rate_hz is None else f"output_rate_hz = {output_rate_hz}\n"
     tag = "" if output_rate_hz is None else f"-{output_rate_hz:g}hz"
     if covariance_steps is not None:
@@ -86,7 +85,10 @@ def workers_runs(args):
     each run's wall, mean job, rest of the wall, steal and the host's pair ratio before
     it.  ``--keep``: the workers are kept between runs (``keep_workers``), after one
     unmeasured run of each count (their start), so each run is a warm pool's."""
+    from uavfusion.datasets.store import Store
     from uavfusion.pipeline import montecarlo
+    from uavfusion.pipeline.experiment import load_experiment
+    from uavfusion.pipeline.montecarlo import run_experiment
 
     store, full = Store(args.store), load_experiment(Path(args.exp))
     order = [int(w) for w in args.order.split(",")]
@@ -137,6 +139,11 @@ def _speedups(runs):
 
 def workers_main(args):
     import subprocess
+
+    from uavfusion.datasets.store import Store
+    from uavfusion.pipeline.evaluate import evaluate
+    from uavfusion.pipeline.generate import generate_seeds
+    from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     root = Path(__file__).resolve().parents[1]
     rev = args.base or subprocess.run(["git", "-C", str(root), "merge-base", "HEAD", "main"],
@@ -352,9 +359,9 @@ def _base_code(rev):
 def scale_main(args):
     import subprocess
 
-    from uavfusion.datasets.store import file_size
+    from uavfusion.datasets.store import Store, file_size
     from uavfusion.pipeline.generate import write_seed
-    from uavfusion.pipeline.truth.simulate import load_truth
+    from uavfusion.pipeline.truth.simulate import load_spec, load_truth, simulate_to_store
 
     root = Path(__file__).resolve().parents[1]
     rev = args.base or subprocess.run(["git", "-C", str(root), "merge-base", "HEAD", "main"],
@@ -459,6 +466,10 @@ def main():
     ap.add_argument("--order", default="1,2")
     ap.add_argument("--keep", action="store_true")
     args = ap.parse_args()
+    from uavfusion.datasets.store import Store
+    from uavfusion.pipeline.evaluate import evaluate
+    from uavfusion.pipeline.experiment import load_experiment
+
     if args.part == "workers":
         return workers_main(args)
     if args.part == "scale":
