@@ -264,9 +264,8 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     nothing and loads no kernel: the 1-2 s a run's workers take to start (a sweep of many
     small experiments in one Python process).
 
-    The seeds are generated on the same workers as the jobs (one task a seed: the local
-    processes, started first so that they start while this process plans, or the Dask
-    cluster), and the workers read and write the store themselves: an object store (``s3://...``) when
+    On the ``dask`` executor the generation runs on the cluster too (one task a seed), and
+    the workers read and write the store themselves: an object store (``s3://...``) when
     they run on other machines.  A worker that dies takes its running task with it; Dask
     runs it again on another worker (writes are atomic, so nothing half-written stays)."""
     from uavfusion.pipeline.generate import generate_seeds
@@ -274,30 +273,27 @@ def run_experiment(exp, store, *, workers=None, executor_kind="local", scheduler
     from uavfusion.pipeline.truth.simulate import load_spec, simulate_to_store
 
     t0 = time.perf_counter()
+    if exp.trajectory.endswith(".toml"):
+        traj_id, _ = simulate_to_store(load_spec(exp.trajectory), store)
+    else:
+        traj_id = store.resolve(exp.trajectory)
+    if not store.has_trajectory(traj_id):
+        raise UavfusionError(f"no truth for {traj_id}")
+    report = RunReport(exp.exp_id, traj_id)
+    report.healed += heal_trajectory(store, traj_id)
+    exp.check_trajectory(store, traj_id)
+    exp_dir = store.root / "experiments" / exp.exp_id
+    write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
     ex = close = None
     ok = False
     try:
-        if executor_kind == "local":
-            # the workers start (spawn, imports: about a second) while this process
-            # simulates and plans; they generate the seeds, then run the jobs
-            ex, close = executor(executor_kind, workers, scheduler)
-        if exp.trajectory.endswith(".toml"):
-            traj_id, _ = simulate_to_store(load_spec(exp.trajectory), store)
-        else:
-            traj_id = store.resolve(exp.trajectory)
-        if not store.has_trajectory(traj_id):
-            raise UavfusionError(f"no truth for {traj_id}")
-        report = RunReport(exp.exp_id, traj_id)
-        report.healed += heal_trajectory(store, traj_id)
-        exp.check_trajectory(store, traj_id)
-        exp_dir = store.root / "experiments" / exp.exp_id
-        write_text(exp_dir / "experiment.toml", exp.resolved or exp.text)
         if not store.is_log(traj_id):
-            if ex is None:  # dask: the cluster generates too
+            gen_ex = None
+            if executor_kind == "dask":
                 ex, close = executor(executor_kind, workers, scheduler)
-            # the seeds on the same workers as the jobs (one pool to start, not two)
+                gen_ex = ex
             generate_seeds(store, traj_id, list(exp.seeds), exp.sensors, workers=workers or 1,
-                           progress=progress, healed=report.healed, executor=ex)
+                           progress=progress, healed=report.healed, executor=gen_ex)
             report.healed += heal_seeds(store, traj_id, exp.seeds, skip=exp.sensors.names())
         _say(report.healed)
         notes = []

@@ -81,23 +81,31 @@ def test_stored_rows_are_those_of_every_step(rates):
         assert 3 * file_size(b) < file_size(a)
 
 
-def test_the_ekf_told_its_output_rate_stores_the_rows_of_every_step(rates):
+@pytest.mark.parametrize("gps", [
+    # an outage, rejections and GPS resets (R x 0.02)
+    {"rate_hz": 5.0, "outages": ((20.0, 35.0),), "r": 0.02},
+    # fixes off the 10 Hz grid, and no fix in the first 0.6 s: the first step stored is
+    # the segment's, which no grid time and no update keeps
+    {"rate_hz": 4.0, "outages": ((0.0, 0.6),), "r": 1.0}])
+def test_the_ekf_told_its_output_rate_stores_the_rows_of_every_step(rates, gps):
     """The EKF given the output rate writes only the rows stored (the kernel skips the
-    others): through an outage, rejections and GPS resets (a mistuned R), the stored
-    table is that of every step's run at those rows, bit for bit."""
+    others): the stored table is that of every step's run at exactly the rows the output
+    rate keeps of it, bit for bit, none missing."""
+    from uavfusion.pipeline.fusion import output_rows
     from uavfusion.sensors.config import Selection
 
     exp, store, traj_id, _, _ = rates
-    sel = {**exp.selection, "gps": Selection(rate_hz=5.0, outages=((20.0, 35.0),))}
-    table = {"type": "ekf", "measurement_noise_scale": 0.02}
+    sel = {**exp.selection, "gps": Selection(rate_hz=gps["rate_hz"], outages=gps["outages"])}
+    table = {"type": "ekf", "measurement_noise_scale": gps["r"]}
     seed = exp.seeds[0]
     full = run_fusion(store, traj_id, seed, table, selection=sel, write=False)
     ten = run_fusion(store, traj_id, seed, {**table, "output_rate_hz": 10}, selection=sel,
                      write=False)
     ca, cb = full.columns, ten.columns
-    assert full.output.extras["gps_reset"].any() and full.output.rejected["gps"].any()
+    if gps["r"] < 1.0:
+        assert full.output.extras["gps_reset"].any() and full.output.rejected["gps"].any()
     assert len(ten.output.t) == len(cb["t"]) < len(ca["t"]) / 3  # only those rows made
-    j = np.searchsorted(ca["t"], cb["t"])
+    j = output_rows(full.output, 10.0)
     np.testing.assert_array_equal(ca["t"][j], cb["t"])
     assert set(ca) == set(cb)
     for c in ca:
