@@ -173,7 +173,7 @@ def nearest_grid_steps(t, rate_hz):
 def chi2_gate(gate_prob, dof):
     """The chi-square quantile ``gate_prob`` of ``dof`` degrees of freedom (inf at 1):
     ``2 P^-1(dof / 2, gate_prob)``, scipy.stats' ``chi2.ppf`` formula, without importing
-    scipy.stats (a third of a second at a worker's start)."""
+    scipy.stats (a fusion worker does not)."""
     from scipy.special import gammaincinv
 
     return float("inf") if gate_prob >= 1.0 else float(2.0 * gammaincinv(dof / 2.0, gate_prob))

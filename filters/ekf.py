@@ -515,10 +515,9 @@ def _update(x, P, y, H, R, gate, flat, consider_lo=0, consider_hi=0, srec=None, 
     ``B = P - K (H P)`` and ``D = B H^T - K R``: the same products grouped for a sparse H
     (m, NS), about 1.5 m NS^2 multiply-adds instead of 4 NS^3, the last product over the
     lower triangle only (mirrored).  ``D`` is formed from the rounded ``B``, so that
-    ``B``'s rounding along H is taken out again: for a measurement far more precise than
-    the prior (R / H P H^T of 1e-8), multiplying the form out as ``P - K U + W K^T``
-    instead left errors 1e4 times larger, and lost positive definiteness at 1e-12.  The
-    gain and the m-row products are held transposed (``K^T``, ``H P``,
+    ``B``'s rounding along H is taken out again (the form multiplied out loses accuracy
+    for a measurement far more precise than the prior: docs/DESIGN.md).  The gain and the
+    m-row products are held transposed (``K^T``, ``H P``,
     ``(B H^T - K R)^T``: (m, NS) each), so the long loops run along rows.  The Joseph form
     holds for any gain, so the states ``consider_lo:consider_hi`` can be *considered*
     (Schmidt): their rows of K are zeroed, they are not corrected, and their covariance
