@@ -279,16 +279,12 @@ def _correct_pair(x, at, bias_at, m0, m1, o0, o1):
 
 
 @njit(cache=True)
-def imu_correct(x, fm, wm, f, w, ws=None):
+def imu_correct(x, fm, wm, f, w):
     """The specific force ``f`` and body rate ``w`` (3,) of the raw samples ``fm``, ``wm``
     (3,) under the nominal ``x``'s IMU errors: the exact inverse of the sensor model
     ``w_m = (I + M) w + b_g`` (and ``f_m`` alike), ``w = (I + M)^-1 (w_m - b_g)``.  The
-    first-order ``(I - M)(f_m - b_a)`` leaves ``M^2 f`` (a 3 % z scale factor squared: 8e-3
-    m/s^2 of the 1 g specific force, changing with the load factor in turns) that no state
-    carries; on IMUs with large scale-factor draws it drove the accelerometer scale, bias
-    and tilt estimates apart in the first turns (attitude NEES up to 26 for dof 3;
-    docs/DESIGN.md, GPS outages and the IMU correction).  ``ws``: unused (kept for
-    callers)."""
+    first-order ``(I - M)(f_m - b_a)`` would leave ``M^2 f``, which no state carries
+    (docs/DESIGN.md, GPS outages and the IMU correction)."""
     _correct_pair(x, XM, XBG, wm, wm, w, w)
     _correct_pair(x, XMA, XBA, fm, fm, f, f)
 
